@@ -27,7 +27,13 @@ def _bad(x: Tensor, row: int, value: float) -> Tensor:
 # (id, input builder, exception, message regex); the message names the layer.
 BAD_INPUTS = [
     ("0-d", lambda s: torch.tensor(1.0), ValueError, r"0-d input of shape \(\)"),
-    ("3-d", lambda s: s[:12].reshape(2, 6, IN), ValueError, r"3-d input of shape \(2, 6, 6\)"),
+    # (3-d input is B parallel streams for IncSFA; CCIPCA refuses it, see below.)
+    (
+        "4-d",
+        lambda s: s[:12].reshape(1, 2, 6, IN),
+        ValueError,
+        r"4-d input of shape \(1, 2, 6, 6\)",
+    ),
     (
         "trailing",
         lambda s: torch.randn(5, IN + 1),
@@ -113,6 +119,17 @@ def test_eval_mode_does_not_read_values(layer, small_stream, unchanged) -> None:
         y = layer(x)
     assert torch.isnan(y[4]).all()
     assert torch.isfinite(torch.cat([y[:4], y[5:]])).all()
+
+
+@pytest.mark.parametrize("call", ["forward", "update", "eval"])
+def test_ccipca_refuses_3d_input(small_stream, unchanged, call) -> None:
+    pca = CCIPCA(IN, 3)
+    pca(small_stream[:50])
+    learn = pca.update if call == "update" else pca
+    if call == "eval":
+        pca.eval()
+    with unchanged(pca), pytest.raises(ValueError, match=r"3-d input of shape \(2, 6, 6\)"):
+        learn(small_stream[:12].reshape(2, 6, IN))
 
 
 def _n_samples(layer: nn.Module) -> Tensor:

@@ -43,8 +43,6 @@ def features(benchmark) -> Tensor:
     return sfa(data.x.float()).double()
 
 
-
-
 def _correlations(a: Tensor, b: Tensor) -> Tensor:
     """(p, q) Pearson correlations between the columns of ``a`` and ``b``."""
     full = torch.corrcoef(torch.cat([a, b], dim=1).T)

@@ -2,8 +2,8 @@
 
 from . import reference
 from .amnesic import NO_AMNESIA, Amnesia
-from .ccipca import CCIPCA, ccipca_update, orthonormalize
-from .cimca import cimca_update
+from .ccipca import CCIPCA, ccipca_batch_update, ccipca_update, orthonormalize
+from .cimca import cimca_batch_update, cimca_update
 from .incsfa import IncSFA
 
 __all__ = [
@@ -11,7 +11,9 @@ __all__ = [
     "NO_AMNESIA",
     "Amnesia",
     "IncSFA",
+    "ccipca_batch_update",
     "ccipca_update",
+    "cimca_batch_update",
     "cimca_update",
     "orthonormalize",
     "reference",

@@ -81,6 +81,11 @@ class StatefulLayer(nn.Module):
             state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs
         )
 
+    def _checkpoint_shape_ok(self, name: str, value: Tensor, buf: Tensor) -> bool:
+        """Whether a checkpoint tensor fits buffer ``name`` (a layer may accept several
+        shapes, and then resizes the buffer before loading)."""
+        return value.shape == buf.shape
+
     def _check_checkpoint(self, state_dict: dict[str, Any], prefix: str, strict: bool) -> None:
         layer = type(self).__name__
         for name, buf in self.named_buffers():
@@ -98,7 +103,7 @@ class StatefulLayer(nn.Module):
                     f"{layer}: checkpoint entry '{key}' is a {type(value).__name__}, "
                     "expected a tensor"
                 )
-            if value.shape != buf.shape:
+            if not self._checkpoint_shape_ok(name, value, buf):
                 raise RuntimeError(
                     f"{layer}: checkpoint does not match this layer: buffer '{key}' has shape "
                     f"{tuple(value.shape)} in the checkpoint but {tuple(buf.shape)} here "

@@ -8,14 +8,19 @@ from torch import Tensor
 _REDUCED_PRECISION = (torch.float16, torch.bfloat16)
 
 
-def check_stream_input(layer: str, x: object, in_features: int, device: torch.device) -> Tensor:
+def check_stream_input(
+    layer: str, x: object, in_features: int, device: torch.device, *, streams: bool = False
+) -> Tensor:
     """Validate the shape, dtype and device of a layer input (never its values).
 
     Shape and dtype checks read only metadata, so they are safe under ``torch.vmap``.
 
+    Args:
+        streams: also accept ``(B, T, in_features)``, ``B`` parallel streams.
+
     Returns:
-        ``x`` itself, known to be a floating tensor of shape ``(in_features,)`` or
-        ``(T, in_features)`` on ``device``.
+        ``x`` itself, known to be a floating tensor of shape ``(in_features,)``,
+        ``(T, in_features)`` (or ``(B, T, in_features)`` with ``streams``) on ``device``.
     """
     if not isinstance(x, Tensor):
         raise TypeError(f"{layer}: expected a torch.Tensor input, got {type(x).__name__}")
@@ -24,9 +29,11 @@ def check_stream_input(layer: str, x: object, in_features: int, device: torch.de
             f"{layer}: expected a floating-point input, got dtype {x.dtype}; "
             "convert it with x.float() first"
         )
-    if x.dim() not in (1, 2):
+    if x.dim() not in ((1, 2, 3) if streams else (1, 2)):
+        shapes = "(in_features,), (T, in_features) or (B, T, in_features)"
         raise ValueError(
-            f"{layer}: expected input of shape (in_features,) or (T, in_features), "
+            f"{layer}: expected input of shape "
+            f"{shapes if streams else '(in_features,) or (T, in_features)'}, "
             f"got {x.dim()}-d input of shape {tuple(x.shape)}"
         )
     if x.shape[-1] != in_features:
@@ -41,6 +48,11 @@ def check_stream_input(layer: str, x: object, in_features: int, device: torch.de
 
 def check_finite(layer: str, x: Tensor) -> None:
     """Raise if ``x`` holds NaN or inf. Reads values: call it only outside ``torch.vmap``."""
+    # One reduction instead of an elementwise mask: any NaN or inf makes the sum
+    # non-finite. (float64 accumulation cannot overflow on float32 input; a float64
+    # overflow only sends us to the exact check below, which then passes.)
+    if bool(torch.isfinite(x.sum(dtype=torch.float64))):
+        return
     finite = torch.isfinite(x)
     if not bool(finite.all()):
         bad = int((~finite).sum())
@@ -50,16 +62,24 @@ def check_finite(layer: str, x: Tensor) -> None:
         )
 
 
-def check_is_init(layer: str, is_init: object, steps: int, device: torch.device) -> Tensor:
-    """Validate an episode-start mask: a bool tensor of shape ``(T,)``."""
+def check_is_init(
+    layer: str, is_init: object, steps: int, device: torch.device, streams: int | None = None
+) -> Tensor:
+    """Validate an episode-start mask: a bool tensor of shape ``(T,)``, or ``(B, T)``
+    when the input holds ``streams = B`` parallel streams."""
     if not isinstance(is_init, Tensor):
         raise TypeError(f"{layer}: is_init must be a bool tensor, got {type(is_init).__name__}")
     if is_init.dtype != torch.bool:
         raise TypeError(f"{layer}: is_init must have dtype torch.bool, got {is_init.dtype}")
-    if tuple(is_init.shape) != (steps,):
+    if streams is None and tuple(is_init.shape) != (steps,):
         raise ValueError(
             f"{layer}: is_init must have shape (T,) = ({steps},) to match the input, "
             f"got shape {tuple(is_init.shape)}"
+        )
+    if streams is not None and tuple(is_init.shape) != (streams, steps):
+        raise ValueError(
+            f"{layer}: is_init must have shape (B, T) = ({streams}, {steps}) to match the "
+            f"input, got shape {tuple(is_init.shape)}"
         )
     return is_init.to(device)
 

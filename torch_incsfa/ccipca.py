@@ -5,6 +5,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from . import _native
 from ._layer import StatefulLayer
 from ._validation import check_finite, check_stream_input
 from .amnesic import Amnesia, amnesic_weights, as_amnesia
@@ -81,6 +82,64 @@ def ccipca_update(
     return new_vectors, counts + (started | begins).long()
 
 
+def ccipca_batch_update(
+    vectors: Tensor,
+    counts: Tensor,
+    samples: Tensor,
+    amnesia: Amnesia,
+    *,
+    init_tolerance: float = 1e-3,
+) -> tuple[Tensor, Tensor]:
+    """One CCIPCA step on the ``B`` centred samples of one time step of ``B`` parallel
+    streams (pure: the inputs are not modified).
+
+    Each component takes *one* step with the mean of the ``B`` per-sample increments,
+    and every sample is then deflated by the updated component. For component
+    :math:`j = 1..K` in turn, on the residuals :math:`u_b` (which start as the samples):
+
+    .. math::
+
+        v_j \\leftarrow w_1\\, v_j + \\frac{w_2}{B} \\sum_b
+            \\frac{u_b^\\top v_j}{\\lVert v_j \\rVert}\\, u_b,
+        \\qquad u_b \\leftarrow u_b - (u_b^\\top \\hat v_j)\\, \\hat v_j
+
+    with the amnesic weights of the component's count :math:`n`, which grows by one per
+    time step. A component that has not started takes the residual of the first
+    stream (lowest ``b``) whose residual is not degenerate, as :func:`ccipca_update`
+    does for its one sample. With ``B = 1`` this is :func:`ccipca_update`.
+
+    Args:
+        vectors: ``(K, I)`` unnormalised eigenvector estimates.
+        counts: ``(K,)`` int64 number of updates each component has had.
+        samples: ``(B, I)`` centred samples, ``B >= 1``.
+        amnesia: amnesic averaging parameters.
+        init_tolerance: relative residual norm below which a component is not started.
+
+    Returns:
+        The new ``(vectors, counts)``.
+    """
+    new_vectors = torch.empty_like(vectors)
+    norms = vectors.norm(dim=1).clamp_min(_TINY)  # (K,)
+    n = (counts + 1).to(vectors.dtype)
+    w_old, w_new = amnesic_weights(n, amnesia)  # (K,), (K,)
+    started = counts > 0
+    residual = samples  # (B, I)
+    floor = init_tolerance**2 * (samples * samples).sum(1)  # (B,)
+    begins = torch.zeros_like(started)
+    for j in range(vectors.shape[0]):
+        v = vectors[j]
+        coef = w_new[j] * (residual @ v) / norms[j]  # (B, I) @ (I,) -> (B,)
+        updated = w_old[j] * v + (coef @ residual) / residual.shape[0]  # (B,) @ (B, I)
+        fresh = (residual * residual).sum(1) > floor  # (B,)
+        first_fresh = residual[torch.argmax(fresh.to(torch.uint8))]  # (I,) lowest fresh b
+        begins[j] = fresh.any() & ~started[j]
+        v_new = torch.where(started[j], updated, torch.where(begins[j], first_fresh, v))
+        new_vectors[j] = v_new
+        unit = v_new / v_new.norm().clamp_min(_TINY)
+        residual = residual - (residual @ unit)[:, None] * unit  # (B, 1) * (I,) -> (B, I)
+    return new_vectors, counts + (started | begins).long()
+
+
 def orthonormalize(vectors: Tensor) -> Tensor:
     """Gram-Schmidt the directions of ``vectors`` in row order, keeping their norms.
 
@@ -126,6 +185,9 @@ class CCIPCA(StatefulLayer):
             never (Weng's original rule). The cost, ``O(I K^2)``, is amortised to
             ``O(I K)`` per sample when this is ``>= K``.
         eps: floor on eigenvalues when whitening.
+        backend: ``"auto"`` (the compiled CPU loop when available, see
+            :doc:`performance`), ``"native"`` or ``"torch"`` (per-sample
+            :func:`ccipca_update`); both compute the same updates up to float rounding.
         device: device of the buffers.
         dtype: floating dtype of the statistics (half precision is kept in float32).
 
@@ -156,10 +218,12 @@ class CCIPCA(StatefulLayer):
         amnesia: Amnesia | tuple[float, float, float, float] | None = Amnesia(),  # noqa: B008
         orthonormalize_every: int | None = None,
         eps: float = 1e-8,
+        backend: str = "auto",
         device: torch.device | str | None = None,
         dtype: torch.dtype | None = None,
     ) -> None:
         super().__init__()
+        self.backend = _native.check_backend("CCIPCA", backend)
         if in_features < 1 or n_components < 1:
             raise ValueError(
                 f"CCIPCA: in_features and n_components must be >= 1, got "
@@ -244,6 +308,9 @@ class CCIPCA(StatefulLayer):
         check_stream_input("CCIPCA", x, self.in_features, self._device)
         check_finite("CCIPCA", x)
         samples = x.reshape(-1, self.in_features).to(self._stats_dtype)
+        native = _native.select("CCIPCA", self.backend, self._device)
+        if native is not None:
+            return self._learn_native(native, samples, collect)
         start = self._prepare()
         outputs = []
         for offset, sample in enumerate(samples):
@@ -254,6 +321,25 @@ class CCIPCA(StatefulLayer):
             return None
         # An empty chunk (T = 0) learns nothing and projects to an empty (0, K) output.
         return torch.cat(outputs) if outputs else samples.new_empty(0, self.n_components)
+
+    def _learn_native(self, native, samples: Tensor, collect: bool) -> Tensor | None:
+        """The compiled loop (``csrc/stream.cpp``), then the outputs of every row."""
+        hyper = [*self.amnesia, 1e-3, float(self.center), float(self.orthonormalize_every or 0)]
+        hyper += [self.eps, 0.0, 0.0, 0.0, 0.0]
+        rows = len(samples) if collect else 0
+        proj = samples.new_empty(rows, self.n_components)  # (T, K) V u, unsorted
+        norms = samples.new_empty(rows, self.n_components)  # (T, K) |v_j| after each step
+        state = (self.running_mean, self.vectors, self.counts, self.n_samples)
+        native.ccipca_loop(samples.contiguous(), *state, hyper, proj, norms)
+        if not collect:
+            return None
+        # _project row by row: sort by eigenvalue, scale like the basis it uses.
+        order = torch.sort(norms, dim=1, descending=True, stable=True).indices  # (T, K)
+        if self.whiten:
+            scale = 1.0 / (norms.clamp_min(_TINY) * norms.clamp_min(self.eps).sqrt())
+        else:
+            scale = 1.0 / norms.clamp_min(_TINY)
+        return torch.gather(proj * scale, 1, order)
 
     def _prepare(self) -> int:
         """Read the host-side facts a call needs (one sync per call, none per sample)."""

@@ -47,3 +47,41 @@ def cimca_update(weights: Tensor, derivative: Tensor, lr: Tensor, gamma: Tensor)
         w = (1 - lr[i]) * w - lr[i] * step
         new_weights[i] = w / w.norm().clamp_min(_TINY)
     return new_weights
+
+
+def cimca_batch_update(weights: Tensor, derivatives: Tensor, lr: Tensor, gamma: Tensor) -> Tensor:
+    """One CIMCA step on the ``B`` derivatives of one time step of ``B`` parallel
+    streams (pure: ``weights`` is not modified).
+
+    :func:`cimca_update` with the rank-one :math:`\\dot z \\dot z^\\top` replaced by the
+    batch mean :math:`\\dot C_t = \\frac1B \\sum_b \\dot z_b \\dot z_b^\\top`, i.e. the mean
+    of the ``B`` per-sample steps taken from the same state (then normalised):
+
+    .. math::
+
+        w_i \\leftarrow (1-\\eta_i)\\, w_i - \\eta_i \\Big[ \\dot C_t\\, w_i
+            + \\gamma \\sum_{j<i} (w_j^\\top w_i)\\, w_j \\Big],
+        \\qquad w_i \\leftarrow w_i / \\lVert w_i \\rVert
+
+    With ``B = 1`` this is :func:`cimca_update`.
+
+    Args:
+        weights: ``(J, K)`` unit feature vectors, slowest first.
+        derivatives: ``(B, K)`` whitened temporal differences, ``B >= 1``.
+        lr: ``(J,)`` learning rates :math:`\\eta_i`.
+        gamma: scalar tensor, the lateral-inhibition strength :math:`\\gamma`.
+
+    Returns:
+        ``(J, K)`` updated unit vectors.
+    """
+    new_weights = torch.empty_like(weights)
+    responses = (weights @ derivatives.T) @ derivatives / derivatives.shape[0]  # (J, K)
+    for i in range(weights.shape[0]):
+        w = weights[i]
+        step = responses[i]
+        if i > 0:
+            done = new_weights[:i]  # (i, K), already updated this step
+            step = step + gamma * ((done @ w) @ done)  # (i,) @ (i, K) -> (K,)
+        w = (1 - lr[i]) * w - lr[i] * step
+        new_weights[i] = w / w.norm().clamp_min(_TINY)
+    return new_weights

@@ -2,14 +2,17 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import torch
 from torch import Tensor
 
+from . import _native
 from ._layer import StatefulLayer
 from ._validation import check_finite, check_is_init, check_stream_input
 from .amnesic import Amnesia, amnesic_weights
-from .ccipca import CCIPCA
-from .cimca import cimca_update
+from .ccipca import CCIPCA, ccipca_batch_update, orthonormalize
+from .cimca import cimca_batch_update, cimca_update
 
 
 class IncSFA(StatefulLayer):
@@ -32,6 +35,26 @@ class IncSFA(StatefulLayer):
 
     The output is the affine map :math:`y = W_{mca} S (x - \\bar x)`, exposed as
     ``(x - mean) @ weight.T``: slow features, slowest first, about unit variance.
+
+    **Parallel streams.** An input of shape ``(B, T, I)`` holds ``B`` independent
+    streams (e.g. ``B`` environments) that share one set of statistics. Each time step
+    is *one* update of every statistic with the mean of the ``B`` per-sample steps
+    taken from the same state: the running mean moves towards the batch mean, each
+    CCIPCA component towards the mean of the ``B`` increments (every sample is then
+    deflated by the updated component, :func:`~torch_incsfa.ccipca.ccipca_batch_update`),
+    CIMCA steps with the batch mean :math:`\\dot C_t = \\frac1m \\sum_b \\dot z_b
+    \\dot z_b^\\top` of the ``m <= B`` derivatives of the step
+    (:func:`~torch_incsfa.cimca.cimca_batch_update`; its rate cap uses
+    :math:`\\lVert \\dot C_t \\rVert_F`, which is :math:`\\lVert \\dot z \\rVert^2`
+    for one derivative), and the slowness estimate averages the ``m`` squared
+    responses. Temporal differences never cross streams and ``is_init`` is ``(B, T)``.
+    Counters (``n_samples``, ``n_derivatives``, the ``mca_start`` and ``lr_half_life``
+    clocks) count time steps, so ``lr`` is a rate per time step: the averaged step is
+    less noisy, which allows a larger ``lr`` than one stream does (about ``B`` times
+    larger converges in ``B`` times fewer steps, up to the stability cap). ``B = 1``
+    is exactly the single-stream layer. The previous sample of every stream is kept
+    (buffers ``previous_input`` ``(B, I)`` and ``has_previous`` ``(B,)``); a call with
+    a different number of streams than the last one starts a new episode everywhere.
 
     Nothing of size ``in_features x in_features`` is formed: time and memory per
     update are ``O(in_features * whitening_dim)``.
@@ -61,15 +84,20 @@ class IncSFA(StatefulLayer):
             samples (``"auto"``: every ``whitening_dim`` samples, amortised
             ``O(I K)``); ``None`` never.
         eps: floor on the whitening eigenvalues.
+        backend: ``"auto"`` (the compiled CPU loop when available, see
+            :doc:`performance`), ``"native"`` or ``"torch"`` (the per-sample reference
+            implementation); both compute the same updates up to float rounding.
         device: device of the buffers.
         dtype: floating dtype of the statistics (half precision is kept in float32).
 
     Shape:
-        - Input: :math:`(I)` or :math:`(T, I)`, consecutive samples, oldest first.
-        - ``is_init``: optional bool :math:`(T)`, ``True`` where a new episode starts.
-        - Output: :math:`(J)` or :math:`(T, J)`. In training mode row ``t`` uses the
-          state right after learning from sample ``t``; eval mode is a pure affine
-          map, differentiable with respect to the input.
+        - Input: :math:`(I)`, :math:`(T, I)` (consecutive samples, oldest first) or
+          :math:`(B, T, I)` (``B`` parallel streams).
+        - ``is_init``: optional bool :math:`(T)` (or :math:`(B, T)`), ``True`` where a
+          new episode starts.
+        - Output: :math:`(J)`, :math:`(T, J)` or :math:`(B, T, J)`. In training mode row
+          ``t`` uses the state right after learning from time step ``t``; eval mode is a
+          pure affine map, differentiable with respect to the input.
 
     Examples::
 
@@ -97,10 +125,12 @@ class IncSFA(StatefulLayer):
         amnesia: Amnesia | tuple[float, float, float, float] | None = Amnesia(),  # noqa: B008
         orthonormalize_every: int | str | None = "auto",
         eps: float = 1e-8,
+        backend: str = "auto",
         device: torch.device | str | None = None,
         dtype: torch.dtype | None = None,
     ) -> None:
         super().__init__()
+        self.backend = _native.check_backend("IncSFA", backend)
         if not 1 <= out_features <= whitening_dim <= in_features:
             raise ValueError(
                 "IncSFA: need 1 <= out_features <= whitening_dim <= in_features, got "
@@ -141,12 +171,13 @@ class IncSFA(StatefulLayer):
             amnesia=amnesia,
             orthonormalize_every=orthonormalize_every,
             eps=eps,
+            backend=backend,
             **factory_kwargs,
         )
         self.amnesia = self.whitening.amnesia
         self.orthonormalize_every = orthonormalize_every
         self.derivative_pca = CCIPCA(
-            whitening_dim, 1, center=False, amnesia=amnesia, **factory_kwargs
+            whitening_dim, 1, center=False, amnesia=amnesia, backend=backend, **factory_kwargs
         )
         self.register_buffer(
             "mca_weights", torch.empty(out_features, whitening_dim, **factory_kwargs)
@@ -171,8 +202,62 @@ class IncSFA(StatefulLayer):
         self.n_derivatives.zero_()
 
     def reset_stream(self) -> None:
-        """Forget the previous sample: the next one starts a new episode."""
+        """Forget the previous sample of every stream: the next one starts a new episode."""
         self.has_previous.fill_(False)
+
+    @property
+    def n_streams(self) -> int:
+        """Number of parallel streams whose previous samples are kept (1 for ``(T, I)``
+        input)."""
+        return 1 if self.previous_input.dim() == 1 else self.previous_input.shape[0]
+
+    def _set_streams(self, streams: int) -> None:
+        # Called after validation only. The stream buffers keep their single-stream
+        # shapes (I,) and () for one stream, so old checkpoints and code keep working.
+        if streams == self.n_streams:
+            return
+        shape = () if streams == 1 else (streams,)
+        like = self.previous_input
+        self.previous_input = like.new_zeros((*shape, self.in_features))
+        self.has_previous = self.has_previous.new_zeros(shape)
+
+    _STREAM_BUFFERS = ("previous_input", "has_previous")
+
+    def _checkpoint_shape_ok(self, name: str, value: Tensor, buf: Tensor) -> bool:
+        if name in self._STREAM_BUFFERS:
+            # Any number of streams: (I,) / () for one, (B, I) / (B,) for B > 1.
+            if name == "previous_input":
+                return value.shape[-1:] == buf.shape[-1:]
+            return value.dim() <= 1
+        return super()._checkpoint_shape_ok(name, value, buf)
+
+    def _check_checkpoint(self, state_dict: dict[str, Any], prefix: str, strict: bool) -> None:
+        super()._check_checkpoint(state_dict, prefix, strict)
+        previous = state_dict.get(prefix + "previous_input")
+        has_previous = state_dict.get(prefix + "has_previous")
+        if not isinstance(previous, Tensor):
+            previous = self.previous_input  # a non-strict load keeps the current one
+        if not isinstance(has_previous, Tensor):
+            has_previous = self.has_previous
+        if isinstance(previous, Tensor) and isinstance(has_previous, Tensor):
+            if (
+                previous.dim() not in (1, 2)
+                or tuple(has_previous.shape) != tuple(previous.shape[:-1])
+                or (previous.dim() == 2 and previous.shape[0] < 2)
+            ):
+                raise RuntimeError(
+                    f"IncSFA: checkpoint does not match this layer: buffer "
+                    f"'{prefix}has_previous' has shape {tuple(has_previous.shape)} but "
+                    f"'{prefix}previous_input' has shape {tuple(previous.shape)} "
+                    f"(layer: {self._hyperparameters()})"
+                )
+
+    def _load_from_state_dict(self, state_dict, prefix, local_metadata, strict, *args) -> None:
+        self._check_checkpoint(state_dict, prefix, strict and not self._non_strict_load)
+        previous = state_dict.get(prefix + "previous_input")
+        if isinstance(previous, Tensor):
+            self._set_streams(1 if previous.dim() == 1 else previous.shape[0])
+        super()._load_from_state_dict(state_dict, prefix, local_metadata, strict, *args)
 
     # --- learned quantities --------------------------------------------------------
     @property
@@ -210,21 +295,98 @@ class IncSFA(StatefulLayer):
 
     def _learn(self, x: Tensor, is_init: Tensor | None, collect: bool) -> Tensor | None:
         # Validate everything before the first buffer changes.
-        check_stream_input("IncSFA", x, self.in_features, self._device)
-        steps = 1 if x.dim() == 1 else x.shape[0]
-        starts = [False] * steps
+        check_stream_input("IncSFA", x, self.in_features, self._device, streams=True)
+        streams = x.shape[0] if x.dim() == 3 else 1
+        steps = 1 if x.dim() == 1 else x.shape[-2]
+        starts = None
         if is_init is not None:
-            starts = check_is_init("IncSFA", is_init, steps, self._device).tolist()
+            starts = check_is_init(
+                "IncSFA", is_init, steps, self._device, x.shape[0] if x.dim() == 3 else None
+            )
         check_finite("IncSFA", x)
 
-        samples = x.reshape(-1, self.in_features).to(self._stats_dtype)
+        self._set_streams(streams)
+        native = _native.select("IncSFA", self.backend, self._device)
+        if native is not None and not self._native_compatible():
+            native = None
+        dtype = self._stats_dtype
+        if streams == 1:
+            samples = x.reshape(-1, self.in_features).to(dtype)
+            starts = None if starts is None else starts.reshape(-1)
+            if native is not None:
+                y = self._learn_native(native, samples, starts, collect)
+            else:
+                y = self._learn_stream(samples, starts, collect)
+            if y is not None and x.dim() == 3:
+                y = y.unsqueeze(0)  # (T, J) -> (1, T, J)
+            return y
+        samples = x.to(dtype)
+        if native is not None:
+            return self._learn_native(native, samples, starts, collect)
+        return self._learn_streams(samples, starts, collect)
+
+    def _native_compatible(self) -> bool:
+        # The compiled loop shares one amnesic function between its statistics, as
+        # the constructor sets them up; anything edited afterwards runs in PyTorch.
+        return (
+            self.derivative_pca.amnesia == self.whitening.amnesia == self.amnesia
+            and self.whitening.center
+            and not self.derivative_pca.center
+            and self.derivative_pca.orthonormalize_every is None
+        )
+
+    def _hyper(self) -> list[float]:
+        """The hyperparameters of the compiled loop (``csrc/stream.cpp``: ``Hyper``)."""
+        every = self.whitening.orthonormalize_every
+        return [
+            *self.amnesia,
+            1e-3,  # ccipca_update's default init_tolerance
+            1.0,
+            float(every or 0),
+            self.eps,
+            float(self.gamma or 0.0),
+            self.gamma_margin,
+            float(self.lr_half_life or 0.0),
+            float(self.mca_start),
+        ]
+
+    def _learn_native(
+        self, native: Any, samples: Tensor, starts: Tensor | None, collect: bool
+    ) -> Tensor | None:
+        """The compiled loop: ``samples`` is ``(T, I)`` or ``(B, T, I)``."""
+        w, d = self.whitening, self.derivative_pca
+        state = [
+            w.running_mean,
+            w.vectors,
+            w.counts,
+            w.n_samples,
+            d.vectors,
+            d.counts,
+            d.n_samples,
+            self.mca_weights,
+            self.previous_input,
+            self.has_previous,
+            self.running_slowness,
+            self.n_derivatives,
+        ]
+        no_starts = torch.empty(0, dtype=torch.bool)
+        starts = no_starts if starts is None else starts.contiguous()
+        shape = (*samples.shape[:-1], self.out_features)
+        out = samples.new_empty(shape if collect else (0,))
+        loop = native.incsfa_loop if samples.dim() == 2 else native.incsfa_streams_loop
+        loop(samples.contiguous(), starts, state, self._learning_rates(), self._hyper(), out)
+        return out if collect else None
+
+    def _learn_stream(self, samples: Tensor, starts: Tensor | None, collect: bool) -> Tensor | None:
+        """The reference loop of one stream: ``(T, I)`` samples, sample by sample."""
+        steps = [False] * len(samples) if starts is None else starts.tolist()
         n = self.whitening._prepare()
         self.derivative_pca._prepare()
         has_previous = bool(self.has_previous)
         lrs = self._learning_rates()
         outputs = []
         vectors = self.whitening.vectors  # (K, I), updated in place by each step
-        for sample, starts_episode in zip(samples, starts, strict=True):
+        for sample, starts_episode in zip(samples, steps, strict=True):
             n += 1
             self.whitening._step(sample, n)
             # Whitened coordinates without forming S: S u = scale * (V u).
@@ -244,6 +406,51 @@ class IncSFA(StatefulLayer):
         # An empty chunk (T = 0) learns nothing and maps to an empty (0, J) output.
         return torch.stack(outputs) if outputs else samples.new_empty(0, self.out_features)
 
+    def _learn_streams(
+        self, samples: Tensor, starts: Tensor | None, collect: bool
+    ) -> Tensor | None:
+        """The reference loop of ``B`` parallel streams: ``(B, T, I)``, step by step."""
+        w = self.whitening
+        n_streams, n_steps, _ = samples.shape
+        # Host-side facts, read once per call: which stream learns a derivative when.
+        flags = [[False] * n_steps] * n_streams if starts is None else starts.tolist()
+        has_previous = self.has_previous.tolist()
+        n = int(w.n_samples)
+        lrs = self._learning_rates()
+        outputs = []
+        for t in range(n_steps):
+            x = samples[:, t]  # (B, I)
+            n += 1
+            if w.center:
+                w_old, w_new = amnesic_weights(w.n_samples.to(x.dtype) + 1, w.amnesia)
+                w.running_mean.mul_(w_old).add_(w_new * x.mean(0))
+            centred = x - w.running_mean  # (B, I)
+            vectors, counts = ccipca_batch_update(w.vectors, w.counts, centred, w.amnesia)
+            every = w.orthonormalize_every
+            if every is not None and n % every == 0 and bool(counts.min() > 0):
+                vectors = orthonormalize(vectors)
+            w.vectors.copy_(vectors)
+            w.counts.copy_(counts)
+            w.n_samples.add_(1)
+            scale = w.whitening_scale()  # (K,)
+            learns = [b for b in range(n_streams) if has_previous[b] and not flags[b][t]]
+            if learns:
+                index = torch.tensor(learns, device=x.device)
+                difference = x[index] - self.previous_input[index]  # (m, I)
+                self._learn_derivatives(difference @ w.vectors.T * scale, n, lrs)  # (m, K)
+            self.previous_input.copy_(x)
+            has_previous = [True] * n_streams
+            if collect:
+                z = centred @ w.vectors.T * scale  # (B, I) @ (I, K) -> (B, K)
+                outputs.append(z @ self.mca_weights.T)  # (B, K) @ (K, J) -> (B, J)
+        if n_steps:
+            self.has_previous.fill_(True)
+        if not collect:
+            return None
+        if not outputs:
+            return samples.new_empty(n_streams, 0, self.out_features)
+        return torch.stack(outputs, dim=1)  # (B, T, J)
+
     def _learn_derivative(self, derivative: Tensor, n: int, lrs: Tensor) -> None:
         self.derivative_pca._step(derivative, 0)
         if n > self.mca_start:
@@ -261,6 +468,28 @@ class IncSFA(StatefulLayer):
         self.running_slowness.mul_(w_old).add_(w_new * speed)
         self.n_derivatives.add_(1)
 
+    def _learn_derivatives(self, derivatives: Tensor, n: int, lrs: Tensor) -> None:
+        """:meth:`_learn_derivative` for the ``(m, K)`` derivatives of one time step."""
+        d = self.derivative_pca
+        vectors, counts = ccipca_batch_update(d.vectors, d.counts, derivatives, d.amnesia)
+        d.vectors.copy_(vectors)
+        d.counts.copy_(counts)
+        d.n_samples.add_(1)
+        if n > self.mca_start:
+            gamma = self.current_gamma
+            if self.lr_half_life is not None:
+                lrs = lrs / (1 + self.n_derivatives.to(lrs.dtype) / self.lr_half_life)
+            # The cap of _learn_derivative with |dz|^2 = ||dz dz^T|| generalised to the
+            # Frobenius norm of the batch covariance (>= its largest eigenvalue).
+            covariance = derivatives.T @ derivatives / len(derivatives)  # (K, K)
+            lrs = torch.minimum(lrs, 1 / (1 + torch.linalg.matrix_norm(covariance) + gamma))
+            weights = cimca_batch_update(self.mca_weights, derivatives, lrs, gamma)
+            self.mca_weights.copy_(weights)
+        w_old, w_new = amnesic_weights(self.n_derivatives.to(derivatives.dtype) + 1, self.amnesia)
+        speed = (derivatives @ self.mca_weights.T).square().mean(0)  # (m, J) -> (J,)
+        self.running_slowness.mul_(w_old).add_(w_new * speed)
+        self.n_derivatives.add_(1)
+
     def forward(self, x: Tensor, is_init: Tensor | None = None) -> Tensor:
         """Slow features of ``x``; in training mode learn from ``x`` first, in order.
 
@@ -273,11 +502,13 @@ class IncSFA(StatefulLayer):
                 y = self._learn(x, is_init, collect=True)
             assert y is not None
         else:
-            check_stream_input("IncSFA", x, self.in_features, self._device)
+            check_stream_input("IncSFA", x, self.in_features, self._device, streams=True)
             if is_init is not None:
-                check_is_init("IncSFA", is_init, 1 if x.dim() == 1 else x.shape[0], self._device)
+                streams = x.shape[0] if x.dim() == 3 else None
+                steps = 1 if x.dim() == 1 else x.shape[-2]
+                check_is_init("IncSFA", is_init, steps, self._device, streams)
             centred = x.to(self._stats_dtype) - self.mean
-            y = centred @ self.weight.T  # (T, I) @ (I, J) -> (T, J)
+            y = centred @ self.weight.T  # (..., T, I) @ (I, J) -> (..., T, J)
         y = y.to(x.dtype)
         return y.squeeze(0) if x.dim() == 1 and y.dim() == 2 else y
 

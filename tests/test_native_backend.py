@@ -1,0 +1,227 @@
+"""The compiled loops (backend="native") against the per-sample reference (backend="torch").
+
+Both run the same per-sample rules; the native loop reorders some arithmetic (closed-form
+norms, fused passes, Cholesky-QR orthonormalisation), so they agree to float rounding,
+not bit for bit. Each case below is built to exercise one branch of the rules on a short
+random stream: components not started yet, episode starts, Gram-Schmidt steps, the
+amnesic regimes, the rate cap, the warm-up and the rate schedule.
+"""
+
+from __future__ import annotations
+
+import warnings
+
+import pytest
+import torch
+from torch import Tensor
+
+from torch_incsfa import CCIPCA, IncSFA, _native
+from torch_incsfa.amnesic import Amnesia
+
+pytestmark = pytest.mark.skipif(
+    not _native.is_available(), reason="the native kernels could not be built here"
+)
+
+IN, STEPS = 12, 320
+# Reaches every regime of l(n) within the stream: n < n1, the ramp, and the tail.
+FAST_AMNESIA = Amnesia(n1=5.0, n2=30.0, c=2.0, r=40.0)
+
+
+def _stream(dtype: torch.dtype, seed: int = 0, steps: int = STEPS) -> Tensor:
+    """Random-walk sources mixed into IN inputs plus noise. The first 15 samples vary
+    along one direction only (one component starts, the others wait for a residual
+    with a new direction), and samples 40..60 are 30 times larger (while the whitening
+    is young the derivative is huge: IncSFA's rate cap binds)."""
+    g = torch.Generator().manual_seed(seed)
+    sources = torch.randn(steps, 5, generator=g, dtype=torch.float64).cumsum(0) * 0.3
+    x = 2.0 + sources @ torch.randn(5, IN, generator=g, dtype=torch.float64)
+    x[15:] += 0.2 * torch.randn(steps - 15, IN, generator=g, dtype=torch.float64)
+    x[:15] = 2.0 + sources[:15, :1] * torch.randn(IN, generator=g, dtype=torch.float64)
+    x[40:60] *= 30.0
+    return x.to(dtype)
+
+
+def _is_init(steps: int = STEPS) -> Tensor:
+    flags = torch.zeros(steps, dtype=torch.bool)
+    flags[[0, 60, 61, 200]] = True
+    return flags
+
+
+def _tolerance(dtype: torch.dtype) -> dict[str, float]:
+    return {"rtol": 1e-9, "atol": 1e-9} if dtype == torch.float64 else {"rtol": 2e-4, "atol": 2e-4}
+
+
+def _assert_same_state(a: torch.nn.Module, b: torch.nn.Module, dtype: torch.dtype) -> None:
+    sa, sb = a.state_dict(), b.state_dict()
+    assert sa.keys() == sb.keys()
+    for key in sa:
+        assert sa[key].dtype == sb[key].dtype, key
+        if sa[key].is_floating_point():
+            scale = max(float(sa[key].abs().max()), 1.0)
+            tol = _tolerance(dtype)
+            torch.testing.assert_close(
+                sa[key] / scale, sb[key] / scale, **tol, msg=lambda m, k=key: f"{k}: {m}"
+            )
+        else:
+            assert torch.equal(sa[key], sb[key]), key
+
+
+def _pair(factory, **kwargs):
+    layers = []
+    for backend in ("torch", "native"):
+        torch.manual_seed(0)
+        layers.append(factory(backend=backend, **kwargs))
+    return layers
+
+
+INCSFA_CASES = {
+    "default": {},
+    "fixed-gamma-warm-up": {"gamma": 4.0, "mca_start": 150},
+    "schedule": {"lr_half_life": 50.0, "lr_feature_decay": 1.2},
+    "amnesic": {"amnesia": FAST_AMNESIA, "orthonormalize_every": 3},
+    "plain-average-no-gram-schmidt": {"amnesia": None, "orthonormalize_every": None},
+}
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("case", sorted(INCSFA_CASES))
+def test_incsfa_native_matches_reference(case, dtype) -> None:
+    kwargs = {"whitening_dim": 5, "lr": 0.05, "dtype": dtype, **INCSFA_CASES[case]}
+    reference, native = _pair(lambda **kw: IncSFA(IN, 3, **kw), **kwargs)
+    x, is_init = _stream(dtype), _is_init()
+    y_ref = reference(x, is_init)
+    y_native = native(x, is_init)
+    _assert_same_state(reference, native, dtype)
+    scale = float(y_ref.abs().max())
+    torch.testing.assert_close(y_native / scale, y_ref / scale, **_tolerance(dtype))
+    # every branch was exercised: all components started, the features moved
+    assert int(native.whitening.counts.min()) > 0
+    assert int(native.n_derivatives) == STEPS - 4
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_incsfa_native_update_and_eval(dtype) -> None:
+    reference, native = _pair(lambda **kw: IncSFA(IN, 2, whitening_dim=4, lr=0.05, **kw))
+    reference.to(dtype), native.to(dtype)
+    x = _stream(dtype)
+    reference.update(x)
+    native.update(x)  # no outputs collected: the other code path of the loop
+    _assert_same_state(reference, native, dtype)
+    reference.eval(), native.eval()
+    torch.testing.assert_close(native(x), reference(x), **_tolerance(dtype))
+
+
+@pytest.mark.parametrize("orthonormalize_every", [None, 2])
+@pytest.mark.parametrize("whiten", [False, True])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_ccipca_native_matches_reference(orthonormalize_every, whiten, dtype) -> None:
+    kwargs = {
+        "whiten": whiten,
+        "orthonormalize_every": orthonormalize_every,
+        "amnesia": FAST_AMNESIA,
+        "dtype": dtype,
+    }
+    reference, native = _pair(lambda **kw: CCIPCA(IN, 4, **kw), **kwargs)
+    x = _stream(dtype)
+    y_ref, y_native = reference(x), native(x)
+    _assert_same_state(reference, native, dtype)
+    scale = float(y_ref.abs().max())
+    torch.testing.assert_close(y_native / scale, y_ref / scale, **_tolerance(dtype))
+
+
+def test_uncentred_ccipca_native_matches_reference() -> None:
+    reference, native = _pair(lambda **kw: CCIPCA(IN, 3, center=False, **kw))
+    x = _stream(torch.float64)
+    reference.double(), native.double()
+    torch.testing.assert_close(native(x), reference(x), rtol=1e-9, atol=1e-9)
+    _assert_same_state(reference, native, torch.float64)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_native_is_chunk_invariant_bit_for_bit(dtype, random_chunks) -> None:
+    # The loop tracks row norms between samples; they are carried from one call to the
+    # next, so splitting the stream changes nothing, not even rounding.
+    x, is_init = _stream(dtype), _is_init()
+    layers = []
+    for _ in range(3):
+        torch.manual_seed(0)
+        layers.append(IncSFA(IN, 3, whitening_dim=5, lr=0.05, backend="native", dtype=dtype))
+    whole = layers[0](x, is_init)
+    chunked = torch.cat([layers[1](x[a:b], is_init[a:b]) for a, b in random_chunks(STEPS, 2)])
+    single = torch.stack([layers[2](x[t], is_init[t : t + 1]) for t in range(STEPS)])
+    for other, y in [(layers[1], chunked), (layers[2], single)]:
+        assert torch.equal(y, whole)
+        for key, value in layers[0].state_dict().items():
+            assert torch.equal(value, other.state_dict()[key]), key
+
+
+def test_native_continues_after_a_checkpoint(tmp_path) -> None:
+    # A restored layer recomputes the tracked norms from its vectors: equal to rounding.
+    x = _stream(torch.float64)
+    torch.manual_seed(0)
+    straight = IncSFA(IN, 2, whitening_dim=4, lr=0.05, backend="native", dtype=torch.float64)
+    straight(x)
+    torch.manual_seed(0)
+    first = IncSFA(IN, 2, whitening_dim=4, lr=0.05, backend="native", dtype=torch.float64)
+    first(x[:150])
+    torch.save(first.state_dict(), tmp_path / "sfa.pt")
+    torch.manual_seed(1)
+    resumed = IncSFA(IN, 2, whitening_dim=4, lr=0.05, backend="native", dtype=torch.float64)
+    resumed.load_state_dict(torch.load(tmp_path / "sfa.pt", weights_only=True))
+    resumed(x[150:])
+    _assert_same_state(straight, resumed, torch.float64)
+
+
+def test_switching_backends_mid_stream() -> None:
+    x = _stream(torch.float64)
+    reference, mixed = _pair(lambda **kw: IncSFA(IN, 2, whitening_dim=4, lr=0.05, **kw))
+    reference.double(), mixed.double()
+    reference(x)
+    mixed(x[:100])
+    mixed.backend = "torch"
+    mixed(x[100:200])
+    mixed.backend = "native"
+    mixed(x[200:])
+    _assert_same_state(reference, mixed, torch.float64)
+
+
+# --- backend selection ------------------------------------------------------------------
+def test_backend_argument_is_validated() -> None:
+    with pytest.raises(ValueError, match="backend must be one of"):
+        IncSFA(IN, 2, whitening_dim=4, backend="fast")
+    with pytest.raises(ValueError, match="backend must be one of"):
+        CCIPCA(IN, 2, backend="cuda")
+
+
+def test_environment_variable_sets_the_auto_backend(monkeypatch) -> None:
+    calls = []
+    monkeypatch.setattr(_native, "native_module", lambda: calls.append(1))
+    monkeypatch.setenv("TORCH_INCSFA_BACKEND", "torch")
+    IncSFA(IN, 2, whitening_dim=4)(_stream(torch.float32)[:20])
+    assert calls == []  # the native module was never asked for
+    monkeypatch.setenv("TORCH_INCSFA_BACKEND", "fastest")
+    with pytest.raises(ValueError, match="TORCH_INCSFA_BACKEND must be one of"):
+        IncSFA(IN, 2, whitening_dim=4)(_stream(torch.float32)[:20])
+
+
+def test_unavailable_native_backend_falls_back_with_one_warning(monkeypatch) -> None:
+    monkeypatch.setattr(_native, "_module", None)
+    monkeypatch.setattr(_native, "_error", "no compiler (simulated)")
+    monkeypatch.setattr(_native, "_warned", set())
+    x = _stream(torch.float32)[:30]
+    with pytest.warns(RuntimeWarning, match="could not be built.*no compiler"):
+        IncSFA(IN, 2, whitening_dim=4)(x)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        CCIPCA(IN, 2)(x)  # only once per process
+    with pytest.raises(RuntimeError, match="native backend could not be built"):
+        IncSFA(IN, 2, whitening_dim=4, backend="native")(x)
+
+
+def test_edited_layer_runs_the_reference_path(monkeypatch) -> None:
+    # The compiled loop assumes one amnesic function for all statistics.
+    sfa = IncSFA(IN, 2, whitening_dim=4, backend="native")
+    sfa.derivative_pca.amnesia = FAST_AMNESIA
+    assert not sfa._native_compatible()
+    monkeypatch.setattr(IncSFA, "_learn_native", None)  # would raise if called
+    sfa(_stream(torch.float32)[:30])

@@ -1,0 +1,1041 @@
+// Native CPU inner loops of CCIPCA and IncSFA: the per-sample rules of ccipca.py,
+// cimca.py and incsfa.py, run over a whole chunk of samples without returning to Python.
+//
+// Why C++: CCIPCA's deflation is sequential over the components and the samples are
+// sequential over time, so a step is ~K small dependent vector operations. In PyTorch
+// each costs a dispatch (~5 us); here a step is 2 fused passes over each component
+// (O(I K) flops, the vectors stay in L1/L2), which is what makes 20k+ updates/s possible.
+//
+// Semantics are those of the Python reference path, equal up to float rounding (the
+// tests compare both on random streams). Where the arithmetic is reordered it is said.
+
+#include <ATen/ATen.h>
+#include <torch/csrc/utils/pybind.h>
+
+#include <algorithm>
+#include <cmath>
+#include <cstdint>
+#include <vector>
+
+namespace {
+
+// Same floor as _TINY in ccipca.py / cimca.py (a norm clamp that keeps 0/0 out).
+constexpr double kTiny = 1e-30;
+
+template <typename T>
+struct Amnesia {
+  T n1, n2, c, r;
+};
+
+// amnesic.amnesic_weights for one count n (n >= 1), in the statistics dtype as there.
+template <typename T>
+inline void amnesic_weights(T n, const Amnesia<T>& a, T* w_old, T* w_new) {
+  T ell;
+  if (n < a.n1) {
+    ell = T(0);
+  } else if (n < a.n2) {
+    ell = (a.n2 > a.n1) ? a.c * (n - a.n1) / (a.n2 - a.n1) : a.c;
+  } else {
+    ell = a.c + (n - a.n2) / a.r;
+  }
+  const T cap = std::max(n - T(1), T(0));
+  ell = std::min(ell, cap);
+  *w_old = (n - T(1) - ell) / n;
+  *w_new = (T(1) + ell) / n;
+}
+
+// Four vectors of partial sums: a single accumulator would wait on the FMA latency
+// (and GCC leaves some inlined `omp simd` reductions scalar).
+template <typename T>
+inline T dot(const T* __restrict a, const T* __restrict b, int64_t n) {
+  constexpr int kLanes = 128 / int(sizeof(T));  // 4 x 256-bit registers
+  T acc[kLanes] = {};
+  int64_t i = 0;
+  for (; i + kLanes <= n; i += kLanes) {
+    for (int l = 0; l < kLanes; ++l) acc[l] += a[i + l] * b[i + l];
+  }
+  T s = T(0);
+  for (; i < n; ++i) s += a[i] * b[i];
+  for (int l = 0; l < kLanes; ++l) s += acc[l];
+  return s;
+}
+
+// Partial sums per lane in the component pass and in sumsq: 64 bytes of each.
+template <typename T>
+constexpr int kPassLanes = 64 / int(sizeof(T));
+
+// |v|^2 with exactly the arithmetic of the `nn` sum in component_pass (same lanes,
+// same order): the norm a chunk starts from is bit-identical to the one a longer call
+// would have carried over from its previous sample.
+template <typename T>
+inline T sumsq(const T* __restrict v, int64_t n) {
+  constexpr int L = kPassLanes<T>;
+  T acc[L] = {};
+  int64_t i = 0;
+  for (; i + L <= n; i += L) {
+    for (int l = 0; l < L; ++l) acc[l] += v[i + l] * v[i + l];
+  }
+  T s = T(0);
+  for (; i < n; ++i) s += v[i] * v[i];
+  for (int l = 0; l < L; ++l) s += acc[l];
+  return s;
+}
+
+// The one pass over component j of a CCIPCA step: v_j' = w_old v_j + coef r, then the
+// deflation r -= beta v_j', accumulating what the next step needs: r . v_{j+1}, |r|^2,
+// |v_j'|^2, v_j' . u and v_j' . d. All coefficients are known before the pass (see
+// ccipca_sample), so the vector is read and written once.
+template <typename T, bool kWithU, bool kWithD>
+inline void component_pass(T* __restrict v, T* __restrict r, const T* __restrict next,
+                           const T* __restrict u, const T* __restrict d, int64_t I, T w_old,
+                           T coef, T beta, T* __restrict sums) {
+  constexpr int L = kPassLanes<T>;
+  T a_[L] = {}, rr_[L] = {}, nn_[L] = {}, pu_[L] = {}, pd_[L] = {};
+  int64_t i = 0;
+  for (; i + L <= I; i += L) {
+    for (int l = 0; l < L; ++l) {
+      const T vi = w_old * v[i + l] + coef * r[i + l];
+      v[i + l] = vi;
+      const T ri = r[i + l] - beta * vi;
+      r[i + l] = ri;
+      a_[l] += ri * next[i + l];
+      rr_[l] += ri * ri;
+      nn_[l] += vi * vi;
+      if constexpr (kWithU) pu_[l] += vi * u[i + l];
+      if constexpr (kWithD) pd_[l] += vi * d[i + l];
+    }
+  }
+  T a = T(0), rr = T(0), nn = T(0), pu = T(0), pd = T(0);
+  for (; i < I; ++i) {
+    const T vi = w_old * v[i] + coef * r[i];
+    v[i] = vi;
+    const T ri = r[i] - beta * vi;
+    r[i] = ri;
+    a += ri * next[i];
+    rr += ri * ri;
+    nn += vi * vi;
+    if constexpr (kWithU) pu += vi * u[i];
+    if constexpr (kWithD) pd += vi * d[i];
+  }
+  for (int l = 0; l < L; ++l) {
+    a += a_[l];
+    rr += rr_[l];
+    nn += nn_[l];
+    pu += pu_[l];
+    pd += pd_[l];
+  }
+  sums[0] = a;
+  sums[1] = rr;
+  sums[2] = pu;
+  sums[3] = pd;
+  sums[4] = nn;
+}
+
+// One CCIPCA step (ccipca.ccipca_update, both of its paths) on the centred sample u.
+//
+// V (K, I) and counts (K) are updated in place; norms (K) holds |v_j| on entry and the
+// new norms on exit (row_norms of the new V). r (I,) holds the residual: on entry the
+// centred sample u itself, with rr = |u|^2 and a = u . v_0 (computed by the caller in
+// its pass over the sample). proj[j] = v_j' . u (if proj) and dproj[j] = v_j' . d (if
+// d) come out of the same passes: the output and the derivative need no pass over V.
+//
+// Reordered arithmetic: |v_j'|^2 and r . v_j' are computed in closed form from
+// a = r . v_j, |v_j| and |r|^2 (a sum of non-negative terms and a product: no
+// cancellation), so that the deflation coefficient beta = (r . v_j') / |v_j'|^2 is
+// known before the pass and update + deflation fuse into one sweep.
+template <typename T>
+void ccipca_sample(T* __restrict V, int64_t* __restrict counts, T* __restrict norms, int64_t K,
+                   int64_t I, const T* __restrict u, T* __restrict r, T rr, T a,
+                   const Amnesia<T>& am, T init_tolerance, const T* __restrict d,
+                   T* __restrict dproj, T* __restrict proj) {
+  const T tiny = T(kTiny);
+  // A component starts only on a residual carrying a new direction (ccipca_update).
+  const T floor = init_tolerance * init_tolerance * rr;
+  for (int64_t j = 0; j < K; ++j) {
+    T* __restrict v = V + j * I;
+    const T norm = norms[j];
+    T w_old = T(1), coef = T(0), nn, rv;
+    if (counts[j] > 0) {
+      T w_new;
+      amnesic_weights(T(counts[j] + 1), am, &w_old, &w_new);
+      coef = w_new * (a / std::max(norm, tiny));
+      nn = w_old * w_old * norm * norm + T(2) * w_old * coef * a + coef * coef * rr;
+      rv = w_old * a + coef * rr;
+      counts[j] += 1;
+    } else if (rr > floor) {  // v_j' = r: starts with the residual itself
+      w_old = T(0);
+      coef = T(1);
+      nn = rr;
+      rv = rr;
+      counts[j] += 1;
+    } else {  // not started, stays as it is (zero)
+      nn = norm * norm;
+      rv = a;
+    }
+    const T clamped = std::max(std::sqrt(nn), tiny);
+    const T beta = (rv / clamped) / clamped;
+    // After the last component the residual is not needed: `next` may be anything.
+    const T* next = (j + 1 < K) ? V + (j + 1) * I : v;
+    T sums[5];
+    if (proj != nullptr && d != nullptr) {
+      component_pass<T, true, true>(v, r, next, u, d, I, w_old, coef, beta, sums);
+    } else if (proj != nullptr) {
+      component_pass<T, true, false>(v, r, next, u, d, I, w_old, coef, beta, sums);
+    } else if (d != nullptr) {
+      component_pass<T, false, true>(v, r, next, u, d, I, w_old, coef, beta, sums);
+    } else {
+      component_pass<T, false, false>(v, r, next, u, d, I, w_old, coef, beta, sums);
+    }
+    a = sums[0];
+    rr = sums[1];
+    if (proj != nullptr) proj[j] = sums[2];
+    if (d != nullptr) dproj[j] = sums[3];
+    // The norm the next sample starts from: of the stored vector, summed like sumsq
+    // (row_norms) does at the start of a call, so where a stream is cut into calls, or
+    // restored from a checkpoint, cannot change a bit.
+    norms[j] = std::sqrt(sums[4]);
+  }
+}
+
+// A (rows, cols) view of raw memory whose rows are ld elements apart (no copy).
+template <typename T>
+at::Tensor wrap(T* data, int64_t rows, int64_t cols, int64_t ld = -1) {
+  return at::from_blob(data, {rows, cols}, {ld < 0 ? cols : ld, 1},
+                       at::TensorOptions().dtype(c10::CppTypeToScalarType<T>::value));
+}
+
+// Classical Gram-Schmidt of the rows, reorthogonalised when a row lost much of its
+// length (Daniel et al. 1976). K passes over V: only the fallback of the one below.
+template <typename T>
+void gram_schmidt_rows(T* __restrict V, int64_t K, int64_t I, int64_t ld, T* __restrict units,
+                       T* __restrict coef) {
+  const T tiny = T(kTiny);
+  for (int64_t j = 0; j < K; ++j) {
+    T* __restrict v = V + j * ld;
+    T* __restrict q = units + j * I;
+    const T length = std::sqrt(dot(v, v, I));
+    std::copy(v, v + I, q);
+    T left = length;
+    for (int pass = 0; pass < 2 && j > 0; ++pass) {
+      for (int64_t i = 0; i < j; ++i) coef[i] = dot(units + i * I, q, I);
+      for (int64_t i = 0; i < j; ++i) {
+        const T* __restrict qi = units + i * I;
+        const T c = coef[i];
+#pragma omp simd
+        for (int64_t k = 0; k < I; ++k) q[k] -= c * qi[k];
+      }
+      const T before = left;
+      left = std::sqrt(dot(q, q, I));
+      if (left > T(0.7071) * before) break;
+    }
+    const T inv = T(1) / std::max(left, tiny);
+#pragma omp simd
+    for (int64_t k = 0; k < I; ++k) {
+      q[k] *= inv;
+      v[k] = q[k] * length;
+    }
+  }
+}
+
+// ccipca.orthonormalize: Gram-Schmidt of the rows in order, each keeping its norm and
+// its sign. Done as Cholesky QR: with the correlation matrix of the rows
+// D^-1 V V^T D^-1 = L L^T (D = row norms), Q = L^-1 D^-1 V has orthonormal rows and
+// row j of Q combines rows <= j with a positive weight on row j, which is exactly the
+// Gram-Schmidt (= sign-fixed QR) result. One GEMM and one blocked triangular sweep
+// read V twice instead of K times. CCIPCA's rows are nearly orthogonal (they are
+// re-orthonormalised regularly), so the correlation matrix is well conditioned and
+// Cholesky QR is as accurate as Householder here; if it is not positive definite
+// (degenerate rows), Gram-Schmidt takes over. units is a (K, I) scratch.
+//
+// Cholesky QR's rounding error grows like eps / L_jj^2, so it only runs while every
+// row keeps at least sqrt(kCholeskyFloor) = 30% of its length away from the rows before
+// it (the steady state, where L_jj ~ 1); nearly dependent rows take the Gram-Schmidt
+// path, whose error grows like eps / L_jj only.
+constexpr double kCholeskyFloor = 0.09;
+template <typename T>
+void orthonormalize_rows(T* __restrict V, int64_t K, int64_t I, int64_t ld,
+                         T* __restrict units, T* __restrict coef) {
+  at::Tensor gram = at::mm(wrap(V, K, I, ld), wrap(V, K, I, ld).t()).to(at::kDouble).contiguous();
+  const double* g = gram.data_ptr<double>();
+  std::vector<double> length(K), L(size_t(K * K), 0.0);
+  for (int64_t j = 0; j < K; ++j) length[j] = std::sqrt(std::max(g[j * K + j], 0.0));
+  bool ok = true;
+  for (int64_t j = 0; j < K && ok; ++j) {
+    for (int64_t i = 0; i <= j; ++i) {
+      double acc = g[j * K + i] / (std::max(length[j], kTiny) * std::max(length[i], kTiny));
+      for (int64_t k = 0; k < i; ++k) acc -= L[j * K + k] * L[i * K + k];
+      if (i < j) {
+        L[j * K + i] = acc / L[i * K + i];
+      } else if (acc > kCholeskyFloor) {
+        L[j * K + j] = std::sqrt(acc);
+      } else {
+        ok = false;
+      }
+    }
+  }
+  if (!ok) {
+    gram_schmidt_rows(V, K, I, ld, units, coef);
+    return;
+  }
+  // Row j of Q = (v_j / |v_j| - sum_{i<j} L_ji q_i) / L_jj, in place and in column
+  // blocks that stay in cache; finally every row gets its length back.
+  constexpr int64_t kBlock = 512;
+  std::vector<T> scale_in(K), lij(size_t(K * K)), inv_diag(K);
+  for (int64_t j = 0; j < K; ++j) {
+    scale_in[j] = T(1.0 / std::max(length[j], kTiny));
+    inv_diag[j] = T(1.0 / L[j * K + j]);
+    for (int64_t i = 0; i < j; ++i) lij[j * K + i] = T(L[j * K + i]);
+  }
+  for (int64_t start = 0; start < I; start += kBlock) {
+    const int64_t width = std::min(kBlock, I - start);
+    for (int64_t j = 0; j < K; ++j) {
+      T* __restrict q = V + j * ld + start;
+      const T s_in = scale_in[j];
+#pragma omp simd
+      for (int64_t k = 0; k < width; ++k) q[k] *= s_in;
+      for (int64_t i = 0; i < j; ++i) {
+        const T* __restrict qi = V + i * ld + start;
+        const T c = lij[j * K + i];
+#pragma omp simd
+        for (int64_t k = 0; k < width; ++k) q[k] -= c * qi[k];
+      }
+      const T s_out = inv_diag[j];
+#pragma omp simd
+      for (int64_t k = 0; k < width; ++k) q[k] *= s_out;
+    }
+  }
+  for (int64_t j = 0; j < K; ++j) {
+    T* __restrict q = V + j * ld;
+    const T len = T(length[j]);
+#pragma omp simd
+    for (int64_t k = 0; k < I; ++k) q[k] *= len;
+  }
+}
+
+template <typename T>
+void row_norms(const T* V, int64_t K, int64_t I, T* norms, int64_t ld = -1) {
+  if (ld < 0) ld = I;
+  for (int64_t j = 0; j < K; ++j) norms[j] = std::sqrt(sumsq(V + j * ld, I));
+}
+
+// The Gram matrix G = V V^T (K, K) of rows ld apart, with the same dot products as
+// row_norms: computed the same way at every step and at the start of a call.
+template <typename T>
+void gram_rows(const T* V, int64_t K, int64_t I, int64_t ld, double* G) {
+  for (int64_t j = 0; j < K; ++j) {
+    for (int64_t k = j; k < K; ++k) {
+      G[j * K + k] = G[k * K + j] = double(dot(V + j * ld, V + k * ld, I));
+    }
+  }
+}
+
+template <typename T>
+void projections(const T* V, int64_t K, int64_t I, const T* u, const T* d, T* proj, T* dproj) {
+  for (int64_t j = 0; j < K; ++j) {
+    if (proj != nullptr) proj[j] = dot(V + j * I, u, I);
+    if (d != nullptr) dproj[j] = dot(V + j * I, d, I);
+  }
+}
+
+// cimca.cimca_update in place on W (J, K); scratch holds J * K + J values.
+template <typename T>
+void cimca(T* __restrict W, int64_t J, int64_t K, const T* __restrict dz, const T* __restrict lr,
+           T gamma, T* __restrict scratch) {
+  T* __restrict fresh = scratch;          // (J, K) the rows already updated this step
+  T* __restrict response = scratch + J * K;  // (J,) responses of the old rows
+  for (int64_t i = 0; i < J; ++i) response[i] = dot(W + i * K, dz, K);
+  const T tiny = T(kTiny);
+  for (int64_t i = 0; i < J; ++i) {
+    const T* __restrict w = W + i * K;
+    T* __restrict out = fresh + i * K;
+    for (int64_t k = 0; k < K; ++k) out[k] = response[i] * dz[k];
+    // Sequential addition: lateral terms from the rows j < i updated in this step.
+    for (int64_t j = 0; j < i; ++j) {
+      const T g = gamma * dot(fresh + j * K, w, K);
+      for (int64_t k = 0; k < K; ++k) out[k] += g * fresh[j * K + k];
+    }
+    T nn = T(0);
+    for (int64_t k = 0; k < K; ++k) {
+      const T value = (T(1) - lr[i]) * w[k] - lr[i] * out[k];
+      out[k] = value;
+      nn += value * value;
+    }
+    const T scale = T(1) / std::max(std::sqrt(nn), tiny);
+    for (int64_t k = 0; k < K; ++k) out[k] *= scale;
+  }
+  std::copy(fresh, fresh + J * K, W);
+}
+
+struct Hyper {
+  double n1, n2, c, r;
+  double init_tolerance;
+  bool center;
+  int64_t orthonormalize_every;  // 0: never
+  double eps;
+  // IncSFA only
+  double gamma;  // <= 0: gamma_margin * |derivative eigenvector|
+  double gamma_margin;
+  double lr_half_life;  // <= 0: constant rates
+  int64_t mca_start;
+};
+
+Hyper parse_hyper(const std::vector<double>& h) {
+  TORCH_CHECK(h.size() == 12, "torch_incsfa native: expected 12 hyperparameters");
+  return Hyper{h[0], h[1], h[2], h[3], h[4], h[5] != 0.0, static_cast<int64_t>(h[6]), h[7],
+               h[8], h[9], h[10], static_cast<int64_t>(h[11])};
+}
+
+template <typename T>
+Amnesia<T> amnesia_of(const Hyper& h) {
+  return Amnesia<T>{T(h.n1), T(h.n2), T(h.c), T(h.r)};
+}
+
+void check_cpu_contiguous(const at::Tensor& t, const char* name) {
+  TORCH_CHECK(t.device().is_cpu(), "torch_incsfa native: ", name, " must be on the CPU");
+  TORCH_CHECK(t.is_contiguous(), "torch_incsfa native: ", name, " must be contiguous");
+}
+
+// The pass over one sample before the CCIPCA step: running mean (amnesic weights of
+// the sample count n), centred sample u and residual r = u, |u|^2 and u . v_0, and
+// (if d) the raw temporal difference d = sample - previous.
+template <typename T>
+void prepare_sample(const T* __restrict sample, T* __restrict mean, bool center, int64_t n,
+                    const Amnesia<T>& am, int64_t I, const T* __restrict v0,
+                    const T* __restrict previous, T* __restrict u, T* __restrict r,
+                    T* __restrict d, T* rr_out, T* a_out) {
+  T w_old = T(1), w_new = T(0);
+  if (center) amnesic_weights(T(n), am, &w_old, &w_new);
+  T rr = T(0), a = T(0);
+#pragma omp simd reduction(+ : rr, a)
+  for (int64_t i = 0; i < I; ++i) {
+    const T m = center ? mean[i] * w_old + w_new * sample[i] : mean[i];
+    mean[i] = m;
+    const T ui = sample[i] - m;
+    u[i] = ui;
+    r[i] = ui;
+    rr += ui * ui;
+    a += ui * v0[i];
+  }
+  if (d != nullptr) {
+#pragma omp simd
+    for (int64_t i = 0; i < I; ++i) d[i] = sample[i] - previous[i];
+  }
+  *rr_out = rr;
+  *a_out = a;
+}
+
+// ------------------------------------------------------------------------------------
+// CCIPCA layer: the loop of CCIPCA._learn. Writes, for every sample, the projections of
+// the centred sample on the unnormalised vectors and their norms (the Python side sorts
+// and scales them into the layer output).
+// ------------------------------------------------------------------------------------
+template <typename T>
+void ccipca_loop_impl(const at::Tensor& x, at::Tensor& mean, at::Tensor& vectors,
+                      at::Tensor& counts, at::Tensor& n_samples, const Hyper& h,
+                      at::Tensor& out_proj, at::Tensor& out_norms) {
+  const int64_t steps = x.size(0), I = x.size(1), K = vectors.size(0);
+  const Amnesia<T> am = amnesia_of<T>(h);
+  const T* xs = x.data_ptr<T>();
+  T* m = mean.data_ptr<T>();
+  T* V = vectors.data_ptr<T>();
+  int64_t* cnt = counts.data_ptr<int64_t>();
+  int64_t n = n_samples.item<int64_t>();
+  const bool collect = out_proj.defined() && out_proj.numel() > 0;
+  std::vector<T> norms(K), u(I), r(I), proj(K), units(h.orthonormalize_every > 0 ? K * I : 0),
+      coef(K);
+  row_norms(V, K, I, norms.data());
+  for (int64_t t = 0; t < steps; ++t) {
+    const T* sample = xs + t * I;
+    n += 1;
+    T rr, a;
+    prepare_sample(sample, m, h.center, n, am, I, V, static_cast<const T*>(nullptr), u.data(),
+                   r.data(), static_cast<T*>(nullptr), &rr, &a);
+    T* pj = collect ? proj.data() : nullptr;
+    ccipca_sample(V, cnt, norms.data(), K, I, u.data(), r.data(), rr, a, am,
+                  T(h.init_tolerance), static_cast<const T*>(nullptr), static_cast<T*>(nullptr),
+                  pj);
+    if (h.orthonormalize_every > 0 && n % h.orthonormalize_every == 0 &&
+        *std::min_element(cnt, cnt + K) > 0) {
+      orthonormalize_rows(V, K, I, I, units.data(), coef.data());
+      row_norms(V, K, I, norms.data());
+      if (collect) {
+        projections(V, K, I, u.data(), static_cast<const T*>(nullptr), proj.data(),
+                    static_cast<T*>(nullptr));
+      }
+    }
+    if (collect) {
+      T* op = out_proj.data_ptr<T>() + t * K;
+      T* on = out_norms.data_ptr<T>() + t * K;
+      std::copy(proj.begin(), proj.end(), op);
+      std::copy(norms.begin(), norms.end(), on);
+    }
+  }
+  n_samples.fill_(n);
+}
+
+void ccipca_loop(const at::Tensor& x, at::Tensor mean, at::Tensor vectors, at::Tensor counts,
+                 at::Tensor n_samples, const std::vector<double>& hyper, at::Tensor out_proj,
+                 at::Tensor out_norms) {
+  for (const at::Tensor* t : {&x, static_cast<const at::Tensor*>(&mean),
+                              static_cast<const at::Tensor*>(&vectors),
+                              static_cast<const at::Tensor*>(&counts)}) {
+    check_cpu_contiguous(*t, "state");
+  }
+  const Hyper h = parse_hyper(hyper);
+  AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "ccipca_loop", [&] {
+    ccipca_loop_impl<scalar_t>(x, mean, vectors, counts, n_samples, h, out_proj, out_norms);
+  });
+}
+
+// ------------------------------------------------------------------------------------
+// IncSFA layer: the loop of IncSFA._learn / _learn_derivative for one stream.
+// ------------------------------------------------------------------------------------
+struct IncSFAState {
+  at::Tensor mean, vectors, counts, n_samples;                // whitening CCIPCA
+  at::Tensor d_vectors, d_counts, d_n_samples;                // derivative_pca (1 comp.)
+  at::Tensor weights, previous, has_previous, slowness, n_derivatives;
+};
+
+template <typename T>
+void incsfa_loop_impl(const at::Tensor& x, const at::Tensor& is_init, IncSFAState& s,
+                      const at::Tensor& base_lr, const Hyper& h, at::Tensor& out) {
+  const int64_t steps = x.size(0), I = x.size(1), K = s.vectors.size(0),
+                J = s.weights.size(0);
+  const Amnesia<T> am = amnesia_of<T>(h);
+  const T tiny = T(kTiny), eps = T(h.eps), tol = T(h.init_tolerance);
+  const T* xs = x.data_ptr<T>();
+  const bool* starts = is_init.defined() && is_init.numel() > 0 ? is_init.data_ptr<bool>()
+                                                                 : nullptr;
+  T* m = s.mean.data_ptr<T>();
+  T* V = s.vectors.data_ptr<T>();
+  int64_t* cnt = s.counts.data_ptr<int64_t>();
+  T* dv = s.d_vectors.data_ptr<T>();
+  int64_t* dcnt = s.d_counts.data_ptr<int64_t>();
+  T* W = s.weights.data_ptr<T>();
+  T* prev = s.previous.data_ptr<T>();
+  T* slow = s.slowness.data_ptr<T>();
+  const T* lr0 = base_lr.data_ptr<T>();
+  int64_t n = s.n_samples.item<int64_t>();
+  int64_t dn = s.d_n_samples.item<int64_t>();
+  int64_t nder = s.n_derivatives.item<int64_t>();
+  bool has_previous = s.has_previous.item<bool>();
+  const bool collect = out.defined() && out.numel() > 0;
+
+  std::vector<T> norms(K), u(I), r(I), d(I), proj(K), dproj(K), scale(K), dz(K), dr(K),
+      lr(J), scratch(J * K + J), units(h.orthonormalize_every > 0 ? K * I : 0), coef(K);
+  T dnorm = std::sqrt(dot(dv, dv, K));
+  row_norms(V, K, I, norms.data());
+  for (int64_t t = 0; t < steps; ++t) {
+    const T* sample = xs + t * I;
+    n += 1;
+    const bool learns = has_previous && !(starts != nullptr && starts[t]);
+    T* dptr = learns ? d.data() : nullptr;
+    T rr, a;
+    prepare_sample(sample, m, h.center, n, am, I, V, prev, u.data(), r.data(), dptr, &rr, &a);
+    T* pj = collect ? proj.data() : nullptr;
+    ccipca_sample(V, cnt, norms.data(), K, I, u.data(), r.data(), rr, a, am, tol, dptr,
+                  dproj.data(), pj);
+    if (h.orthonormalize_every > 0 && n % h.orthonormalize_every == 0 &&
+        *std::min_element(cnt, cnt + K) > 0) {
+      orthonormalize_rows(V, K, I, I, units.data(), coef.data());
+      row_norms(V, K, I, norms.data());
+      projections(V, K, I, u.data(), dptr, pj, dproj.data());
+    }
+    // CCIPCA.whitening_scale: S u = scale * (V u) without forming S.
+    for (int64_t j = 0; j < K; ++j) {
+      scale[j] = T(1) / (std::max(norms[j], tiny) * std::sqrt(std::max(norms[j], eps)));
+    }
+    if (learns) {
+      for (int64_t j = 0; j < K; ++j) dz[j] = scale[j] * dproj[j];
+      // derivative_pca: one uncentred component on dz (its running mean stays zero).
+      std::copy(dz.begin(), dz.end(), dr.begin());
+      ccipca_sample(dv, dcnt, &dnorm, int64_t(1), K, dz.data(), dr.data(),
+                    dot(dz.data(), dz.data(), K), dot(dz.data(), dv, K), am, tol,
+                    static_cast<const T*>(nullptr), static_cast<T*>(nullptr),
+                    static_cast<T*>(nullptr));
+      dnorm = std::sqrt(dot(dv, dv, K));  // gamma uses it: no closed-form drift here
+      dn += 1;
+      if (n > h.mca_start) {
+        const T gamma = h.gamma > 0 ? T(h.gamma) : T(h.gamma_margin) * dnorm;
+        // The rate cap of IncSFA._learn_derivative: eta (|dz|^2 + gamma) < 1.
+        const T cap = T(1) / (T(1) + dot(dz.data(), dz.data(), K) + gamma);
+        for (int64_t i = 0; i < J; ++i) {
+          T rate = lr0[i];
+          if (h.lr_half_life > 0) rate = rate / (T(1) + T(nder) / T(h.lr_half_life));
+          lr[i] = std::min(rate, cap);
+        }
+        cimca(W, J, K, dz.data(), lr.data(), gamma, scratch.data());
+      }
+      T w_old, w_new;
+      amnesic_weights(T(nder + 1), am, &w_old, &w_new);
+      for (int64_t i = 0; i < J; ++i) {
+        const T response = dot(W + i * K, dz.data(), K);
+        slow[i] = slow[i] * w_old + w_new * (response * response);
+      }
+      nder += 1;
+    }
+    std::copy(sample, sample + I, prev);
+    has_previous = true;
+    if (collect) {
+      T* y = out.data_ptr<T>() + t * J;
+      for (int64_t i = 0; i < J; ++i) {
+        T acc = T(0);
+        for (int64_t j = 0; j < K; ++j) acc += W[i * K + j] * (scale[j] * proj[j]);
+        y[i] = acc;
+      }
+    }
+  }
+  s.n_samples.fill_(n);
+  s.d_n_samples.fill_(dn);
+  s.n_derivatives.fill_(nder);
+  s.has_previous.fill_(has_previous);
+}
+
+void incsfa_loop(const at::Tensor& x, const at::Tensor& is_init, std::vector<at::Tensor> state,
+                 const at::Tensor& base_lr, const std::vector<double>& hyper, at::Tensor out) {
+  TORCH_CHECK(state.size() == 12, "torch_incsfa native: expected 12 state tensors");
+  for (auto& t : state) check_cpu_contiguous(t, "state");
+  check_cpu_contiguous(x, "x");
+  IncSFAState s{state[0], state[1], state[2], state[3], state[4], state[5],
+                state[6], state[7], state[8], state[9], state[10], state[11]};
+  const Hyper h = parse_hyper(hyper);
+  AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "incsfa_loop", [&] {
+    incsfa_loop_impl<scalar_t>(x, is_init, s, base_lr, h, out);
+  });
+}
+
+// ------------------------------------------------------------------------------------
+// IncSFA layer, B parallel streams: the loop of IncSFA._learn_streams.
+//
+// Once every component has started, a CCIPCA step on B samples is done in the span of
+// the old vectors V and the centred samples U (Gram formulation): every vector and
+// residual of the sequential deflation is a combination of the rows of Z = [V; U], so
+// the recursion over the components runs on the small inner-product matrices
+// G = V V^T, P = U V^T and Q = U U^T (O(K B (K + B)) flops), and the new vectors are
+// one product V' = M Z. That turns ~4 K passes over B x I residuals into three GEMMs
+// per time step: [P | Q] = U Z^T, V' = M Z, [G' ; V' D^T] = [V'; D] V'^T.
+// Start-up steps (some component not started) run the literal loops instead, which
+// keep the exact "is this residual fresh" test of the reference.
+// ------------------------------------------------------------------------------------
+
+// ccipca_batch_update, literally, in place on V (K, I): R (B, I) holds the centred
+// samples on entry (destroyed). Used while some component has not started.
+template <typename T>
+void ccipca_batch_explicit(T* V, int64_t ld, int64_t* counts, int64_t K, int64_t I, T* R,
+                           int64_t B,
+                           const Amnesia<T>& am, T init_tolerance) {
+  const T tiny = T(kTiny);
+  std::vector<T> norms(K), floor(B), coef(B);
+  for (int64_t j = 0; j < K; ++j) norms[j] = std::max(std::sqrt(dot(V + j * ld, V + j * ld, I)), tiny);
+  for (int64_t b = 0; b < B; ++b) {
+    floor[b] = init_tolerance * init_tolerance * dot(R + b * I, R + b * I, I);
+  }
+  for (int64_t j = 0; j < K; ++j) {
+    T* v = V + j * ld;
+    if (counts[j] > 0) {
+      T w_old, w_new;
+      amnesic_weights(T(counts[j] + 1), am, &w_old, &w_new);
+      for (int64_t b = 0; b < B; ++b) coef[b] = w_new * dot(R + b * I, v, I) / norms[j];
+      for (int64_t i = 0; i < I; ++i) v[i] *= w_old;
+      for (int64_t b = 0; b < B; ++b) {
+        const T c = coef[b] / T(B);
+        const T* r = R + b * I;
+#pragma omp simd
+        for (int64_t i = 0; i < I; ++i) v[i] += c * r[i];
+      }
+      counts[j] += 1;
+    } else {
+      for (int64_t b = 0; b < B; ++b) {
+        const T* r = R + b * I;
+        if (dot(r, r, I) > floor[b]) {  // the first stream with a fresh residual
+          std::copy(r, r + I, v);
+          counts[j] += 1;
+          break;
+        }
+      }
+    }
+    const T inv = T(1) / std::max(std::sqrt(dot(v, v, I)), tiny);
+    for (int64_t b = 0; b < B; ++b) {
+      T* r = R + b * I;
+      const T a = dot(r, v, I) * inv * inv;
+#pragma omp simd
+      for (int64_t i = 0; i < I; ++i) r[i] -= a * v[i];
+    }
+  }
+}
+
+// The Gram-form CCIPCA step (all components started). In: G (K, K) = V V^T and
+// PQ (B, K + B) = U [V; U]^T. Out: M (K, K + B) with V' = M [V; U]; counts updated.
+// Everything here is double: the recursion subtracts inner products of residuals.
+// The loops are written as axpys over contiguous rows (no horizontal sums: the
+// vectors are only B or K long).
+void ccipca_batch_gram(const double* G, const double* PQ, int64_t K, int64_t B,
+                       int64_t* counts, const Amnesia<double>& am, double* M,
+                       std::vector<double>& work) {
+  const int64_t C = K + B;
+  work.resize(size_t(B * K * 2 + B * B + 3 * B + 2 * K));
+  double* S = work.data();     // (B, K): S[b, k] = r_b^(j) . v_k for k >= j (old v_k)
+  double* beta = S + B * K;    // (B, K): deflation coefficients, r_b -= beta v_j'
+  double* Qr = beta + B * K;   // (B, B): residual Gram r_b^(j) . r_q^(j)
+  double* Qc = Qr + B * B;     // (B,)
+  double* rho = Qc + B;        // (B,)
+  double* c = rho + B;         // (B,)
+  double* X = c + B;           // (K,): v_j' . v_k (k > j)
+  double* L = X + K;           // (K,): row j of the deflation coefficients of M
+  for (int64_t b = 0; b < B; ++b) {
+    std::copy(PQ + b * C, PQ + b * C + K, S + b * K);
+    std::copy(PQ + b * C + K, PQ + (b + 1) * C, Qr + b * B);
+  }
+  std::fill(M, M + K * C, 0.0);
+  const double tiny = kTiny, inv_b = 1.0 / double(B);
+  for (int64_t j = 0; j < K; ++j) {
+    double w_old, w_new;
+    amnesic_weights(double(counts[j] + 1), am, &w_old, &w_new);
+    const double gjj = G[j * K + j];
+    const double nv = std::max(std::sqrt(gjj), tiny);
+    double cs = 0.0;
+    for (int64_t b = 0; b < B; ++b) {
+      const double sbj = S[b * K + j];
+      c[b] = w_new * sbj / nv;
+      cs += c[b] * sbj;
+    }
+    // Qc = Qr c, as a sum of rows (Qr is symmetric).
+    std::fill(Qc, Qc + B, 0.0);
+    for (int64_t q = 0; q < B; ++q) {
+      const double cq = c[q];
+      const double* row = Qr + q * B;
+#pragma omp simd
+      for (int64_t b = 0; b < B; ++b) Qc[b] += cq * row[b];
+    }
+    double cqc = 0.0;
+    for (int64_t b = 0; b < B; ++b) cqc += c[b] * Qc[b];
+    // v_j' = w_old v_j + (1/B) sum_b c_b r_b^(j); its norm and r_b^(j) . v_j'.
+    const double nn = w_old * w_old * gjj + 2.0 * w_old * cs * inv_b + cqc * inv_b * inv_b;
+    const double nc = std::max(std::sqrt(nn), tiny);
+    const double inv2 = 1.0 / (nc * nc);
+    for (int64_t b = 0; b < B; ++b) {
+      rho[b] = w_old * S[b * K + j] + Qc[b] * inv_b;
+      beta[b * K + j] = rho[b] * inv2;
+    }
+    // v_j' . v_k for the later (old) vectors and the coefficients of v_i' (i < j) in
+    // v_j', both sums over the streams; then deflate S by beta v_j'.
+    const int64_t later = K - j - 1;
+    for (int64_t k = j + 1; k < K; ++k) X[k] = w_old * G[j * K + k];
+    std::fill(L, L + j, 0.0);
+    for (int64_t b = 0; b < B; ++b) {
+      const double cb = c[b] * inv_b;
+      const double* sb = S + b * K + j + 1;
+      const double* bb = beta + b * K;
+      double* xk = X + j + 1;
+#pragma omp simd
+      for (int64_t k = 0; k < later; ++k) xk[k] += cb * sb[k];
+#pragma omp simd
+      for (int64_t i = 0; i < j; ++i) L[i] += cb * bb[i];
+    }
+    for (int64_t b = 0; b < B; ++b) {
+      const double bj = beta[b * K + j];
+      double* sb = S + b * K + j + 1;
+      const double* xk = X + j + 1;
+#pragma omp simd
+      for (int64_t k = 0; k < later; ++k) sb[k] -= bj * xk[k];
+    }
+    // |r - beta v'|^2 terms: Qr -= beta rho^T + rho beta^T - beta beta^T |v'|^2.
+    const double f = (2.0 - nn * inv2) * inv2;
+    for (int64_t b = 0; b < B; ++b) {
+      double* row = Qr + b * B;
+      const double fb = f * rho[b];
+#pragma omp simd
+      for (int64_t q = 0; q < B; ++q) row[q] -= fb * rho[q];
+    }
+    // Row j of M: v_j' = w_old v_j + sum_b (c_b / B) (u_b - sum_{i<j} beta_bi v_i').
+    double* m = M + j * C;
+    m[j] = w_old;
+    for (int64_t b = 0; b < B; ++b) m[K + b] = c[b] * inv_b;
+    for (int64_t i = 0; i < j; ++i) {
+      const double lji = L[i];
+      const double* mi = M + i * C;
+#pragma omp simd
+      for (int64_t q = 0; q < C; ++q) m[q] -= lji * mi[q];
+    }
+    counts[j] += 1;
+  }
+}
+
+// ccipca_batch_update for the one-component derivative CCIPCA (dimension K, m samples).
+template <typename T>
+void derivative_batch(T* v, int64_t* count, int64_t K, const T* dz, int64_t m,
+                      const Amnesia<T>& am, T init_tolerance) {
+  const T tiny = T(kTiny);
+  if (*count > 0) {
+    T w_old, w_new;
+    amnesic_weights(T(*count + 1), am, &w_old, &w_new);
+    const T norm = std::max(std::sqrt(dot(v, v, K)), tiny);
+    std::vector<T> coef(m);
+    for (int64_t b = 0; b < m; ++b) coef[b] = w_new * dot(dz + b * K, v, K) / norm;
+    for (int64_t k = 0; k < K; ++k) {
+      T acc = T(0);
+      for (int64_t b = 0; b < m; ++b) acc += coef[b] * dz[b * K + k];
+      v[k] = w_old * v[k] + acc / T(m);
+    }
+    *count += 1;
+    return;
+  }
+  for (int64_t b = 0; b < m; ++b) {
+    const T rr = dot(dz + b * K, dz + b * K, K);
+    if (rr > init_tolerance * init_tolerance * rr) {
+      std::copy(dz + b * K, dz + (b + 1) * K, v);
+      *count += 1;
+      return;
+    }
+  }
+}
+
+// cimca_batch_update in place on W (J, K) with the batch covariance of dz (m, K).
+template <typename T>
+void cimca_batch(T* W, int64_t J, int64_t K, const T* dz, int64_t m, const T* lr, T gamma,
+                 std::vector<T>& work) {
+  work.resize(size_t(2 * J * K + J * m));
+  T* fresh = work.data();
+  T* response = fresh + J * K;  // (J, K) C w_i
+  T* proj = response + J * K;   // (J, m) w_i . dz_b
+  for (int64_t i = 0; i < J; ++i) {
+    for (int64_t b = 0; b < m; ++b) proj[i * m + b] = dot(W + i * K, dz + b * K, K);
+    for (int64_t k = 0; k < K; ++k) {
+      T acc = T(0);
+      for (int64_t b = 0; b < m; ++b) acc += proj[i * m + b] * dz[b * K + k];
+      response[i * K + k] = acc / T(m);
+    }
+  }
+  const T tiny = T(kTiny);
+  for (int64_t i = 0; i < J; ++i) {
+    const T* w = W + i * K;
+    T* out = fresh + i * K;
+    std::copy(response + i * K, response + (i + 1) * K, out);
+    for (int64_t j = 0; j < i; ++j) {
+      const T g = gamma * dot(fresh + j * K, w, K);
+      for (int64_t k = 0; k < K; ++k) out[k] += g * fresh[j * K + k];
+    }
+    T nn = T(0);
+    for (int64_t k = 0; k < K; ++k) {
+      const T value = (T(1) - lr[i]) * w[k] - lr[i] * out[k];
+      out[k] = value;
+      nn += value * value;
+    }
+    const T scale = T(1) / std::max(std::sqrt(nn), tiny);
+    for (int64_t k = 0; k < K; ++k) out[k] *= scale;
+  }
+  std::copy(fresh, fresh + J * K, W);
+}
+
+// Frobenius norm of the batch covariance (1/m) dz^T dz (>= its largest eigenvalue),
+// accumulated as m rank-one updates of a K x K scratch.
+template <typename T>
+T covariance_norm(const T* dz, int64_t m, int64_t K, std::vector<double>& cov) {
+  cov.assign(size_t(K * K), 0.0);
+  for (int64_t b = 0; b < m; ++b) {
+    const T* d = dz + b * K;
+    for (int64_t p = 0; p < K; ++p) {
+      const double dp = d[p];
+      double* row = cov.data() + p * K;
+      for (int64_t q = 0; q < K; ++q) row[q] += dp * double(d[q]);
+    }
+  }
+  return T(std::sqrt(dot(cov.data(), cov.data(), K * K)) / double(m));
+}
+
+template <typename T>
+void incsfa_streams_impl(const at::Tensor& x, const at::Tensor& is_init, IncSFAState& s,
+                         const at::Tensor& base_lr, const Hyper& h, at::Tensor& out) {
+  const int64_t B = x.size(0), steps = x.size(1), I = x.size(2), K = s.vectors.size(0),
+                J = s.weights.size(0), C = K + B;
+  const Amnesia<T> am = amnesia_of<T>(h);
+  const Amnesia<double> amd{h.n1, h.n2, h.c, h.r};
+  const T tiny = T(kTiny), eps = T(h.eps), tol = T(h.init_tolerance);
+  const T* xs = x.data_ptr<T>();
+  const bool* starts = is_init.defined() && is_init.numel() > 0 ? is_init.data_ptr<bool>()
+                                                                 : nullptr;
+  T* m = s.mean.data_ptr<T>();
+  int64_t* cnt = s.counts.data_ptr<int64_t>();
+  T* dv = s.d_vectors.data_ptr<T>();
+  int64_t* dcnt = s.d_counts.data_ptr<int64_t>();
+  T* W = s.weights.data_ptr<T>();
+  T* prev = s.previous.data_ptr<T>();
+  bool* has_prev = s.has_previous.data_ptr<bool>();
+  T* slow = s.slowness.data_ptr<T>();
+  const T* lr0 = base_lr.data_ptr<T>();
+  int64_t n = s.n_samples.item<int64_t>();
+  int64_t dn = s.d_n_samples.item<int64_t>();
+  int64_t nder = s.n_derivatives.item<int64_t>();
+  const bool collect = out.defined() && out.numel() > 0;
+
+  // Two (K + B, I) workspaces [V; U], swapped every step: V' of one step is written
+  // into the other's first K rows, whose next B rows hold the differences D meanwhile.
+  // Rows are padded to 64 bytes on a 64-byte-aligned base, so that every GEMM sees
+  // the same memory layout whatever the step or the call (BLAS results may depend on
+  // alignment, and a stream cut into calls must give the same bits).
+  const int64_t ld = (I + 15) / 16 * 16;
+  at::Tensor zbuf = at::zeros({2 * C, ld}, x.options());
+  std::vector<T> r(size_t(B * I)), xbar(I), norms(K), scale(K), dz(size_t(B * K)), lr(J),
+      units(h.orthonormalize_every > 0 ? K * I : 0), coef(K), work, dproj(size_t(B * K));
+  std::vector<double> G(K * K), PQ(size_t(B * C)), M(size_t(K * C)), proj(size_t(B * K)),
+      gwork;
+  std::vector<int64_t> learners;
+  T* Zc = zbuf.data_ptr<T>();
+  T* Zo = Zc + C * ld;
+  const T* V0 = s.vectors.data_ptr<T>();
+  for (int64_t j = 0; j < K; ++j) std::copy(V0 + j * I, V0 + (j + 1) * I, Zc + j * ld);
+  // rows @ basis^T for rows / basis ld apart, into a double (rows, nbasis) array.
+  auto products = [&](T* rows, int64_t nrows, T* basis, int64_t nbasis, double* dst) {
+    at::Tensor prod = at::mm(wrap(rows, nrows, I, ld), wrap(basis, nbasis, I, ld).t());
+    prod = prod.to(at::kDouble).contiguous();
+    std::copy(prod.data_ptr<double>(), prod.data_ptr<double>() + nrows * nbasis, dst);
+  };
+  gram_rows(Zc, K, I, ld, G.data());
+  for (int64_t t = 0; t < steps; ++t) {
+    n += 1;
+    // One pass over the (B, I) input of the step: copy it into U and sum it.
+    T* U = Zc + K * ld;
+    std::fill(xbar.begin(), xbar.end(), T(0));
+    for (int64_t b = 0; b < B; ++b) {
+      const T* xb = xs + (b * steps + t) * I;
+      T* ub = U + b * ld;
+      for (int64_t i = 0; i < I; ++i) {
+        ub[i] = xb[i];
+        xbar[i] += xb[i];
+      }
+    }
+    if (h.center) {
+      T w_old, w_new;
+      amnesic_weights(T(n), am, &w_old, &w_new);
+      for (int64_t i = 0; i < I; ++i) m[i] = m[i] * w_old + w_new * (xbar[i] / T(B));
+    }
+    for (int64_t b = 0; b < B; ++b) {
+      T* ub = U + b * ld;
+      for (int64_t i = 0; i < I; ++i) ub[i] -= m[i];
+    }
+    const bool all_started = *std::min_element(cnt, cnt + K) > 0;
+    bool outputs_from_gram = false;
+    if (all_started) {
+      products(U, B, Zc, C, PQ.data());  // (B, K + B): [P | Q]
+      ccipca_batch_gram(G.data(), PQ.data(), K, B, cnt, amd, M.data(), gwork);
+      at::Tensor mt = wrap(M.data(), K, C).to(x.scalar_type());
+      at::Tensor dst = wrap(Zo, K, I, ld);
+      at::mm_out(dst, mt, wrap(Zc, C, I, ld));
+      outputs_from_gram = true;
+    } else {
+      for (int64_t j = 0; j < K; ++j) std::copy(Zc + j * ld, Zc + j * ld + I, Zo + j * ld);
+      for (int64_t b = 0; b < B; ++b) std::copy(U + b * ld, U + b * ld + I, r.data() + b * I);
+      ccipca_batch_explicit(Zo, ld, cnt, K, I, r.data(), B, am, tol);
+    }
+    if (h.orthonormalize_every > 0 && n % h.orthonormalize_every == 0 &&
+        *std::min_element(cnt, cnt + K) > 0) {
+      orthonormalize_rows(Zo, K, I, ld, units.data(), coef.data());
+      outputs_from_gram = false;
+    }
+    gram_rows(Zo, K, I, ld, G.data());  // G' for the next step; its diagonal: the norms
+    for (int64_t j = 0; j < K; ++j) {
+      norms[j] = T(std::sqrt(G[j * K + j]));
+      scale[j] = T(1) / (std::max(norms[j], tiny) * std::sqrt(std::max(norms[j], eps)));
+    }
+    // The streams that learn a derivative at this step, and their differences D.
+    learners.clear();
+    for (int64_t b = 0; b < B; ++b) {
+      if (has_prev[b] && !(starts != nullptr && starts[b * steps + t])) learners.push_back(b);
+    }
+    const int64_t mcount = int64_t(learners.size());
+    T* D = Zo + K * ld;
+    for (int64_t q = 0; q < mcount; ++q) {
+      const int64_t b = learners[q];
+      const T* xb = xs + (b * steps + t) * I;
+      T* dst = D + q * ld;
+      for (int64_t i = 0; i < I; ++i) dst[i] = xb[i] - prev[b * I + i];
+    }
+    if (mcount > 0) {
+      at::Tensor dst = wrap(dproj.data(), mcount, K);
+      at::mm_out(dst, wrap(D, mcount, I, ld), wrap(Zo, K, I, ld).t());  // D V'^T
+    }
+    if (collect) {
+      if (outputs_from_gram) {
+        // U V'^T = [P | Q] M^T, no pass over I.
+        at::Tensor p = at::mm(wrap(PQ.data(), B, C), wrap(M.data(), K, C).t()).contiguous();
+        std::copy(p.data_ptr<double>(), p.data_ptr<double>() + B * K, proj.data());
+      } else {
+        products(U, B, Zo, K, proj.data());
+      }
+    }
+    if (mcount > 0) {
+      for (int64_t q = 0; q < mcount; ++q) {
+        for (int64_t j = 0; j < K; ++j) dz[q * K + j] = scale[j] * dproj[q * K + j];
+      }
+      derivative_batch(dv, dcnt, K, dz.data(), mcount, am, tol);
+      dn += 1;
+      if (n > h.mca_start) {
+        const T gamma = h.gamma > 0 ? T(h.gamma) : T(h.gamma_margin) * std::sqrt(dot(dv, dv, K));
+        const T cap = T(1) / (T(1) + covariance_norm(dz.data(), mcount, K, gwork) + gamma);
+        for (int64_t i = 0; i < J; ++i) {
+          T rate = lr0[i];
+          if (h.lr_half_life > 0) rate = rate / (T(1) + T(nder) / T(h.lr_half_life));
+          lr[i] = std::min(rate, cap);
+        }
+        cimca_batch(W, J, K, dz.data(), mcount, lr.data(), gamma, work);
+      }
+      T w_old, w_new;
+      amnesic_weights(T(nder + 1), am, &w_old, &w_new);
+      for (int64_t i = 0; i < J; ++i) {
+        T speed = T(0);
+        for (int64_t q = 0; q < mcount; ++q) {
+          const T response = dot(W + i * K, dz.data() + q * K, K);
+          speed += response * response;
+        }
+        slow[i] = slow[i] * w_old + w_new * (speed / T(mcount));
+      }
+      nder += 1;
+    }
+    for (int64_t b = 0; b < B; ++b) {
+      const T* xb = xs + (b * steps + t) * I;
+      std::copy(xb, xb + I, prev + b * I);
+      has_prev[b] = true;
+    }
+    if (collect) {
+      T* y = out.data_ptr<T>();
+      for (int64_t b = 0; b < B; ++b) {
+        T* yb = y + (b * steps + t) * J;
+        for (int64_t i = 0; i < J; ++i) {
+          T acc = T(0);
+          for (int64_t j = 0; j < K; ++j) acc += W[i * K + j] * (scale[j] * T(proj[b * K + j]));
+          yb[i] = acc;
+        }
+      }
+    }
+    std::swap(Zc, Zo);
+  }
+  T* V = s.vectors.data_ptr<T>();
+  for (int64_t j = 0; j < K; ++j) std::copy(Zc + j * ld, Zc + j * ld + I, V + j * I);
+  s.n_samples.fill_(n);
+  s.d_n_samples.fill_(dn);
+  s.n_derivatives.fill_(nder);
+}
+
+void incsfa_streams_loop(const at::Tensor& x, const at::Tensor& is_init,
+                         std::vector<at::Tensor> state, const at::Tensor& base_lr,
+                         const std::vector<double>& hyper, at::Tensor out) {
+  TORCH_CHECK(state.size() == 12, "torch_incsfa native: expected 12 state tensors");
+  TORCH_CHECK(x.dim() == 3, "torch_incsfa native: expected (B, T, I) input");
+  for (auto& t : state) check_cpu_contiguous(t, "state");
+  check_cpu_contiguous(x, "x");
+  IncSFAState s{state[0], state[1], state[2], state[3], state[4], state[5],
+                state[6], state[7], state[8], state[9], state[10], state[11]};
+  const Hyper h = parse_hyper(hyper);
+  AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "incsfa_streams_loop", [&] {
+    incsfa_streams_impl<scalar_t>(x, is_init, s, base_lr, h, out);
+  });
+}
+
+}  // namespace
+
+PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
+  m.def("ccipca_loop", &ccipca_loop, "CCIPCA._learn over a chunk (in place)");
+  m.def("incsfa_loop", &incsfa_loop, "IncSFA._learn over a chunk of one stream (in place)");
+  m.def("incsfa_streams_loop", &incsfa_streams_loop,
+        "IncSFA._learn over a chunk of B parallel streams (in place)");
+}
