@@ -49,9 +49,10 @@ def check_stream_input(
 def check_finite(layer: str, x: Tensor) -> None:
     """Raise if ``x`` holds NaN or inf. Reads values: call it only outside ``torch.vmap``."""
     # One reduction instead of an elementwise mask: any NaN or inf makes the sum
-    # non-finite. (float64 accumulation cannot overflow on float32 input; a float64
-    # overflow only sends us to the exact check below, which then passes.)
-    if bool(torch.isfinite(x.sum(dtype=torch.float64))):
+    # non-finite. A finite input whose sum overflows only sends us to the exact check
+    # below, which then passes. (Half precision is summed in float32: 65504 is near.)
+    total = x.sum(dtype=torch.float64 if x.dtype == torch.float64 else torch.float32)
+    if bool(torch.isfinite(total)):
         return
     finite = torch.isfinite(x)
     if not bool(finite.all()):

@@ -17,7 +17,38 @@
 #include <cstdint>
 #include <vector>
 
+// MKL's per-thread thread count, C interface (what mkl_service.h maps
+// mkl_set_num_threads_local to; the lower-case symbol is the Fortran one, taking a
+// pointer). Exported by the x86 builds of libtorch_cpu, absent elsewhere: then the weak
+// symbol is null and BLAS keeps torch's setting.
+extern "C" int MKL_Set_Num_Threads_Local(int) __attribute__((weak));
+
 namespace {
+
+// The GEMMs inside the loops are small (~10^6..10^7 multiply-adds, a few per time step):
+// forking BLAS threads for each costs more than it saves, and on a machine whose cores
+// are shared with other jobs the spinning threads can slow a step down a hundredfold.
+// So BLAS runs single-threaded inside the loops unless one product is large.
+constexpr double kThreadedGemm = 1 << 26;  // multiply-adds
+
+class BlasThreads {
+ public:
+  explicit BlasThreads(double multiply_adds) {
+    if (MKL_Set_Num_Threads_Local != nullptr && multiply_adds < kThreadedGemm) {
+      previous_ = MKL_Set_Num_Threads_Local(1);
+      active_ = true;
+    }
+  }
+  ~BlasThreads() {
+    if (active_) MKL_Set_Num_Threads_Local(previous_);
+  }
+  BlasThreads(const BlasThreads&) = delete;
+  BlasThreads& operator=(const BlasThreads&) = delete;
+
+ private:
+  int previous_ = 0;
+  bool active_ = false;
+};
 
 // Same floor as _TINY in ccipca.py / cimca.py (a norm clamp that keeps 0/0 out).
 constexpr double kTiny = 1e-30;
@@ -255,7 +286,11 @@ constexpr double kCholeskyFloor = 0.09;
 template <typename T>
 void orthonormalize_rows(T* __restrict V, int64_t K, int64_t I, int64_t ld,
                          T* __restrict units, T* __restrict coef) {
-  at::Tensor gram = at::mm(wrap(V, K, I, ld), wrap(V, K, I, ld).t()).to(at::kDouble).contiguous();
+  at::Tensor gram;
+  {
+    BlasThreads threads(double(K) * K * I);
+    gram = at::mm(wrap(V, K, I, ld), wrap(V, K, I, ld).t()).to(at::kDouble).contiguous();
+  }
   const double* g = gram.data_ptr<double>();
   std::vector<double> length(K), L(size_t(K * K), 0.0);
   for (int64_t j = 0; j < K; ++j) length[j] = std::sqrt(std::max(g[j * K + j], 0.0));
@@ -316,17 +351,6 @@ template <typename T>
 void row_norms(const T* V, int64_t K, int64_t I, T* norms, int64_t ld = -1) {
   if (ld < 0) ld = I;
   for (int64_t j = 0; j < K; ++j) norms[j] = std::sqrt(sumsq(V + j * ld, I));
-}
-
-// The Gram matrix G = V V^T (K, K) of rows ld apart, with the same dot products as
-// row_norms: computed the same way at every step and at the start of a call.
-template <typename T>
-void gram_rows(const T* V, int64_t K, int64_t I, int64_t ld, double* G) {
-  for (int64_t j = 0; j < K; ++j) {
-    for (int64_t k = j; k < K; ++k) {
-      G[j * K + k] = G[k * K + j] = double(dot(V + j * ld, V + k * ld, I));
-    }
-  }
 }
 
 template <typename T>
@@ -666,53 +690,54 @@ void ccipca_batch_explicit(T* V, int64_t ld, int64_t* counts, int64_t K, int64_t
 
 // The Gram-form CCIPCA step (all components started). In: G (K, K) = V V^T and
 // PQ (B, K + B) = U [V; U]^T. Out: M (K, K + B) with V' = M [V; U]; counts updated.
-// Everything here is double: the recursion subtracts inner products of residuals.
+// It runs in the statistics dtype, like the reference: the subtractions of inner
+// products below lose what the reference's subtractions of residual vectors lose.
 // The loops are written as axpys over contiguous rows (no horizontal sums: the
 // vectors are only B or K long).
-void ccipca_batch_gram(const double* G, const double* PQ, int64_t K, int64_t B,
-                       int64_t* counts, const Amnesia<double>& am, double* M,
-                       std::vector<double>& work) {
+template <typename T>
+void ccipca_batch_gram(const T* G, const T* PQ, int64_t K, int64_t B, int64_t* counts,
+                       const Amnesia<T>& am, T* M, std::vector<T>& work) {
   const int64_t C = K + B;
   work.resize(size_t(B * K * 2 + B * B + 3 * B + 2 * K));
-  double* S = work.data();     // (B, K): S[b, k] = r_b^(j) . v_k for k >= j (old v_k)
-  double* beta = S + B * K;    // (B, K): deflation coefficients, r_b -= beta v_j'
-  double* Qr = beta + B * K;   // (B, B): residual Gram r_b^(j) . r_q^(j)
-  double* Qc = Qr + B * B;     // (B,)
-  double* rho = Qc + B;        // (B,)
-  double* c = rho + B;         // (B,)
-  double* X = c + B;           // (K,): v_j' . v_k (k > j)
-  double* L = X + K;           // (K,): row j of the deflation coefficients of M
+  T* S = work.data();     // (B, K): S[b, k] = r_b^(j) . v_k for k >= j (old v_k)
+  T* beta = S + B * K;    // (B, K): deflation coefficients, r_b -= beta v_j'
+  T* Qr = beta + B * K;   // (B, B): residual Gram r_b^(j) . r_q^(j)
+  T* Qc = Qr + B * B;     // (B,)
+  T* rho = Qc + B;        // (B,)
+  T* c = rho + B;         // (B,)
+  T* X = c + B;           // (K,): v_j' . v_k (k > j)
+  T* L = X + K;           // (K,): row j of the deflation coefficients of M
   for (int64_t b = 0; b < B; ++b) {
     std::copy(PQ + b * C, PQ + b * C + K, S + b * K);
     std::copy(PQ + b * C + K, PQ + (b + 1) * C, Qr + b * B);
   }
-  std::fill(M, M + K * C, 0.0);
-  const double tiny = kTiny, inv_b = 1.0 / double(B);
+  std::fill(M, M + K * C, T(0));
+  const T tiny = T(kTiny), inv_b = T(1) / T(B);
   for (int64_t j = 0; j < K; ++j) {
-    double w_old, w_new;
-    amnesic_weights(double(counts[j] + 1), am, &w_old, &w_new);
-    const double gjj = G[j * K + j];
-    const double nv = std::max(std::sqrt(gjj), tiny);
-    double cs = 0.0;
+    T w_old, w_new;
+    amnesic_weights(T(counts[j] + 1), am, &w_old, &w_new);
+    const T gjj = G[j * K + j];
+    const T nv = std::max(std::sqrt(gjj), tiny);
+    T cs = T(0);
     for (int64_t b = 0; b < B; ++b) {
-      const double sbj = S[b * K + j];
+      const T sbj = S[b * K + j];
       c[b] = w_new * sbj / nv;
       cs += c[b] * sbj;
     }
     // Qc = Qr c, as a sum of rows (Qr is symmetric).
-    std::fill(Qc, Qc + B, 0.0);
+    std::fill(Qc, Qc + B, T(0));
     for (int64_t q = 0; q < B; ++q) {
-      const double cq = c[q];
-      const double* row = Qr + q * B;
+      const T cq = c[q];
+      const T* row = Qr + q * B;
 #pragma omp simd
       for (int64_t b = 0; b < B; ++b) Qc[b] += cq * row[b];
     }
-    double cqc = 0.0;
+    T cqc = T(0);
     for (int64_t b = 0; b < B; ++b) cqc += c[b] * Qc[b];
     // v_j' = w_old v_j + (1/B) sum_b c_b r_b^(j); its norm and r_b^(j) . v_j'.
-    const double nn = w_old * w_old * gjj + 2.0 * w_old * cs * inv_b + cqc * inv_b * inv_b;
-    const double nc = std::max(std::sqrt(nn), tiny);
-    const double inv2 = 1.0 / (nc * nc);
+    const T nn = w_old * w_old * gjj + T(2) * w_old * cs * inv_b + cqc * inv_b * inv_b;
+    const T nc = std::max(std::sqrt(nn), tiny);
+    const T inv2 = T(1) / (nc * nc);
     for (int64_t b = 0; b < B; ++b) {
       rho[b] = w_old * S[b * K + j] + Qc[b] * inv_b;
       beta[b * K + j] = rho[b] * inv2;
@@ -721,39 +746,39 @@ void ccipca_batch_gram(const double* G, const double* PQ, int64_t K, int64_t B,
     // v_j', both sums over the streams; then deflate S by beta v_j'.
     const int64_t later = K - j - 1;
     for (int64_t k = j + 1; k < K; ++k) X[k] = w_old * G[j * K + k];
-    std::fill(L, L + j, 0.0);
+    std::fill(L, L + j, T(0));
     for (int64_t b = 0; b < B; ++b) {
-      const double cb = c[b] * inv_b;
-      const double* sb = S + b * K + j + 1;
-      const double* bb = beta + b * K;
-      double* xk = X + j + 1;
+      const T cb = c[b] * inv_b;
+      const T* sb = S + b * K + j + 1;
+      const T* bb = beta + b * K;
+      T* xk = X + j + 1;
 #pragma omp simd
       for (int64_t k = 0; k < later; ++k) xk[k] += cb * sb[k];
 #pragma omp simd
       for (int64_t i = 0; i < j; ++i) L[i] += cb * bb[i];
     }
     for (int64_t b = 0; b < B; ++b) {
-      const double bj = beta[b * K + j];
-      double* sb = S + b * K + j + 1;
-      const double* xk = X + j + 1;
+      const T bj = beta[b * K + j];
+      T* sb = S + b * K + j + 1;
+      const T* xk = X + j + 1;
 #pragma omp simd
       for (int64_t k = 0; k < later; ++k) sb[k] -= bj * xk[k];
     }
     // |r - beta v'|^2 terms: Qr -= beta rho^T + rho beta^T - beta beta^T |v'|^2.
-    const double f = (2.0 - nn * inv2) * inv2;
+    const T f = (T(2) - nn * inv2) * inv2;
     for (int64_t b = 0; b < B; ++b) {
-      double* row = Qr + b * B;
-      const double fb = f * rho[b];
+      T* row = Qr + b * B;
+      const T fb = f * rho[b];
 #pragma omp simd
       for (int64_t q = 0; q < B; ++q) row[q] -= fb * rho[q];
     }
     // Row j of M: v_j' = w_old v_j + sum_b (c_b / B) (u_b - sum_{i<j} beta_bi v_i').
-    double* m = M + j * C;
+    T* m = M + j * C;
     m[j] = w_old;
     for (int64_t b = 0; b < B; ++b) m[K + b] = c[b] * inv_b;
     for (int64_t i = 0; i < j; ++i) {
-      const double lji = L[i];
-      const double* mi = M + i * C;
+      const T lji = L[i];
+      const T* mi = M + i * C;
 #pragma omp simd
       for (int64_t q = 0; q < C; ++q) m[q] -= lji * mi[q];
     }
@@ -828,19 +853,20 @@ void cimca_batch(T* W, int64_t J, int64_t K, const T* dz, int64_t m, const T* lr
 }
 
 // Frobenius norm of the batch covariance (1/m) dz^T dz (>= its largest eigenvalue),
-// accumulated as m rank-one updates of a K x K scratch.
+// via the smaller of the two Gram matrices (both have the same Frobenius norm).
 template <typename T>
-T covariance_norm(const T* dz, int64_t m, int64_t K, std::vector<double>& cov) {
-  cov.assign(size_t(K * K), 0.0);
-  for (int64_t b = 0; b < m; ++b) {
-    const T* d = dz + b * K;
-    for (int64_t p = 0; p < K; ++p) {
-      const double dp = d[p];
-      double* row = cov.data() + p * K;
-      for (int64_t q = 0; q < K; ++q) row[q] += dp * double(d[q]);
-    }
+T covariance_norm(T* dz, int64_t m, int64_t K, std::vector<T>& scratch) {
+  const int64_t n = std::min(m, K);
+  scratch.resize(size_t(n * n));
+  at::Tensor gram = wrap(scratch.data(), n, n);
+  at::Tensor d = wrap(dz, m, K);
+  BlasThreads threads(double(n) * n * std::max(m, K));
+  if (m <= K) {
+    at::mm_out(gram, d, d.t());
+  } else {
+    at::mm_out(gram, d.t(), d);
   }
-  return T(std::sqrt(dot(cov.data(), cov.data(), K * K)) / double(m));
+  return std::sqrt(sumsq(scratch.data(), n * n)) / T(m);
 }
 
 template <typename T>
@@ -849,7 +875,6 @@ void incsfa_streams_impl(const at::Tensor& x, const at::Tensor& is_init, IncSFAS
   const int64_t B = x.size(0), steps = x.size(1), I = x.size(2), K = s.vectors.size(0),
                 J = s.weights.size(0), C = K + B;
   const Amnesia<T> am = amnesia_of<T>(h);
-  const Amnesia<double> amd{h.n1, h.n2, h.c, h.r};
   const T tiny = T(kTiny), eps = T(h.eps), tol = T(h.init_tolerance);
   const T* xs = x.data_ptr<T>();
   const bool* starts = is_init.defined() && is_init.numel() > 0 ? is_init.data_ptr<bool>()
@@ -877,32 +902,51 @@ void incsfa_streams_impl(const at::Tensor& x, const at::Tensor& is_init, IncSFAS
   at::Tensor zbuf = at::zeros({2 * C, ld}, x.options());
   std::vector<T> r(size_t(B * I)), xbar(I), norms(K), scale(K), dz(size_t(B * K)), lr(J),
       units(h.orthonormalize_every > 0 ? K * I : 0), coef(K), work, dproj(size_t(B * K));
-  std::vector<double> G(K * K), PQ(size_t(B * C)), M(size_t(K * C)), proj(size_t(B * K)),
-      gwork;
+  std::vector<T> G(K * K), PQ(size_t(B * C)), M(size_t(K * C)), proj(size_t(B * K)), gwork;
   std::vector<int64_t> learners;
   T* Zc = zbuf.data_ptr<T>();
   T* Zo = Zc + C * ld;
   const T* V0 = s.vectors.data_ptr<T>();
   for (int64_t j = 0; j < K; ++j) std::copy(V0 + j * I, V0 + (j + 1) * I, Zc + j * ld);
-  // rows @ basis^T for rows / basis ld apart, into a double (rows, nbasis) array.
-  auto products = [&](T* rows, int64_t nrows, T* basis, int64_t nbasis, double* dst) {
-    at::Tensor prod = at::mm(wrap(rows, nrows, I, ld), wrap(basis, nbasis, I, ld).t());
-    prod = prod.to(at::kDouble).contiguous();
-    std::copy(prod.data_ptr<double>(), prod.data_ptr<double>() + nrows * nbasis, dst);
+  // rows @ basis^T for rows / basis ld apart, into a (nrows, nbasis) array.
+  auto products = [&](T* rows, int64_t nrows, T* basis, int64_t nbasis, T* dst) {
+    at::Tensor out = wrap(dst, nrows, nbasis);
+    BlasThreads threads(double(nrows) * nbasis * I);
+    at::mm_out(out, wrap(rows, nrows, I, ld), wrap(basis, nbasis, I, ld).t());
   };
-  gram_rows(Zc, K, I, ld, G.data());
+  // G = V V^T, the same product (same shapes, same aligned layout) at every step and
+  // at the start of a call: cutting a stream into calls changes no bit.
+  products(Zc, K, Zc, K, G.data());
   for (int64_t t = 0; t < steps; ++t) {
     n += 1;
-    // One pass over the (B, I) input of the step: copy it into U and sum it.
-    T* U = Zc + K * ld;
-    std::fill(xbar.begin(), xbar.end(), T(0));
+    // The streams that learn a derivative at this step (their rows of D, in order).
+    learners.clear();
     for (int64_t b = 0; b < B; ++b) {
-      const T* xb = xs + (b * steps + t) * I;
-      T* ub = U + b * ld;
+      if (has_prev[b] && !(starts != nullptr && starts[b * steps + t])) learners.push_back(b);
+    }
+    const int64_t mcount = int64_t(learners.size());
+    // One pass over the (B, I) input of the step: U = x (centred below), its sum, the
+    // differences D = x - previous (into the rows after the other workspace's K rows,
+    // which V' does not use) and previous = x.
+    T* U = Zc + K * ld;
+    T* D = Zo + K * ld;
+    std::fill(xbar.begin(), xbar.end(), T(0));
+    for (int64_t b = 0, q = 0; b < B; ++b) {
+      const T* __restrict xb = xs + (b * steps + t) * I;
+      T* __restrict ub = U + b * ld;
+      T* __restrict pb = prev + b * I;
+      T* __restrict db = (q < mcount && learners[q] == b) ? D + (q++) * ld : nullptr;
+      if (db != nullptr) {
+#pragma omp simd
+        for (int64_t i = 0; i < I; ++i) db[i] = xb[i] - pb[i];
+      }
+#pragma omp simd
       for (int64_t i = 0; i < I; ++i) {
         ub[i] = xb[i];
         xbar[i] += xb[i];
+        pb[i] = xb[i];
       }
+      has_prev[b] = true;
     }
     if (h.center) {
       T w_old, w_new;
@@ -910,17 +954,18 @@ void incsfa_streams_impl(const at::Tensor& x, const at::Tensor& is_init, IncSFAS
       for (int64_t i = 0; i < I; ++i) m[i] = m[i] * w_old + w_new * (xbar[i] / T(B));
     }
     for (int64_t b = 0; b < B; ++b) {
-      T* ub = U + b * ld;
+      T* __restrict ub = U + b * ld;
+#pragma omp simd
       for (int64_t i = 0; i < I; ++i) ub[i] -= m[i];
     }
     const bool all_started = *std::min_element(cnt, cnt + K) > 0;
     bool outputs_from_gram = false;
     if (all_started) {
       products(U, B, Zc, C, PQ.data());  // (B, K + B): [P | Q]
-      ccipca_batch_gram(G.data(), PQ.data(), K, B, cnt, amd, M.data(), gwork);
-      at::Tensor mt = wrap(M.data(), K, C).to(x.scalar_type());
+      ccipca_batch_gram(G.data(), PQ.data(), K, B, cnt, am, M.data(), gwork);
       at::Tensor dst = wrap(Zo, K, I, ld);
-      at::mm_out(dst, mt, wrap(Zc, C, I, ld));
+      BlasThreads threads(double(K) * C * I);
+      at::mm_out(dst, wrap(M.data(), K, C), wrap(Zc, C, I, ld));
       outputs_from_gram = true;
     } else {
       for (int64_t j = 0; j < K; ++j) std::copy(Zc + j * ld, Zc + j * ld + I, Zo + j * ld);
@@ -932,33 +977,22 @@ void incsfa_streams_impl(const at::Tensor& x, const at::Tensor& is_init, IncSFAS
       orthonormalize_rows(Zo, K, I, ld, units.data(), coef.data());
       outputs_from_gram = false;
     }
-    gram_rows(Zo, K, I, ld, G.data());  // G' for the next step; its diagonal: the norms
+    products(Zo, K, Zo, K, G.data());  // G' for the next step; its diagonal: the norms
     for (int64_t j = 0; j < K; ++j) {
-      norms[j] = T(std::sqrt(G[j * K + j]));
+      norms[j] = std::sqrt(std::max(G[j * K + j], T(0)));
       scale[j] = T(1) / (std::max(norms[j], tiny) * std::sqrt(std::max(norms[j], eps)));
-    }
-    // The streams that learn a derivative at this step, and their differences D.
-    learners.clear();
-    for (int64_t b = 0; b < B; ++b) {
-      if (has_prev[b] && !(starts != nullptr && starts[b * steps + t])) learners.push_back(b);
-    }
-    const int64_t mcount = int64_t(learners.size());
-    T* D = Zo + K * ld;
-    for (int64_t q = 0; q < mcount; ++q) {
-      const int64_t b = learners[q];
-      const T* xb = xs + (b * steps + t) * I;
-      T* dst = D + q * ld;
-      for (int64_t i = 0; i < I; ++i) dst[i] = xb[i] - prev[b * I + i];
     }
     if (mcount > 0) {
       at::Tensor dst = wrap(dproj.data(), mcount, K);
+      BlasThreads threads(double(mcount) * K * I);
       at::mm_out(dst, wrap(D, mcount, I, ld), wrap(Zo, K, I, ld).t());  // D V'^T
     }
     if (collect) {
       if (outputs_from_gram) {
         // U V'^T = [P | Q] M^T, no pass over I.
-        at::Tensor p = at::mm(wrap(PQ.data(), B, C), wrap(M.data(), K, C).t()).contiguous();
-        std::copy(p.data_ptr<double>(), p.data_ptr<double>() + B * K, proj.data());
+        at::Tensor dst = wrap(proj.data(), B, K);
+        BlasThreads threads(double(B) * C * K);
+        at::mm_out(dst, wrap(PQ.data(), B, C), wrap(M.data(), K, C).t());
       } else {
         products(U, B, Zo, K, proj.data());
       }
@@ -991,18 +1025,13 @@ void incsfa_streams_impl(const at::Tensor& x, const at::Tensor& is_init, IncSFAS
       }
       nder += 1;
     }
-    for (int64_t b = 0; b < B; ++b) {
-      const T* xb = xs + (b * steps + t) * I;
-      std::copy(xb, xb + I, prev + b * I);
-      has_prev[b] = true;
-    }
     if (collect) {
       T* y = out.data_ptr<T>();
       for (int64_t b = 0; b < B; ++b) {
         T* yb = y + (b * steps + t) * J;
         for (int64_t i = 0; i < J; ++i) {
           T acc = T(0);
-          for (int64_t j = 0; j < K; ++j) acc += W[i * K + j] * (scale[j] * T(proj[b * K + j]));
+          for (int64_t j = 0; j < K; ++j) acc += W[i * K + j] * (scale[j] * proj[b * K + j]);
           yb[i] = acc;
         }
       }
