@@ -19,6 +19,9 @@ if [ ! -f "$STAMP" ] || [ "$(cat "$STAMP")" != "$WANT" ]; then
     "$VENV/bin/python" -m pip install --quiet "torch==2.13.0" -e "$ROOT[experiments,torchrl,dev,docs]"
     echo "$WANT" > "$STAMP"
 fi
+# The layers' fast path is C++ built on first use (torch_incsfa/_native.py): it needs a
+# compiler; without one everything still works on the (much slower) PyTorch path.
+command -v c++ >/dev/null 2>&1 || echo "[env] no C++ compiler: torch_incsfa falls back to PyTorch"
 # shellcheck disable=SC1091
 source "$VENV/bin/activate"
 cd "$ROOT"

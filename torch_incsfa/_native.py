@@ -26,6 +26,7 @@ from __future__ import annotations
 import hashlib
 import logging
 import os
+import shutil
 import threading
 import warnings
 from pathlib import Path
@@ -64,13 +65,29 @@ def _cpu_tag() -> str:
     return hashlib.sha1(flags.encode()).hexdigest()[:8]
 
 
+def _ninja_on_path() -> None:
+    # cpp_extension runs `ninja` from PATH; the pip package's binary is not on it when
+    # the virtualenv's python is called without activating the environment.
+    if shutil.which("ninja") is None:
+        try:
+            import ninja
+
+            os.environ["PATH"] = ninja.BIN_DIR + os.pathsep + os.environ.get("PATH", "")
+        except ImportError:
+            pass
+
+
 def _build() -> ModuleType:
     from torch.utils import cpp_extension
 
+    _ninja_on_path()
     # -fno-math-errno: sqrt may not touch errno, so loops around it still vectorise;
     # -ffp-contract=fast: fused multiply-adds (one rounding instead of two).
     base = ["-O3", "-fopenmp-simd", "-ffp-contract=fast", "-fno-math-errno"]
-    attempts = [(f"native_{_cpu_tag()}", [*base, "-march=native"]), ("portable", base)]
+    # 512-bit vectors where the CPU has them (GCC's default tuning stops at 256): the
+    # fused component pass is ~20% faster; elsewhere the option does nothing.
+    native = [*base, "-march=native", "-mprefer-vector-width=512"]
+    attempts = [(f"native_{_cpu_tag()}", native), ("portable", base)]
     errors = []
     for kind, flags in attempts:
         try:
