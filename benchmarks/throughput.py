@@ -112,27 +112,35 @@ def bench_paper(stream: torch.Tensor, env) -> dict:
     def batch():
         out["batch"] = reference.batch_sfa(stream, 8, whitening_dim=40)
 
-    timings = time_alternately({"IncSFA (native)": incsfa, "batch SFA": batch}, repeats=2)
+    threads = torch.get_num_threads()
+
+    def batch_one_thread():
+        torch.set_num_threads(1)
+        try:
+            batch()
+        finally:
+            torch.set_num_threads(threads)
+
+    cases = {"IncSFA": incsfa, "batch": batch, "batch1": batch_one_thread}
+    timings = time_alternately(cases, repeats=3)
+    incsfa_s, batch_s, batch1_s = (timings[k].wall for k in cases)
+    pvf_incsfa, pvf_batch = _pvf(*out["incsfa"], env), _pvf(*out["batch"], env)
     rows = [
-        {
-            "what": "IncSFA, 40,000 sequential updates",
-            "seconds": timings["IncSFA (native)"].wall,
-            "pvf_first3": _pvf(*out["incsfa"], env),
-        },
-        {
-            "what": "batch SFA (covariance + 2 eigh)",
-            "seconds": timings["batch SFA"].wall,
-            "pvf_first3": _pvf(*out["batch"], env),
-        },
+        {"what": "IncSFA, 40,000 sequential updates", "seconds": incsfa_s, "pvf": pvf_incsfa},
+        {"what": f"batch SFA, {threads} threads", "seconds": batch_s, "pvf": pvf_batch},
+        {"what": "batch SFA, 1 thread (as IncSFA)", "seconds": batch1_s, "pvf": pvf_batch},
     ]
-    print(table(rows, ["what", "seconds", "pvf_first3"]), "\n")
+    print(table(rows, ["what", "seconds", "pvf"]), "(covariance + 2 eigh; pvf: first 3)\n")
     return {
         "steps": len(stream),
-        "incsfa_seconds": timings["IncSFA (native)"].wall,
-        "batch_sfa_seconds": timings["batch SFA"].wall,
-        "incsfa_over_batch_time": timings["IncSFA (native)"].wall / timings["batch SFA"].wall,
-        "incsfa_pvf_first3": rows[0]["pvf_first3"],
-        "batch_pvf_first3": rows[1]["pvf_first3"],
+        "incsfa_seconds": incsfa_s,
+        "batch_sfa_seconds": batch_s,
+        "batch_sfa_threads": threads,
+        "batch_sfa_one_thread_seconds": batch1_s,
+        "incsfa_over_batch_time": incsfa_s / batch_s,
+        "incsfa_over_batch_one_thread_time": incsfa_s / batch1_s,
+        "incsfa_pvf_first3": pvf_incsfa,
+        "batch_pvf_first3": pvf_batch,
     }
 
 
