@@ -209,9 +209,10 @@ def test_update_equals_training_forward_for_streams(backend) -> None:
     _assert_states_close(trained, updated, rtol=0, atol=0)
 
 
-def test_changing_the_number_of_streams_starts_new_episodes() -> None:
+@pytest.mark.parametrize("backend", ["torch", pytest.param("native", marks=needs_native)])
+def test_changing_the_number_of_streams_starts_new_episodes(backend) -> None:
     x = _streams()
-    sfa = _make("torch")
+    sfa = _make(backend)
     sfa(x[:, :50])
     assert sfa.n_streams == STREAMS and sfa.has_previous.tolist() == [True] * STREAMS
     n = int(sfa.n_derivatives)
@@ -222,14 +223,15 @@ def test_changing_the_number_of_streams_starts_new_episodes() -> None:
     assert int(sfa.n_derivatives) == n + 9 + 9
 
 
-def test_stream_state_round_trips_through_a_checkpoint(tmp_path) -> None:
+@pytest.mark.parametrize("backend", ["torch", pytest.param("native", marks=needs_native)])
+def test_stream_state_round_trips_through_a_checkpoint(tmp_path, backend) -> None:
     x, starts = _streams(), _starts()
-    straight = _make("torch")
+    straight = _make(backend)
     straight(x, starts)
-    first = _make("torch")
+    first = _make(backend)
     first(x[:, :80], starts[:, :80])
     torch.save(first.state_dict(), tmp_path / "sfa.pt")
-    resumed = _make("torch")  # a fresh layer has the single-stream buffers
+    resumed = _make(backend)  # a fresh layer has the single-stream buffers
     resumed.load_state_dict(torch.load(tmp_path / "sfa.pt", weights_only=True))
     assert resumed.n_streams == STREAMS
     resumed(x[:, 80:], starts[:, 80:])

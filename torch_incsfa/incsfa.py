@@ -343,7 +343,7 @@ class IncSFA(StatefulLayer):
             1e-3,  # ccipca_update's default init_tolerance
             1.0,
             float(every or 0),
-            self.eps,
+            self.whitening.eps,  # what CCIPCA.whitening_scale floors the eigenvalues with
             float(self.gamma or 0.0),
             self.gamma_margin,
             float(self.lr_half_life or 0.0),

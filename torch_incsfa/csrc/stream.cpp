@@ -116,7 +116,11 @@ inline T sumsq(const T* __restrict v, int64_t n) {
 // deflation r -= beta v_j', accumulating what the next step needs: r . v_{j+1}, |r|^2,
 // |v_j'|^2, v_j' . u and v_j' . d. All coefficients are known before the pass (see
 // ccipca_sample), so the vector is read and written once.
-template <typename T, bool kWithU, bool kWithD>
+//
+// Always the same code, whether or not the caller needs v_j' . u and v_j' . d: two
+// instantiations may be vectorised (and their multiply-adds fused) differently, and
+// update() must leave exactly the state forward() leaves.
+template <typename T>
 inline void component_pass(T* __restrict v, T* __restrict r, const T* __restrict next,
                            const T* __restrict u, const T* __restrict d, int64_t I, T w_old,
                            T coef, T beta, T* __restrict sums) {
@@ -132,8 +136,8 @@ inline void component_pass(T* __restrict v, T* __restrict r, const T* __restrict
       a_[l] += ri * next[i + l];
       rr_[l] += ri * ri;
       nn_[l] += vi * vi;
-      if constexpr (kWithU) pu_[l] += vi * u[i + l];
-      if constexpr (kWithD) pd_[l] += vi * d[i + l];
+      pu_[l] += vi * u[i + l];
+      pd_[l] += vi * d[i + l];
     }
   }
   T a = T(0), rr = T(0), nn = T(0), pu = T(0), pd = T(0);
@@ -145,8 +149,8 @@ inline void component_pass(T* __restrict v, T* __restrict r, const T* __restrict
     a += ri * next[i];
     rr += ri * ri;
     nn += vi * vi;
-    if constexpr (kWithU) pu += vi * u[i];
-    if constexpr (kWithD) pd += vi * d[i];
+    pu += vi * u[i];
+    pd += vi * d[i];
   }
   for (int l = 0; l < L; ++l) {
     a += a_[l];
@@ -208,15 +212,7 @@ void ccipca_sample(T* __restrict V, int64_t* __restrict counts, T* __restrict no
     // After the last component the residual is not needed: `next` may be anything.
     const T* next = (j + 1 < K) ? V + (j + 1) * I : v;
     T sums[5];
-    if (proj != nullptr && d != nullptr) {
-      component_pass<T, true, true>(v, r, next, u, d, I, w_old, coef, beta, sums);
-    } else if (proj != nullptr) {
-      component_pass<T, true, false>(v, r, next, u, d, I, w_old, coef, beta, sums);
-    } else if (d != nullptr) {
-      component_pass<T, false, true>(v, r, next, u, d, I, w_old, coef, beta, sums);
-    } else {
-      component_pass<T, false, false>(v, r, next, u, d, I, w_old, coef, beta, sums);
-    }
+    component_pass(v, r, next, u, d != nullptr ? d : u, I, w_old, coef, beta, sums);
     a = sums[0];
     rr = sums[1];
     if (proj != nullptr) proj[j] = sums[2];
