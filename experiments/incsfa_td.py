@@ -418,29 +418,8 @@ class IncSFATD:
     # --- driver ------------------------------------------------------------------------------
     def run(self, *, resume: bool = False, progress: bool = True, tensorboard: bool = True) -> dict:
         cfg = self.config
-        self.out.mkdir(parents=True, exist_ok=True)
-        if resume:
-            self.restore()
-        total = cfg.explore_steps + len(cfg.places) * (cfg.value_steps + cfg.exploit_steps)
-        self.progress = None
-        if progress:
-            from tqdm import tqdm
-
-            self.progress = tqdm(
-                total=total,
-                initial=self.total_steps,
-                unit="step",
-                dynamic_ncols=True,
-                mininterval=0.5 if sys.stderr.isatty() else 10.0,
-                desc="IncSFA-TD",
-            )
-        if tensorboard:
-            from torch.utils.tensorboard import SummaryWriter
-
-            self.writer = SummaryWriter(
-                str(self.out / "tensorboard"), purge_step=self.total_steps or None
-            )
-        self._started = time.perf_counter()
+        # The handlers go in first, so that a signal from here on (even during the slow
+        # tensorboard import) ends in a checkpoint rather than a KeyboardInterrupt.
         previous = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
 
         def request_stop(signum, frame):
@@ -448,7 +427,31 @@ class IncSFATD:
 
         for s in previous:
             signal.signal(s, request_stop)
+        self.progress = None
+        self._started = time.perf_counter()
         try:
+            self.out.mkdir(parents=True, exist_ok=True)
+            if resume:
+                self.restore()
+            total = cfg.explore_steps + len(cfg.places) * (cfg.value_steps + cfg.exploit_steps)
+            if progress:
+                from tqdm import tqdm
+
+                self.progress = tqdm(
+                    total=total,
+                    initial=self.total_steps,
+                    unit="step",
+                    dynamic_ncols=True,
+                    mininterval=0.5 if sys.stderr.isatty() else 10.0,
+                    desc="IncSFA-TD",
+                )
+            if tensorboard:
+                from torch.utils.tensorboard import SummaryWriter
+
+                self.writer = SummaryWriter(
+                    str(self.out / "tensorboard"), purge_step=self.total_steps or None
+                )
+            self._started = time.perf_counter()
             if self.stage == "explore":
                 self._explore()
                 self.checkpoint()

@@ -119,7 +119,7 @@ def test_ctrl_c_then_resume_gives_the_uninterrupted_results(tmp_path: Path) -> N
     import time
 
     longer = [*TINY]
-    longer[1] = "2500"  # explore long enough to be interrupted mid-phase
+    longer[1] = "20000"  # explore long enough to be interrupted mid-phase (native path: ~4 s)
     straight, broken = tmp_path / "straight", tmp_path / "broken"
     assert _run(["--out", str(straight), *longer]) == 0
 
