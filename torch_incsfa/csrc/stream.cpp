@@ -75,25 +75,20 @@ inline void amnesic_weights(T n, const Amnesia<T>& a, T* w_old, T* w_new) {
   *w_new = (T(1) + ell) / n;
 }
 
-// Four vectors of partial sums: a single accumulator would wait on the FMA latency
-// (and GCC leaves some inlined `omp simd` reductions scalar).
-template <typename T>
-inline T dot(const T* __restrict a, const T* __restrict b, int64_t n) {
-  constexpr int kLanes = 128 / int(sizeof(T));  // 4 x 256-bit registers
-  T acc[kLanes] = {};
-  int64_t i = 0;
-  for (; i + kLanes <= n; i += kLanes) {
-    for (int l = 0; l < kLanes; ++l) acc[l] += a[i + l] * b[i + l];
-  }
-  T s = T(0);
-  for (; i < n; ++i) s += a[i] * b[i];
-  for (int l = 0; l < kLanes; ++l) s += acc[l];
-  return s;
-}
-
 // Partial sums per lane in the component pass and in sumsq: 64 bytes of each.
 template <typename T>
 constexpr int kPassLanes = 64 / int(sizeof(T));
+
+// The lanes of a partial sum added pairwise (a fixed tree the compiler turns into a
+// few vector shuffles), then the tail: a chain of L scalar additions per reduction
+// would cost more than the vector loop itself at I ~ 1,000.
+template <typename T, int L>
+inline T lane_sum(T (&acc)[L], T tail) {
+  for (int width = L / 2; width > 0; width /= 2) {
+    for (int l = 0; l < width; ++l) acc[l] += acc[l + width];
+  }
+  return acc[0] + tail;
+}
 
 // |v|^2 with exactly the arithmetic of the `nn` sum in component_pass (same lanes,
 // same order): the norm a chunk starts from is bit-identical to the one a longer call
@@ -108,19 +103,33 @@ inline T sumsq(const T* __restrict v, int64_t n) {
   }
   T s = T(0);
   for (; i < n; ++i) s += v[i] * v[i];
-  for (int l = 0; l < L; ++l) s += acc[l];
-  return s;
+  return lane_sum(acc, s);
+}
+
+// a . b: one vector of partial sums (short vectors, K ~ 40, are the common case here).
+template <typename T>
+inline T dot(const T* __restrict a, const T* __restrict b, int64_t n) {
+  constexpr int L = kPassLanes<T>;
+  T acc[L] = {};
+  int64_t i = 0;
+  for (; i + L <= n; i += L) {
+    for (int l = 0; l < L; ++l) acc[l] += a[i + l] * b[i + l];
+  }
+  T s = T(0);
+  for (; i < n; ++i) s += a[i] * b[i];
+  return lane_sum(acc, s);
 }
 
 // The one pass over component j of a CCIPCA step: v_j' = w_old v_j + coef r, then the
 // deflation r -= beta v_j', accumulating what the next step needs: r . v_{j+1}, |r|^2,
-// |v_j'|^2, v_j' . u and v_j' . d. All coefficients are known before the pass (see
-// ccipca_sample), so the vector is read and written once.
+// |v_j'|^2, and where asked v_j' . u (kProj: the output) and v_j' . d (kDeriv: the
+// whitened derivative). All coefficients are known before the pass (see ccipca_sample),
+// so the vector is read and written once.
 //
-// Always the same code, whether or not the caller needs v_j' . u and v_j' . d: two
-// instantiations may be vectorised (and their multiply-adds fused) differently, and
-// update() must leave exactly the state forward() leaves.
-template <typename T>
+// The instantiations differ only in sums that feed nothing else: v_j', r and the three
+// common sums are the same expressions in all four (tests check that update() leaves
+// exactly the state forward() leaves).
+template <typename T, bool kProj, bool kDeriv>
 inline void component_pass(T* __restrict v, T* __restrict r, const T* __restrict next,
                            const T* __restrict u, const T* __restrict d, int64_t I, T w_old,
                            T coef, T beta, T* __restrict sums) {
@@ -136,8 +145,8 @@ inline void component_pass(T* __restrict v, T* __restrict r, const T* __restrict
       a_[l] += ri * next[i + l];
       rr_[l] += ri * ri;
       nn_[l] += vi * vi;
-      pu_[l] += vi * u[i + l];
-      pd_[l] += vi * d[i + l];
+      if constexpr (kProj) pu_[l] += vi * u[i + l];
+      if constexpr (kDeriv) pd_[l] += vi * d[i + l];
     }
   }
   T a = T(0), rr = T(0), nn = T(0), pu = T(0), pd = T(0);
@@ -149,21 +158,14 @@ inline void component_pass(T* __restrict v, T* __restrict r, const T* __restrict
     a += ri * next[i];
     rr += ri * ri;
     nn += vi * vi;
-    pu += vi * u[i];
-    pd += vi * d[i];
+    if constexpr (kProj) pu += vi * u[i];
+    if constexpr (kDeriv) pd += vi * d[i];
   }
-  for (int l = 0; l < L; ++l) {
-    a += a_[l];
-    rr += rr_[l];
-    nn += nn_[l];
-    pu += pu_[l];
-    pd += pd_[l];
-  }
-  sums[0] = a;
-  sums[1] = rr;
-  sums[2] = pu;
-  sums[3] = pd;
-  sums[4] = nn;
+  sums[0] = lane_sum(a_, a);
+  sums[1] = lane_sum(rr_, rr);
+  sums[2] = kProj ? lane_sum(pu_, pu) : T(0);
+  sums[3] = kDeriv ? lane_sum(pd_, pd) : T(0);
+  sums[4] = lane_sum(nn_, nn);
 }
 
 // One CCIPCA step (ccipca.ccipca_update, both of its paths) on the centred sample u.
@@ -179,15 +181,15 @@ inline void component_pass(T* __restrict v, T* __restrict r, const T* __restrict
 // cancellation), so that the deflation coefficient beta = (r . v_j') / |v_j'|^2 is
 // known before the pass and update + deflation fuse into one sweep.
 template <typename T>
-void ccipca_sample(T* __restrict V, int64_t* __restrict counts, T* __restrict norms, int64_t K,
-                   int64_t I, const T* __restrict u, T* __restrict r, T rr, T a,
+void ccipca_sample(T* __restrict V, int64_t ld, int64_t* __restrict counts,
+                   T* __restrict norms, int64_t K, int64_t I, const T* __restrict u, T* __restrict r, T rr, T a,
                    const Amnesia<T>& am, T init_tolerance, const T* __restrict d,
                    T* __restrict dproj, T* __restrict proj) {
   const T tiny = T(kTiny);
   // A component starts only on a residual carrying a new direction (ccipca_update).
   const T floor = init_tolerance * init_tolerance * rr;
   for (int64_t j = 0; j < K; ++j) {
-    T* __restrict v = V + j * I;
+    T* __restrict v = V + j * ld;
     const T norm = norms[j];
     T w_old = T(1), coef = T(0), nn, rv;
     if (counts[j] > 0) {
@@ -210,9 +212,17 @@ void ccipca_sample(T* __restrict V, int64_t* __restrict counts, T* __restrict no
     const T clamped = std::max(std::sqrt(nn), tiny);
     const T beta = (rv / clamped) / clamped;
     // After the last component the residual is not needed: `next` may be anything.
-    const T* next = (j + 1 < K) ? V + (j + 1) * I : v;
+    const T* next = (j + 1 < K) ? V + (j + 1) * ld : v;
     T sums[5];
-    component_pass(v, r, next, u, d != nullptr ? d : u, I, w_old, coef, beta, sums);
+    if (proj != nullptr && d != nullptr) {
+      component_pass<T, true, true>(v, r, next, u, d, I, w_old, coef, beta, sums);
+    } else if (proj != nullptr) {
+      component_pass<T, true, false>(v, r, next, u, d, I, w_old, coef, beta, sums);
+    } else if (d != nullptr) {
+      component_pass<T, false, true>(v, r, next, u, d, I, w_old, coef, beta, sums);
+    } else {
+      component_pass<T, false, false>(v, r, next, u, d, I, w_old, coef, beta, sums);
+    }
     a = sums[0];
     rr = sums[1];
     if (proj != nullptr) proj[j] = sums[2];
@@ -308,38 +318,59 @@ void orthonormalize_rows(T* __restrict V, int64_t K, int64_t I, int64_t ld,
     gram_schmidt_rows(V, K, I, ld, units, coef);
     return;
   }
-  // Row j of Q = (v_j / |v_j| - sum_{i<j} L_ji q_i) / L_jj, in place and in column
-  // blocks that stay in cache; finally every row gets its length back.
-  constexpr int64_t kBlock = 512;
-  std::vector<T> scale_in(K), lij(size_t(K * K)), inv_diag(K);
+  // Row j of Q = (v_j / |v_j| - sum_{i<j} L_ji q_i) / L_jj, then every row gets its
+  // length back. Column blocks of one vector width: the block's unit rows stay in a
+  // (K, kLanes) tile in L1, so V is read and written once and the K^2/2 multiply-adds
+  // of the block never touch memory beyond the tile.
+  constexpr int kLanes = kPassLanes<T>;
+  std::vector<T> scale_in(K), lij(size_t(K * K)), inv_diag(K), len(K);
   for (int64_t j = 0; j < K; ++j) {
     scale_in[j] = T(1.0 / std::max(length[j], kTiny));
     inv_diag[j] = T(1.0 / L[j * K + j]);
+    len[j] = T(length[j]);
     for (int64_t i = 0; i < j; ++i) lij[j * K + i] = T(L[j * K + i]);
   }
-  for (int64_t start = 0; start < I; start += kBlock) {
-    const int64_t width = std::min(kBlock, I - start);
-    for (int64_t j = 0; j < K; ++j) {
-      T* __restrict q = V + j * ld + start;
-      const T s_in = scale_in[j];
-#pragma omp simd
-      for (int64_t k = 0; k < width; ++k) q[k] *= s_in;
-      for (int64_t i = 0; i < j; ++i) {
-        const T* __restrict qi = V + i * ld + start;
-        const T c = lij[j * K + i];
-#pragma omp simd
-        for (int64_t k = 0; k < width; ++k) q[k] -= c * qi[k];
-      }
-      const T s_out = inv_diag[j];
-#pragma omp simd
-      for (int64_t k = 0; k < width; ++k) q[k] *= s_out;
+  // One 64-byte vector of T (GCC vector extension; unaligned loads and stores). Four
+  // column blocks at a time: their chains of K^2/2 dependent multiply-adds interleave
+  // (one chain alone would wait on the FMA latency at every step).
+  typedef T Vec __attribute__((vector_size(64), aligned(sizeof(T))));
+  static_assert(sizeof(Vec) == kLanes * sizeof(T));
+  constexpr int64_t kBlocks = 4;
+  std::vector<T> tile_storage(size_t(K * kBlocks * kLanes));
+  Vec* __restrict tile = reinterpret_cast<Vec*>(tile_storage.data());  // the unit rows
+  for (int64_t start = 0; start < I; start += kBlocks * kLanes) {
+    int64_t width[kBlocks];
+    for (int64_t b = 0; b < kBlocks; ++b) {
+      width[b] = std::clamp<int64_t>(I - start - b * kLanes, 0, kLanes);
     }
-  }
-  for (int64_t j = 0; j < K; ++j) {
-    T* __restrict q = V + j * ld;
-    const T len = T(length[j]);
-#pragma omp simd
-    for (int64_t k = 0; k < I; ++k) q[k] *= len;
+    for (int64_t j = 0; j < K; ++j) {
+      T* __restrict row = V + j * ld + start;
+      Vec acc[kBlocks];
+      for (int64_t b = 0; b < kBlocks; ++b) {
+        if (width[b] == kLanes) {
+          acc[b] = *reinterpret_cast<const Vec*>(row + b * kLanes);
+        } else {
+          acc[b] = Vec{};
+          for (int64_t l = 0; l < width[b]; ++l) acc[b][l] = row[b * kLanes + l];
+        }
+        acc[b] *= scale_in[j];
+      }
+      const T* __restrict c = lij.data() + j * K;
+      for (int64_t i = 0; i < j; ++i) {
+        const Vec* __restrict t = tile + i * kBlocks;
+        for (int64_t b = 0; b < kBlocks; ++b) acc[b] -= c[i] * t[b];
+      }
+      for (int64_t b = 0; b < kBlocks; ++b) {
+        acc[b] *= inv_diag[j];
+        tile[j * kBlocks + b] = acc[b];
+        const Vec out = acc[b] * len[j];
+        if (width[b] == kLanes) {
+          *reinterpret_cast<Vec*>(row + b * kLanes) = out;
+        } else {
+          for (int64_t l = 0; l < width[b]; ++l) row[b * kLanes + l] = out[l];
+        }
+      }
+    }
   }
 }
 
@@ -350,10 +381,11 @@ void row_norms(const T* V, int64_t K, int64_t I, T* norms, int64_t ld = -1) {
 }
 
 template <typename T>
-void projections(const T* V, int64_t K, int64_t I, const T* u, const T* d, T* proj, T* dproj) {
+void projections(const T* V, int64_t ld, int64_t K, int64_t I, const T* u, const T* d, T* proj,
+                 T* dproj) {
   for (int64_t j = 0; j < K; ++j) {
-    if (proj != nullptr) proj[j] = dot(V + j * I, u, I);
-    if (d != nullptr) dproj[j] = dot(V + j * I, d, I);
+    if (proj != nullptr) proj[j] = dot(V + j * ld, u, I);
+    if (d != nullptr) dproj[j] = dot(V + j * ld, d, I);
   }
 }
 
@@ -444,6 +476,28 @@ void prepare_sample(const T* __restrict sample, T* __restrict mean, bool center,
   *a_out = a;
 }
 
+// The single-stream loops work on a copy of the (K, I) vectors whose rows are padded to
+// whole 64-byte lines, on torch's 64-byte-aligned allocation, and on aligned (I,)
+// vectors: with I = 900 floats a row is 3,600 bytes, so in the buffer itself most vector
+// loads and stores of every row after the first would split two cache lines. The copy
+// is O(K I) once per call; the reductions sum the same elements in the same lanes, so
+// the padding changes no result of the passes.
+template <typename T>
+struct AlignedRows {
+  at::Tensor storage;
+  T* data;
+  int64_t ld;
+  AlignedRows(const T* src, int64_t rows, int64_t cols, const at::TensorOptions& options)
+      : ld((cols + 15) / 16 * 16) {
+    storage = at::zeros({std::max<int64_t>(rows, 1), ld}, options);
+    data = storage.data_ptr<T>();
+    for (int64_t j = 0; j < rows; ++j) std::copy(src + j * cols, src + (j + 1) * cols, data + j * ld);
+  }
+  void store(T* dst, int64_t rows, int64_t cols) const {
+    for (int64_t j = 0; j < rows; ++j) std::copy(data + j * ld, data + j * ld + cols, dst + j * cols);
+  }
+};
+
 // ------------------------------------------------------------------------------------
 // CCIPCA layer: the loop of CCIPCA._learn. Writes, for every sample, the projections of
 // the centred sample on the unnormalised vectors and their norms (the Python side sorts
@@ -457,29 +511,32 @@ void ccipca_loop_impl(const at::Tensor& x, at::Tensor& mean, at::Tensor& vectors
   const Amnesia<T> am = amnesia_of<T>(h);
   const T* xs = x.data_ptr<T>();
   T* m = mean.data_ptr<T>();
-  T* V = vectors.data_ptr<T>();
+  AlignedRows<T> rows(vectors.data_ptr<T>(), K, I, x.options());
+  T* V = rows.data;
+  const int64_t ld = rows.ld;
   int64_t* cnt = counts.data_ptr<int64_t>();
   int64_t n = n_samples.item<int64_t>();
   const bool collect = out_proj.defined() && out_proj.numel() > 0;
-  std::vector<T> norms(K), u(I), r(I), proj(K), units(h.orthonormalize_every > 0 ? K * I : 0),
-      coef(K);
-  row_norms(V, K, I, norms.data());
+  at::Tensor work = at::empty({2, ld}, x.options());
+  T* u = work.data_ptr<T>();
+  T* r = u + ld;
+  std::vector<T> norms(K), proj(K), units(h.orthonormalize_every > 0 ? K * I : 0), coef(K);
+  row_norms(V, K, I, norms.data(), ld);
   for (int64_t t = 0; t < steps; ++t) {
     const T* sample = xs + t * I;
     n += 1;
     T rr, a;
-    prepare_sample(sample, m, h.center, n, am, I, V, static_cast<const T*>(nullptr), u.data(),
-                   r.data(), static_cast<T*>(nullptr), &rr, &a);
+    prepare_sample(sample, m, h.center, n, am, I, V, static_cast<const T*>(nullptr), u, r,
+                   static_cast<T*>(nullptr), &rr, &a);
     T* pj = collect ? proj.data() : nullptr;
-    ccipca_sample(V, cnt, norms.data(), K, I, u.data(), r.data(), rr, a, am,
-                  T(h.init_tolerance), static_cast<const T*>(nullptr), static_cast<T*>(nullptr),
-                  pj);
+    ccipca_sample(V, ld, cnt, norms.data(), K, I, u, r, rr, a, am, T(h.init_tolerance),
+                  static_cast<const T*>(nullptr), static_cast<T*>(nullptr), pj);
     if (h.orthonormalize_every > 0 && n % h.orthonormalize_every == 0 &&
         *std::min_element(cnt, cnt + K) > 0) {
-      orthonormalize_rows(V, K, I, I, units.data(), coef.data());
-      row_norms(V, K, I, norms.data());
+      orthonormalize_rows(V, K, I, ld, units.data(), coef.data());
+      row_norms(V, K, I, norms.data(), ld);
       if (collect) {
-        projections(V, K, I, u.data(), static_cast<const T*>(nullptr), proj.data(),
+        projections(V, ld, K, I, u, static_cast<const T*>(nullptr), proj.data(),
                     static_cast<T*>(nullptr));
       }
     }
@@ -490,6 +547,7 @@ void ccipca_loop_impl(const at::Tensor& x, at::Tensor& mean, at::Tensor& vectors
       std::copy(norms.begin(), norms.end(), on);
     }
   }
+  rows.store(vectors.data_ptr<T>(), K, I);
   n_samples.fill_(n);
 }
 
@@ -527,7 +585,9 @@ void incsfa_loop_impl(const at::Tensor& x, const at::Tensor& is_init, IncSFAStat
   const bool* starts = is_init.defined() && is_init.numel() > 0 ? is_init.data_ptr<bool>()
                                                                  : nullptr;
   T* m = s.mean.data_ptr<T>();
-  T* V = s.vectors.data_ptr<T>();
+  AlignedRows<T> rows(s.vectors.data_ptr<T>(), K, I, x.options());
+  T* V = rows.data;
+  const int64_t ld = rows.ld;
   int64_t* cnt = s.counts.data_ptr<int64_t>();
   T* dv = s.d_vectors.data_ptr<T>();
   int64_t* dcnt = s.d_counts.data_ptr<int64_t>();
@@ -541,25 +601,29 @@ void incsfa_loop_impl(const at::Tensor& x, const at::Tensor& is_init, IncSFAStat
   bool has_previous = s.has_previous.item<bool>();
   const bool collect = out.defined() && out.numel() > 0;
 
-  std::vector<T> norms(K), u(I), r(I), d(I), proj(K), dproj(K), scale(K), dz(K), dr(K),
-      lr(J), scratch(J * K + J), units(h.orthonormalize_every > 0 ? K * I : 0), coef(K);
+  at::Tensor work = at::empty({3, ld}, x.options());
+  T* u = work.data_ptr<T>();
+  T* r = u + ld;
+  T* d = r + ld;
+  std::vector<T> norms(K), proj(K), dproj(K), scale(K), dz(K), dr(K), lr(J),
+      scratch(J * K + J), units(h.orthonormalize_every > 0 ? K * I : 0), coef(K);
   T dnorm = std::sqrt(dot(dv, dv, K));
-  row_norms(V, K, I, norms.data());
+  row_norms(V, K, I, norms.data(), ld);
   for (int64_t t = 0; t < steps; ++t) {
     const T* sample = xs + t * I;
     n += 1;
     const bool learns = has_previous && !(starts != nullptr && starts[t]);
-    T* dptr = learns ? d.data() : nullptr;
+    T* dptr = learns ? d : nullptr;
     T rr, a;
-    prepare_sample(sample, m, h.center, n, am, I, V, prev, u.data(), r.data(), dptr, &rr, &a);
+    prepare_sample(sample, m, h.center, n, am, I, V, prev, u, r, dptr, &rr, &a);
     T* pj = collect ? proj.data() : nullptr;
-    ccipca_sample(V, cnt, norms.data(), K, I, u.data(), r.data(), rr, a, am, tol, dptr,
-                  dproj.data(), pj);
+    ccipca_sample(V, ld, cnt, norms.data(), K, I, u, r, rr, a, am, tol, dptr, dproj.data(),
+                  pj);
     if (h.orthonormalize_every > 0 && n % h.orthonormalize_every == 0 &&
         *std::min_element(cnt, cnt + K) > 0) {
-      orthonormalize_rows(V, K, I, I, units.data(), coef.data());
-      row_norms(V, K, I, norms.data());
-      projections(V, K, I, u.data(), dptr, pj, dproj.data());
+      orthonormalize_rows(V, K, I, ld, units.data(), coef.data());
+      row_norms(V, K, I, norms.data(), ld);
+      projections(V, ld, K, I, u, dptr, pj, dproj.data());
     }
     // CCIPCA.whitening_scale: S u = scale * (V u) without forming S.
     for (int64_t j = 0; j < K; ++j) {
@@ -569,7 +633,7 @@ void incsfa_loop_impl(const at::Tensor& x, const at::Tensor& is_init, IncSFAStat
       for (int64_t j = 0; j < K; ++j) dz[j] = scale[j] * dproj[j];
       // derivative_pca: one uncentred component on dz (its running mean stays zero).
       std::copy(dz.begin(), dz.end(), dr.begin());
-      ccipca_sample(dv, dcnt, &dnorm, int64_t(1), K, dz.data(), dr.data(),
+      ccipca_sample(dv, K, dcnt, &dnorm, int64_t(1), K, dz.data(), dr.data(),
                     dot(dz.data(), dz.data(), K), dot(dz.data(), dv, K), am, tol,
                     static_cast<const T*>(nullptr), static_cast<T*>(nullptr),
                     static_cast<T*>(nullptr));
@@ -605,6 +669,7 @@ void incsfa_loop_impl(const at::Tensor& x, const at::Tensor& is_init, IncSFAStat
       }
     }
   }
+  rows.store(s.vectors.data_ptr<T>(), K, I);
   s.n_samples.fill_(n);
   s.d_n_samples.fill_(dn);
   s.n_derivatives.fill_(nder);
