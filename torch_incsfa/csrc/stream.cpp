@@ -170,7 +170,7 @@ inline void component_pass(T* __restrict v, T* __restrict r, const T* __restrict
 
 // One CCIPCA step (ccipca.ccipca_update, both of its paths) on the centred sample u.
 //
-// V (K, I) and counts (K) are updated in place; norms (K) holds |v_j| on entry and the
+// V (K rows, ld apart) and counts (K) are updated in place; norms (K) holds |v_j| on entry and the
 // new norms on exit (row_norms of the new V). r (I,) holds the residual: on entry the
 // centred sample u itself, with rr = |u|^2 and a = u . v_0 (computed by the caller in
 // its pass over the sample). proj[j] = v_j' . u (if proj) and dproj[j] = v_j' . d (if
@@ -182,19 +182,27 @@ inline void component_pass(T* __restrict v, T* __restrict r, const T* __restrict
 // known before the pass and update + deflation fuse into one sweep.
 template <typename T>
 void ccipca_sample(T* __restrict V, int64_t ld, int64_t* __restrict counts,
-                   T* __restrict norms, int64_t K, int64_t I, const T* __restrict u, T* __restrict r, T rr, T a,
+                   T* __restrict norms, int64_t K, int64_t I, const T* __restrict u,
+                   T* __restrict r, T rr, T a,
                    const Amnesia<T>& am, T init_tolerance, const T* __restrict d,
                    T* __restrict dproj, T* __restrict proj) {
   const T tiny = T(kTiny);
   // A component starts only on a residual carrying a new direction (ccipca_update).
   const T floor = init_tolerance * init_tolerance * rr;
+  // The components usually share one count: their amnesic weights are computed once.
+  int64_t weights_of = -1;
+  T cached_old = T(1), cached_new = T(0);
   for (int64_t j = 0; j < K; ++j) {
     T* __restrict v = V + j * ld;
     const T norm = norms[j];
     T w_old = T(1), coef = T(0), nn, rv;
     if (counts[j] > 0) {
-      T w_new;
-      amnesic_weights(T(counts[j] + 1), am, &w_old, &w_new);
+      if (counts[j] + 1 != weights_of) {
+        weights_of = counts[j] + 1;
+        amnesic_weights(T(weights_of), am, &cached_old, &cached_new);
+      }
+      w_old = cached_old;
+      const T w_new = cached_new;
       coef = w_new * (a / std::max(norm, tiny));
       nn = w_old * w_old * norm * norm + T(2) * w_old * coef * a + coef * coef * rr;
       rv = w_old * a + coef * rr;
@@ -480,8 +488,9 @@ void prepare_sample(const T* __restrict sample, T* __restrict mean, bool center,
 // whole 64-byte lines, on torch's 64-byte-aligned allocation, and on aligned (I,)
 // vectors: with I = 900 floats a row is 3,600 bytes, so in the buffer itself most vector
 // loads and stores of every row after the first would split two cache lines. The copy
-// is O(K I) once per call; the reductions sum the same elements in the same lanes, so
-// the padding changes no result of the passes.
+// is O(K I) once per call. The padding is zero in every vector the passes touch (and
+// stays zero: v' = w v + c r and r -= beta v' map zeros to zeros), so the passes run
+// over whole vectors, without a scalar tail, and sum the same values.
 template <typename T>
 struct AlignedRows {
   at::Tensor storage;
@@ -491,10 +500,14 @@ struct AlignedRows {
       : ld((cols + 15) / 16 * 16) {
     storage = at::zeros({std::max<int64_t>(rows, 1), ld}, options);
     data = storage.data_ptr<T>();
-    for (int64_t j = 0; j < rows; ++j) std::copy(src + j * cols, src + (j + 1) * cols, data + j * ld);
+    for (int64_t j = 0; j < rows; ++j) {
+      std::copy(src + j * cols, src + (j + 1) * cols, data + j * ld);
+    }
   }
   void store(T* dst, int64_t rows, int64_t cols) const {
-    for (int64_t j = 0; j < rows; ++j) std::copy(data + j * ld, data + j * ld + cols, dst + j * cols);
+    for (int64_t j = 0; j < rows; ++j) {
+      std::copy(data + j * ld, data + j * ld + cols, dst + j * cols);
+    }
   }
 };
 
@@ -517,11 +530,11 @@ void ccipca_loop_impl(const at::Tensor& x, at::Tensor& mean, at::Tensor& vectors
   int64_t* cnt = counts.data_ptr<int64_t>();
   int64_t n = n_samples.item<int64_t>();
   const bool collect = out_proj.defined() && out_proj.numel() > 0;
-  at::Tensor work = at::empty({2, ld}, x.options());
+  at::Tensor work = at::zeros({2, ld}, x.options());  // padding stays zero
   T* u = work.data_ptr<T>();
   T* r = u + ld;
   std::vector<T> norms(K), proj(K), units(h.orthonormalize_every > 0 ? K * I : 0), coef(K);
-  row_norms(V, K, I, norms.data(), ld);
+  row_norms(V, K, ld, norms.data(), ld);
   for (int64_t t = 0; t < steps; ++t) {
     const T* sample = xs + t * I;
     n += 1;
@@ -529,12 +542,12 @@ void ccipca_loop_impl(const at::Tensor& x, at::Tensor& mean, at::Tensor& vectors
     prepare_sample(sample, m, h.center, n, am, I, V, static_cast<const T*>(nullptr), u, r,
                    static_cast<T*>(nullptr), &rr, &a);
     T* pj = collect ? proj.data() : nullptr;
-    ccipca_sample(V, ld, cnt, norms.data(), K, I, u, r, rr, a, am, T(h.init_tolerance),
+    ccipca_sample(V, ld, cnt, norms.data(), K, ld, u, r, rr, a, am, T(h.init_tolerance),
                   static_cast<const T*>(nullptr), static_cast<T*>(nullptr), pj);
     if (h.orthonormalize_every > 0 && n % h.orthonormalize_every == 0 &&
         *std::min_element(cnt, cnt + K) > 0) {
       orthonormalize_rows(V, K, I, ld, units.data(), coef.data());
-      row_norms(V, K, I, norms.data(), ld);
+      row_norms(V, K, ld, norms.data(), ld);
       if (collect) {
         projections(V, ld, K, I, u, static_cast<const T*>(nullptr), proj.data(),
                     static_cast<T*>(nullptr));
@@ -601,14 +614,14 @@ void incsfa_loop_impl(const at::Tensor& x, const at::Tensor& is_init, IncSFAStat
   bool has_previous = s.has_previous.item<bool>();
   const bool collect = out.defined() && out.numel() > 0;
 
-  at::Tensor work = at::empty({3, ld}, x.options());
+  at::Tensor work = at::zeros({3, ld}, x.options());  // padding stays zero
   T* u = work.data_ptr<T>();
   T* r = u + ld;
   T* d = r + ld;
   std::vector<T> norms(K), proj(K), dproj(K), scale(K), dz(K), dr(K), lr(J),
       scratch(J * K + J), units(h.orthonormalize_every > 0 ? K * I : 0), coef(K);
   T dnorm = std::sqrt(dot(dv, dv, K));
-  row_norms(V, K, I, norms.data(), ld);
+  row_norms(V, K, ld, norms.data(), ld);
   for (int64_t t = 0; t < steps; ++t) {
     const T* sample = xs + t * I;
     n += 1;
@@ -617,12 +630,12 @@ void incsfa_loop_impl(const at::Tensor& x, const at::Tensor& is_init, IncSFAStat
     T rr, a;
     prepare_sample(sample, m, h.center, n, am, I, V, prev, u, r, dptr, &rr, &a);
     T* pj = collect ? proj.data() : nullptr;
-    ccipca_sample(V, ld, cnt, norms.data(), K, I, u, r, rr, a, am, tol, dptr, dproj.data(),
+    ccipca_sample(V, ld, cnt, norms.data(), K, ld, u, r, rr, a, am, tol, dptr, dproj.data(),
                   pj);
     if (h.orthonormalize_every > 0 && n % h.orthonormalize_every == 0 &&
         *std::min_element(cnt, cnt + K) > 0) {
       orthonormalize_rows(V, K, I, ld, units.data(), coef.data());
-      row_norms(V, K, I, norms.data(), ld);
+      row_norms(V, K, ld, norms.data(), ld);
       projections(V, ld, K, I, u, dptr, pj, dproj.data());
     }
     // CCIPCA.whitening_scale: S u = scale * (V u) without forming S.
