@@ -62,44 +62,19 @@ def plot_features(features: Tensor, env: VisualRoom, path: Path, k: int = 5) -> 
     plt.close(fig)
 
 
-def plot_embedding(features: Tensor, env: VisualRoom, path: Path, seed: int = 0) -> None:
-    """A trajectory embedded on the first three non-constant features, IncSFA and LEM."""
+def _plot_trajectory_embeddings(
+    panels: list[tuple[str, Tensor]], env: VisualRoom, path: Path, seed: int, title: str
+) -> None:
+    """One panel per ``(name, (cells, 2 or 3) values)``: a random-walk trajectory drawn on
+    the values of the cells it visits, every cell as a dot, the two landmark cells named."""
     import matplotlib.pyplot as plt
 
-    _, lem = pvfs(env, 3)
     cells = random_walk_cells(env, 600, seed)
-    incsfa = _align_signs(features[:, :3].double(), lem)
+    marks = {"UL": env.cell_index((0, 0)), "R": env.cell_index(INNER_ROOM[-1])}
+    dims = panels[0][1].shape[1]
     fig = plt.figure(figsize=(9, 4.4))
-    marks = {"UL": env.cell_index((0, 0)), "R": env.cell_index(INNER_ROOM[-1])}
-    for i, (name, values) in enumerate((("IncSFA", incsfa), ("LEM", lem))):
-        ax = fig.add_subplot(1, 2, i + 1, projection="3d")
-        path_values = values[cells]
-        ax.plot(*path_values.T.tolist(), lw=0.6, alpha=0.7)
-        ax.scatter(*values.T.tolist(), s=8, c="k")
-        for label, idx in marks.items():
-            ax.text(*values[idx].tolist(), label, fontsize=11, color="crimson")
-        ax.set_title(name)
-        ax.set_xticks([])
-        ax.set_yticks([])
-        ax.set_zticks([])
-    fig.suptitle("Embedding of a random-walk trajectory on the first three features", fontsize=10)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-
-
-def plot_code_embedding(codes: Tensor, env: VisualRoom, path: Path, seed: int = 0) -> None:
-    """The embedding figure for a 2-D code (the auto-encoder's bottleneck): a random-walk
-    trajectory on the code beside the same trajectory on the first two LEM PVFs."""
-    import matplotlib.pyplot as plt
-
-    _, lem = pvfs(env, 2)
-    cells = random_walk_cells(env, 600, seed)
-    marks = {"UL": env.cell_index((0, 0)), "R": env.cell_index(INNER_ROOM[-1])}
-    fig, axes = plt.subplots(1, 2, figsize=(9, 4.4))
-    for ax, (name, values) in zip(
-        axes, (("auto-encoder code", codes[:, :2].double()), ("LEM", lem)), strict=True
-    ):
+    for i, (name, values) in enumerate(panels):
+        ax = fig.add_subplot(1, len(panels), i + 1, projection="3d" if dims == 3 else None)
         ax.plot(*values[cells].T.tolist(), lw=0.6, alpha=0.7)
         ax.scatter(*values.T.tolist(), s=8, c="k")
         for label, idx in marks.items():
@@ -107,10 +82,29 @@ def plot_code_embedding(codes: Tensor, env: VisualRoom, path: Path, seed: int = 
         ax.set_title(name)
         ax.set_xticks([])
         ax.set_yticks([])
-    fig.suptitle("Embedding of a random-walk trajectory on a 2-D code", fontsize=10)
+        if dims == 3:
+            ax.set_zticks([])
+    fig.suptitle(title, fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
+
+
+def plot_embedding(features: Tensor, env: VisualRoom, path: Path, seed: int = 0) -> None:
+    """A trajectory embedded on the first three non-constant features, IncSFA and LEM."""
+    _, lem = pvfs(env, 3)
+    incsfa = _align_signs(features[:, :3].double(), lem)
+    title = "Embedding of a random-walk trajectory on the first three features"
+    _plot_trajectory_embeddings([("IncSFA", incsfa), ("LEM", lem)], env, path, seed, title)
+
+
+def plot_code_embedding(codes: Tensor, env: VisualRoom, path: Path, seed: int = 0) -> None:
+    """The embedding figure for a 2-D code (the auto-encoder's bottleneck): a random-walk
+    trajectory on the code beside the same trajectory on the first two LEM PVFs."""
+    _, lem = pvfs(env, 2)
+    panels = [("auto-encoder code", codes[:, :2].double()), ("LEM", lem)]
+    title = "Embedding of a random-walk trajectory on a 2-D code"
+    _plot_trajectory_embeddings(panels, env, path, seed, title)
 
 
 def moving_average(values: list[float], width: int) -> Tensor:
