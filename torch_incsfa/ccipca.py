@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import torch
 from torch import Tensor
 
-from . import _native
+from . import _native, distributed
 from ._layer import StatefulLayer
 from ._validation import check_finite, check_stream_input
 from .amnesic import Amnesia, amnesic_weights, as_amnesia
@@ -188,8 +190,30 @@ class CCIPCA(StatefulLayer):
         backend: ``"auto"`` (the compiled CPU loop when available, see
             :doc:`performance`), ``"native"`` or ``"torch"`` (per-sample
             :func:`ccipca_update`); both compute the same updates up to float rounding.
+        sync_every: data-parallel learning: after every this many samples learned
+            (whenever ``n_samples`` reaches a multiple of it, also inside a chunk)
+            merge the statistics over ``sync_group`` with :meth:`sync_`; ``None``
+            (default) never. A no-op unless :mod:`torch.distributed` is initialised
+            with more than one rank.
+        sync_group: the process group of those merges (``None``: the default group).
+            Not part of the state.
         device: device of the buffers.
         dtype: floating dtype of the statistics (half precision is kept in float32).
+
+    **Data-parallel learning** (:meth:`sync_`, ``sync_every``; see :doc:`distributed`).
+    Each rank learns from its own stream; a merge replaces every rank's statistics by
+    the same combination: the running mean is the ``n_samples``-weighted average (the
+    exact mean of the pooled data for plain averages), each vector :math:`v_j` the
+    ``counts[j]``-weighted average of the ranks' (sign-aligned) vectors, re-orthonormalised
+    in component order with the average of the ranks' norms as eigenvalue estimate (a
+    running average of :math:`(u^\\top \\hat v_j)\\, u` merges like the mean, up to the
+    ranks' small differences in :math:`\\hat v_j`), and the counters the per-rank mean,
+    rounded up: they count samples per rank, so the amnesic weights after a merge are
+    those of one stream of that length (with equal counts the merged mean is then the
+    amnesic mean of the rank-averaged stream). Every rank must call the same number of
+    merges: give every rank the same number of samples between merges, or a rank
+    waits in the collective (until the group's ``timeout``). An input rejected by the
+    checks raises on its rank before any update or collective.
 
     Shape:
         - Input: :math:`(I)` or :math:`(T, I)`, ``T`` consecutive samples, oldest first.
@@ -219,11 +243,17 @@ class CCIPCA(StatefulLayer):
         orthonormalize_every: int | None = None,
         eps: float = 1e-8,
         backend: str = "auto",
+        sync_every: int | None = None,
+        sync_group: Any = None,
         device: torch.device | str | None = None,
         dtype: torch.dtype | None = None,
     ) -> None:
         super().__init__()
         self.backend = _native.check_backend("CCIPCA", backend)
+        if sync_every is not None and sync_every < 1:
+            raise ValueError(f"CCIPCA: sync_every must be >= 1 or None, got {sync_every}")
+        self.sync_every = sync_every
+        self.sync_group = sync_group
         if in_features < 1 or n_components < 1:
             raise ValueError(
                 f"CCIPCA: in_features and n_components must be >= 1, got "
@@ -308,6 +338,28 @@ class CCIPCA(StatefulLayer):
         check_stream_input("CCIPCA", x, self.in_features, self._device)
         check_finite("CCIPCA", x)
         samples = x.reshape(-1, self.in_features).to(self._stats_dtype)
+        every = self.sync_every
+        if every is None or not distributed.is_active(self.sync_group):
+            return self._learn_samples(samples, collect)
+        outputs = []
+        for start, stop, sync in distributed.sync_segments(
+            int(self.n_samples), len(samples), every
+        ):
+            outputs.append(self._learn_samples(samples[start:stop], collect))
+            if sync:
+                self.sync_()
+        return torch.cat(outputs) if collect else None
+
+    @torch.no_grad()
+    def sync_(self, group: Any = None) -> CCIPCA:
+        """Merge the statistics with the other ranks of ``group`` (default: the layer's
+        ``sync_group``), in place; every rank of the group must call it. A no-op without
+        an initialised process group of more than one rank. See :doc:`distributed`."""
+        distributed.sync_ccipca(self, self.sync_group if group is None else group)
+        return self
+
+    def _learn_samples(self, samples: Tensor, collect: bool) -> Tensor | None:
+        """Learn from validated ``(T, I)`` samples of the statistics dtype."""
         native = _native.select("CCIPCA", self.backend, self._device)
         if native is not None:
             return self._learn_native(native, samples, collect)
@@ -396,4 +448,5 @@ class CCIPCA(StatefulLayer):
             f"in_features={self.in_features}, n_components={self.n_components}, "
             f"whiten={self.whiten}, center={self.center}, amnesia={tuple(self.amnesia)}, "
             f"orthonormalize_every={self.orthonormalize_every}, eps={self.eps}"
+            + ("" if self.sync_every is None else f", sync_every={self.sync_every}")
         )

@@ -7,7 +7,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from . import _native
+from . import _native, distributed
 from ._layer import StatefulLayer
 from ._validation import check_finite, check_is_init, check_stream_input
 from .amnesic import Amnesia, amnesic_weights
@@ -87,8 +87,33 @@ class IncSFA(StatefulLayer):
         backend: ``"auto"`` (the compiled CPU loop when available, see
             :doc:`performance`), ``"native"`` or ``"torch"`` (the per-sample reference
             implementation); both compute the same updates up to float rounding.
+        sync_every: data-parallel learning: after every this many time steps learned
+            (whenever the whitening's ``n_samples`` reaches a multiple of it, also
+            inside a chunk) merge the statistics over ``sync_group`` with
+            :meth:`sync_`; ``None`` (default) never. A no-op unless
+            :mod:`torch.distributed` is initialised with more than one rank.
+        sync_group: the process group of those merges (``None``: the default group).
+            Not part of the state.
         device: device of the buffers.
         dtype: floating dtype of the statistics (half precision is kept in float32).
+
+    **Data-parallel learning** (:meth:`sync_`, ``sync_every``; see :doc:`distributed`).
+    Each rank learns from its own stream(s) with its own copy of the layer (start every
+    rank from the same state: the same seed or checkpoint); a merge gives every rank
+    the same statistics. The whitening CCIPCA and the :math:`\\gamma` estimator merge
+    as :class:`~torch_incsfa.CCIPCA` does (count-weighted averages of the mean and of
+    the sign-aligned vectors, re-orthonormalised, averaged norms), the slowness estimate
+    is the ``n_derivatives``-weighted average, and the CIMCA weights, which are no
+    average of anything, are averaged with equal weights and normalised (model
+    averaging, as local SGD does). Signs are aligned with the first rank's before
+    averaging, flipping the whitened coordinates consistently, so that every rank's
+    layer computes the same function first. Counters become the per-rank mean, rounded
+    up: ``lr``, ``lr_half_life``, ``mca_start`` and the amnesic weights keep counting
+    time steps, as in the parallel-stream mode, to which ``sync_every=1`` is close
+    (the ranks' mean step). The previous sample of each stream (``previous_input``,
+    ``has_previous``) stays local. Every rank must take part in the same number of
+    merges (the same number of time steps between them); a rank whose input is rejected
+    raises before any update or collective, and the others wait in their next merge.
 
     Shape:
         - Input: :math:`(I)`, :math:`(T, I)` (consecutive samples, oldest first) or
@@ -126,11 +151,17 @@ class IncSFA(StatefulLayer):
         orthonormalize_every: int | str | None = "auto",
         eps: float = 1e-8,
         backend: str = "auto",
+        sync_every: int | None = None,
+        sync_group: Any = None,
         device: torch.device | str | None = None,
         dtype: torch.dtype | None = None,
     ) -> None:
         super().__init__()
         self.backend = _native.check_backend("IncSFA", backend)
+        if sync_every is not None and sync_every < 1:
+            raise ValueError(f"IncSFA: sync_every must be >= 1 or None, got {sync_every}")
+        self.sync_every = sync_every
+        self.sync_group = sync_group
         if not 1 <= out_features <= whitening_dim <= in_features:
             raise ValueError(
                 "IncSFA: need 1 <= out_features <= whitening_dim <= in_features, got "
@@ -313,17 +344,45 @@ class IncSFA(StatefulLayer):
         if streams == 1:
             samples = x.reshape(-1, self.in_features).to(dtype)
             starts = None if starts is None else starts.reshape(-1)
-            if native is not None:
-                y = self._learn_native(native, samples, starts, collect)
-            else:
-                y = self._learn_stream(samples, starts, collect)
+            y = self._learn_synced(native, samples, starts, collect)
             if y is not None and x.dim() == 3:
                 y = y.unsqueeze(0)  # (T, J) -> (1, T, J)
             return y
-        samples = x.to(dtype)
+        return self._learn_synced(native, x.to(dtype), starts, collect)
+
+    def _learn_synced(
+        self, native: Any, samples: Tensor, starts: Tensor | None, collect: bool
+    ) -> Tensor | None:
+        """Learn ``(T, I)`` or ``(B, T, I)`` validated samples, merging with the other
+        ranks whenever the time-step count reaches a multiple of ``sync_every``."""
+        every = self.sync_every
+        if every is None or not distributed.is_active(self.sync_group):
+            return self._learn_chunk(native, samples, starts, collect)
+        done, steps = int(self.whitening.n_samples), samples.shape[-2]
+        outputs = []
+        for start, stop, sync in distributed.sync_segments(done, steps, every):
+            part = None if starts is None else starts[..., start:stop]
+            outputs.append(self._learn_chunk(native, samples[..., start:stop, :], part, collect))
+            if sync:
+                self.sync_()
+        return torch.cat(outputs, dim=-2) if collect else None
+
+    def _learn_chunk(
+        self, native: Any, samples: Tensor, starts: Tensor | None, collect: bool
+    ) -> Tensor | None:
         if native is not None:
             return self._learn_native(native, samples, starts, collect)
+        if samples.dim() == 2:
+            return self._learn_stream(samples, starts, collect)
         return self._learn_streams(samples, starts, collect)
+
+    @torch.no_grad()
+    def sync_(self, group: Any = None) -> IncSFA:
+        """Merge the statistics with the other ranks of ``group`` (default: the layer's
+        ``sync_group``), in place; every rank of the group must call it. A no-op without
+        an initialised process group of more than one rank. See :doc:`distributed`."""
+        distributed.sync_incsfa(self, self.sync_group if group is None else group)
+        return self
 
     def _native_compatible(self) -> bool:
         # The compiled loop shares one amnesic function between its statistics, as
@@ -521,4 +580,5 @@ class IncSFA(StatefulLayer):
             f"lr_half_life={self.lr_half_life}, "
             f"mca_start={self.mca_start}, amnesia={tuple(self.amnesia)}, "
             f"orthonormalize_every={self.orthonormalize_every}"
+            + ("" if self.sync_every is None else f", sync_every={self.sync_every}")
         )

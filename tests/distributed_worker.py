@@ -1,0 +1,217 @@
+"""One rank of the 2-process gloo runs of ``tests/test_distributed.py``.
+
+``python tests/distributed_worker.py SCENARIO RANK WORLD_SIZE INIT_FILE OUT_DIR`` joins a
+gloo process group through ``file://INIT_FILE``, runs ``SCENARIO`` and saves what it
+returns to ``OUT_DIR/rank{RANK}.pt`` for the test to compare across ranks.
+"""
+
+from __future__ import annotations
+
+import itertools
+import sys
+from datetime import timedelta
+from pathlib import Path
+
+import torch
+import torch.distributed as dist
+
+torch.set_num_threads(1)
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from conftest import make_sinusoid_mixture  # noqa: E402
+
+from torch_incsfa import CCIPCA, IncSFA, _native  # noqa: E402
+
+SCENARIOS = {}
+SEPARATED = (0.05, 0.15, 0.3, 0.9, 1.3, 1.7, 2.1, 2.6)  # test_incsfa's second benchmark
+
+
+def scenario(fn):
+    SCENARIOS[fn.__name__] = fn
+    return fn
+
+
+def _state(layer) -> dict:
+    return {k: v.detach().clone() for k, v in layer.state_dict().items()}
+
+
+def _backends() -> list[str]:
+    return ["torch", "native"] if _native.is_available() else ["torch"]
+
+
+def _make(kind: str, backend: str, **kwargs):
+    torch.manual_seed(0)  # the same initial state on every rank, as DDP would broadcast
+    if kind == "CCIPCA":
+        return CCIPCA(6, 3, backend=backend, **kwargs)
+    return IncSFA(6, 2, whitening_dim=4, lr=0.02, backend=backend, **kwargs)
+
+
+def _chunks(n: int, seed: int) -> list[tuple[int, int]]:
+    g = torch.Generator().manual_seed(seed)
+    bounds = [0]
+    while bounds[-1] < n:
+        bounds.append(min(n, bounds[-1] + int(torch.randint(1, 70, (1,), generator=g))))
+    return list(itertools.pairwise(bounds))
+
+
+@scenario
+def identical(rank: int, world: int) -> dict:
+    """Each rank its own stream, fed in its own random chunks or in one call."""
+    x = make_sinusoid_mixture(240, 6, frequencies=(0.02, 0.1, 0.7, 1.9), noise=0.1, seed=rank)
+    x = x.x.float()
+    starts = torch.zeros(240, dtype=torch.bool)
+    starts[[17 + rank, 150]] = True
+    out = {}
+    for kind in ("CCIPCA", "IncSFA"):
+        for backend in _backends():
+            chunked = _make(kind, backend, sync_every=40)
+            for a, b in _chunks(240, seed=rank):
+                if kind == "CCIPCA":
+                    chunked(x[a:b])
+                else:
+                    chunked(x[a:b], is_init=starts[a:b])
+            whole = _make(kind, backend, sync_every=40)
+            if kind == "CCIPCA":
+                whole.update(x)
+            else:
+                whole.update(x, is_init=starts)
+            out[f"{kind}-{backend}-chunked"] = _state(chunked)
+            out[f"{kind}-{backend}-whole"] = _state(whole)
+        if kind == "IncSFA":
+            # 3 parallel streams per rank, time steps counted once per step.
+            for backend in _backends():
+                streams = _make(kind, backend, sync_every=40)
+                streams(x.reshape(3, 80, 6)[:, :50])
+                streams(x.reshape(3, 80, 6)[:, 50:])
+                out[f"IncSFA-{backend}-streams"] = _state(streams)
+    return out
+
+
+@scenario
+def pooled_mean(rank: int, world: int) -> dict:
+    """Plain averages: the merged running mean is the mean of every rank's data. Rank
+    r learns segment r of one stream."""
+    x = make_sinusoid_mixture(1000 * world, 6, noise=0.1).x[1000 * rank : 1000 * (rank + 1)]
+    pca = CCIPCA(6, 3, amnesia=None, sync_every=100, dtype=torch.float64)
+    pca(x[:370])
+    pca(x[370:])
+    return {"x": x, "state": _state(pca)}
+
+
+@scenario
+def quality(rank: int, world: int) -> dict:
+    """test_incsfa's separated-frequency benchmark, its 20,000 samples split between
+    the ranks (rank r learns segment r); the rate per time step is ``world`` times
+    larger, as for ``world`` parallel streams (the same drift in fewer steps)."""
+    data = make_sinusoid_mixture(20_000, 24, frequencies=SEPARATED)
+    n = len(data.x) // world
+    torch.manual_seed(0)
+    sfa = IncSFA(24, 3, whitening_dim=8, lr=0.02 * world, sync_every=100)
+    sfa(data.x[rank * n : (rank + 1) * n].float())
+    return {"state": _state(sfa)}
+
+
+@scenario
+def bad_input(rank: int, world: int) -> dict:
+    """Rank 1 sends a NaN and a wrongly shaped chunk between two good ones."""
+    x = make_sinusoid_mixture(210, 6, noise=0.1, seed=rank).x.float()
+    out = {}
+    for run in ("with-bad-calls", "reference"):
+        sfa = _make("IncSFA", "auto", sync_every=30)
+        sfa(x[:75])  # syncs at 30 and 60
+        if rank == 1 and run == "with-bad-calls":
+            before = _state(sfa)
+            errors = []
+            nan = x[75:].clone()
+            nan[80, 2] = float("nan")
+            for bad in (nan, x[75:, :5]):
+                try:
+                    sfa(bad)
+                except ValueError as error:
+                    errors.append(str(error))
+            out["errors"] = errors
+            out["unchanged"] = all(torch.equal(v, before[k]) for k, v in _state(sfa).items())
+        sfa(x[75:])  # syncs at 90, ..., 210; the other rank waits here meanwhile
+        out[run] = _state(sfa)
+    return out
+
+
+@scenario
+def timeout(rank: int, world: int) -> dict:
+    """Rank 1 stops after a rejected call: rank 0's next merge times out, leaving its
+    local state."""
+    group = dist.new_group(timeout=timedelta(seconds=3))
+    x = make_sinusoid_mixture(100, 6, noise=0.1, seed=rank).x.float()
+    sfa = _make("IncSFA", "auto", sync_every=30, sync_group=group)
+    sfa(x[:30])  # one merge, at 30
+    out = {"synced": _state(sfa)}
+    if rank == 1:
+        try:
+            sfa(x[30:70].clone().fill_(float("inf")))
+        except ValueError:
+            out["rejected"] = True
+        dist.barrier()  # wait (default group) until rank 0 has seen its timeout
+        return out
+    local = _make("IncSFA", "auto")  # rank 0's layer without merges after the first one
+    local.load_state_dict(out["synced"])
+    local(x[30:60])  # up to the merge at 60, which cannot complete
+    try:
+        sfa(x[30:70])
+    except Exception as error:  # gloo raises a RuntimeError subclass on timeout
+        out["error"] = type(error).__name__
+    out["after"] = _state(sfa)
+    out["local"] = _state(local)
+    dist.barrier()
+    return out
+
+
+@scenario
+def no_sync(rank: int, world: int) -> dict:
+    """sync_every=None never merges (and world size 1 merges are no-ops)."""
+    x = make_sinusoid_mixture(200, 6, noise=0.1, seed=rank).x.float()
+    out = {}
+    for kind in ("CCIPCA", "IncSFA"):
+        for sync_every in (None, 7):
+            layer = _make(kind, "auto", sync_every=sync_every)
+            layer(x[:93])
+            layer(x[93:])
+            if world == 1:
+                layer.sync_()  # an explicit merge is a no-op with a single rank
+            out[f"{kind}-{sync_every}"] = _state(layer)
+        plain = _make(kind, "auto")
+        plain(x)
+        out[f"{kind}-plain"] = _state(plain)
+    return out
+
+
+@scenario
+def flipped(rank: int, world: int) -> dict:
+    """The same trained layer on both ranks, rank 1's with flipped signs (the same
+    function): a merge must give back that layer, not average opposite vectors."""
+    x = make_sinusoid_mixture(300, 6, noise=0.1, seed=5).x
+    sfa = _make("IncSFA", "torch", dtype=torch.float64)
+    sfa(x)
+    before = _state(sfa)
+    weight = sfa.weight.clone()
+    if rank == 1:
+        signs = torch.tensor([1.0, -1.0, 1.0, -1.0], dtype=torch.float64)
+        sfa.whitening.vectors.mul_(signs[:, None])
+        sfa.derivative_pca.vectors.mul_(-signs)
+        sfa.mca_weights.mul_(signs).mul_(torch.tensor([[-1.0], [1.0]], dtype=torch.float64))
+    sfa.sync_()
+    return {"before": before, "after": _state(sfa), "weight": weight, "merged": sfa.weight}
+
+
+def main() -> None:
+    name, rank, world, init, out = sys.argv[1:]
+    rank, world = int(rank), int(world)
+    dist.init_process_group("gloo", init_method=f"file://{init}", rank=rank, world_size=world)
+    try:
+        result = SCENARIOS[name](rank, world)
+        torch.save(result, Path(out) / f"rank{rank}.pt")
+    finally:
+        dist.destroy_process_group()
+
+
+if __name__ == "__main__":
+    main()

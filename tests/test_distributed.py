@@ -1,0 +1,269 @@
+"""Data-parallel learning (``sync_every``, ``sync_()``): real 2-process gloo runs on
+localhost (``tests/distributed_worker.py``), plus the pure merge rules in-process."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+import pytest
+import torch
+from torch import Tensor
+
+from torch_incsfa import CCIPCA, IncSFA, distributed, reference
+
+try:
+    import torch.distributed as dist
+
+    HAVE_GLOO = dist.is_available() and dist.is_gloo_available()
+except ImportError:  # pragma: no cover
+    HAVE_GLOO = False
+
+needs_gloo = pytest.mark.skipif(not HAVE_GLOO, reason="torch.distributed with gloo unavailable")
+WORKER = Path(__file__).resolve().parent / "distributed_worker.py"
+LOCAL = ("previous_input", "has_previous")
+
+
+def run_ranks(scenario: str, world: int = 2, timeout: float = 60) -> list[dict]:
+    """Run ``scenario`` on ``world`` gloo processes; return what each rank saved."""
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(WORKER.parents[1])}
+    with tempfile.TemporaryDirectory() as tmp:
+        args = [sys.executable, str(WORKER), scenario]
+        procs = [
+            subprocess.Popen(
+                [*args, str(rank), str(world), f"{tmp}/init", tmp],
+                stdout=subprocess.PIPE,
+                stderr=subprocess.PIPE,
+                text=True,
+                env=env,
+            )
+            for rank in range(world)
+        ]
+        try:
+            outputs = [p.communicate(timeout=timeout) for p in procs]
+        finally:
+            for p in procs:
+                if p.poll() is None:
+                    p.kill()
+                    p.wait()
+        for rank, (p, (_, err)) in enumerate(zip(procs, outputs, strict=True)):
+            assert p.returncode == 0, f"rank {rank} of {scenario!r} failed:\n{err[-3000:]}"
+        return [torch.load(Path(tmp) / f"rank{r}.pt", weights_only=False) for r in range(world)]
+
+
+def _merged_keys(state: dict) -> list[str]:
+    return [k for k in state if k.rsplit(".", 1)[-1] not in LOCAL]
+
+
+def _assert_equal_states(a: dict, b: dict, keys=None) -> None:
+    assert a.keys() == b.keys()
+    different = [k for k in (keys or a) if not torch.equal(a[k], b[k])]
+    assert not different, f"buffers differ: {different}"
+
+
+# --- (a) identical buffers after a merge, whatever the chunking -------------------------
+@needs_gloo
+def test_buffers_bit_identical_across_ranks_after_sync() -> None:
+    rank0, rank1 = run_ranks("identical")
+    assert any("native" in k for k in rank0) == distributed_native_available()
+    for key, state in rank0.items():
+        other = rank1[key]
+        # 240 time steps, a merge every 40: the final state is a merged one.
+        n = state.get("n_samples", state.get("whitening.n_samples"))
+        assert int(n) == (80 if key.endswith("streams") else 240), key
+        _assert_equal_states(state, other, _merged_keys(state))
+        # The streams themselves stay local (the ranks saw different data).
+        for name in _merged_keys(state):
+            assert state[name].isfinite().all() if state[name].is_floating_point() else True
+        if "IncSFA" in key:
+            assert not torch.equal(state["previous_input"], other["previous_input"])
+    for rank in (rank0, rank1):
+        for key in rank:
+            if key.endswith("-chunked"):
+                # Merges happen after every 40 samples, however the stream was cut.
+                _assert_equal_states(rank[key], rank[key.replace("chunked", "whole")])
+
+
+def distributed_native_available() -> bool:
+    from torch_incsfa import _native
+
+    return _native.is_available()
+
+
+@needs_gloo
+def test_merged_plain_mean_is_the_mean_of_all_ranks_data(cosines) -> None:
+    rank0, rank1 = run_ranks("pooled_mean")
+    pooled = torch.cat([rank0["x"], rank1["x"]])  # (2000, 6)
+    for rank in (rank0, rank1):
+        state = rank["state"]
+        assert int(state["n_samples"]) == 1000
+        torch.testing.assert_close(state["running_mean"], pooled.mean(0), rtol=0, atol=1e-12)
+    # The merged estimates follow the pooled covariance as closely as one process on
+    # all the data does.
+    components, values, _ = reference.pca(pooled, 3)
+    single = CCIPCA(6, 3, amnesia=None, dtype=torch.float64)
+    single(pooled)
+    for name, state in (("2 ranks", rank0["state"]), ("1 process", single.state_dict())):
+        norms, order = torch.sort(state["vectors"].norm(dim=1), descending=True)
+        error = (norms / values - 1).abs()  # measured: 2 ranks <= 0.033, 1 process <= 0.030
+        cos = cosines(state["vectors"][order], components)  # 2 ranks >= 0.993, 1: >= 0.977
+        assert (error < 0.05).all() and (cos > 0.97).all(), f"{name}: {error} {cos}"
+
+
+# --- (b) two ranks, different streams, the quality of one process on all the data -----
+def _correlations(a: Tensor, b: Tensor) -> Tensor:
+    full = torch.corrcoef(torch.cat([a, b], dim=1).T)
+    return full[: a.shape[1], a.shape[1] :]
+
+
+def _quality(sfa: IncSFA, data) -> tuple[Tensor, Tensor]:
+    features = sfa.eval()(data.x.float()).double()
+    corr = _correlations(features, data.sources[:, :3]).abs().diagonal()
+    weight, _ = reference.batch_sfa(data.x, 3, whitening_dim=8)
+    a = sfa.weight.double() / sfa.weight.double().norm(dim=1, keepdim=True)
+    b = weight / weight.norm(dim=1, keepdim=True)
+    return corr, (a * b).sum(1).abs()
+
+
+@needs_gloo
+def test_two_ranks_reach_single_process_quality(make_mixture) -> None:
+    # The separated benchmark of test_incsfa: on the close one (w = 0.03, 0.07) the
+    # slowest pair converges by less than 2 e-folds and the outcome depends on the
+    # initial weights for one process too (docs/distributed.md).
+    frequencies = (0.05, 0.15, 0.3, 0.9, 1.3, 1.7, 2.1, 2.6)
+    sinusoid_mixture = make_mixture(20_000, 24, frequencies=frequencies)
+    rank0, rank1 = run_ranks("quality")
+    _assert_equal_states(rank0["state"], rank1["state"], _merged_keys(rank0["state"]))
+    sfa = IncSFA(24, 3, whitening_dim=8, lr=0.02)
+    sfa.load_state_dict(rank0["state"])
+    corr, cos = _quality(sfa, sinusoid_mixture)
+    torch.manual_seed(0)
+    single = IncSFA(24, 3, whitening_dim=8, lr=0.02)
+    single(sinusoid_mixture.x.float())  # one process, the same 20,000 samples
+    single_corr, single_cos = _quality(single, sinusoid_mixture)
+    assert (single_corr >= 0.98).all() and (single_cos >= 0.98).all()
+    assert (corr >= 0.98).all(), f"|corr| 2 ranks {corr.tolist()}, 1 rank {single_corr.tolist()}"
+    assert (cos >= 0.98).all(), f"cosines 2 ranks {cos.tolist()}, 1 rank {single_cos.tolist()}"
+    assert int(rank0["state"]["whitening.n_samples"]) == 10_000  # time steps per rank
+
+
+# --- (c) bad input on one rank --------------------------------------------------------
+@needs_gloo
+def test_bad_input_on_one_rank_corrupts_nothing() -> None:
+    rank0, rank1 = run_ranks("bad_input")
+    assert len(rank1["errors"]) == 2
+    assert "NaN or inf" in rank1["errors"][0] and "in_features=6" in rank1["errors"][1]
+    assert rank1["unchanged"]  # the rejecting rank: bit-identical to before the calls
+    for rank in (rank0, rank1):
+        # The other rank waited in its merge at 90 until rank 1 called again: both end
+        # exactly where a run without the rejected calls ends.
+        _assert_equal_states(rank["with-bad-calls"], rank["reference"])
+    state = rank0["with-bad-calls"]
+    _assert_equal_states(state, rank1["with-bad-calls"], _merged_keys(state))
+
+
+@needs_gloo
+def test_merge_timeout_leaves_the_local_state() -> None:
+    rank0, rank1 = run_ranks("timeout")
+    assert rank1["rejected"]
+    assert "error" in rank0, "the merge with a silent rank should have timed out"
+    _assert_equal_states(rank0["synced"], rank1["synced"], _merged_keys(rank0["synced"]))
+    # Updates up to the failed merge applied, nothing merged, the rest not learned.
+    _assert_equal_states(rank0["after"], rank0["local"])
+    assert int(rank0["after"]["whitening.n_samples"]) == 60
+
+
+# --- (d) no-ops -------------------------------------------------------------------------
+@needs_gloo
+@pytest.mark.parametrize("world", [1, 2])
+def test_no_merge_is_bit_identical_to_no_sync(world: int) -> None:
+    for rank in run_ranks("no_sync", world=world):
+        for kind in ("CCIPCA", "IncSFA"):
+            _assert_equal_states(rank[f"{kind}-None"], rank[f"{kind}-plain"])
+            if world == 1:
+                _assert_equal_states(rank[f"{kind}-7"], rank[f"{kind}-plain"])
+            else:  # the control: with two ranks sync_every=7 does merge
+                mean = "running_mean" if kind == "CCIPCA" else "whitening.running_mean"
+                assert not torch.equal(rank[f"{kind}-7"][mean], rank[f"{kind}-plain"][mean])
+
+
+def test_without_process_group_sync_is_a_no_op(small_stream) -> None:
+    assert not distributed.is_active()
+    for sync_every in (None, 1, 5):
+        torch.manual_seed(0)
+        sfa = IncSFA(6, 2, whitening_dim=4, lr=0.02, sync_every=sync_every)
+        sfa(small_stream)
+        torch.manual_seed(0)
+        plain = IncSFA(6, 2, whitening_dim=4, lr=0.02)
+        plain(small_stream)
+        before = sfa.state_dict()
+        assert sfa.sync_() is sfa
+        _assert_equal_states(sfa.state_dict(), plain.state_dict())
+        _assert_equal_states(before, plain.state_dict())
+
+
+# --- signs, state_dict, arguments -----------------------------------------------------
+@needs_gloo
+def test_merge_aligns_signs_before_averaging() -> None:
+    rank0, rank1 = run_ranks("flipped")
+    for rank in (rank0, rank1):
+        # Rank 1 held the same function with flipped whitening rows and features: the
+        # merge must return that function, not average opposite vectors away.
+        torch.testing.assert_close(rank["merged"], rank0["weight"], rtol=1e-9, atol=1e-9)
+        torch.testing.assert_close(
+            rank["after"]["whitening.vectors"].norm(dim=1),
+            rank0["before"]["whitening.vectors"].norm(dim=1),
+            rtol=1e-12,
+            atol=0,
+        )
+        gamma = rank["after"]["derivative_pca.vectors"].norm()
+        torch.testing.assert_close(gamma, rank0["before"]["derivative_pca.vectors"].norm())
+    torch.testing.assert_close(rank1["merged"], rank0["merged"], rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("kind", ["CCIPCA", "IncSFA"])
+def test_sync_every_is_a_hyperparameter_not_state(kind, small_stream) -> None:
+    def make(**kwargs):
+        torch.manual_seed(0)
+        if kind == "CCIPCA":
+            return CCIPCA(6, 3, **kwargs)
+        return IncSFA(6, 2, whitening_dim=4, lr=0.02, **kwargs)
+
+    synced, plain = make(sync_every=10), make()
+    synced(small_stream)
+    assert synced.state_dict().keys() == plain.state_dict().keys()
+    plain.load_state_dict(synced.state_dict())
+    fresh = make(sync_every=3)
+    fresh.load_state_dict(plain.state_dict())
+    x = small_stream[:50]
+    torch.testing.assert_close(fresh.eval()(x), synced.eval()(x), rtol=0, atol=0)
+    assert "sync_every=10" in repr(synced) and "sync_every" not in repr(plain)
+    with pytest.raises(ValueError, match="sync_every must be >= 1"):
+        make(sync_every=0)
+
+
+def test_sync_segments_split_at_every_multiple() -> None:
+    assert distributed.sync_segments(0, 10, 4) == [(0, 4, True), (4, 8, True), (8, 10, False)]
+    assert distributed.sync_segments(3, 6, 4) == [(0, 1, True), (1, 5, True), (5, 6, False)]
+    assert distributed.sync_segments(4, 4, 4) == [(0, 4, True)]
+    assert distributed.sync_segments(5, 0, 4) == [(0, 0, False)]
+
+
+def test_merge_rules() -> None:
+    # Counters: per-rank mean, rounded up (a component started anywhere stays started).
+    assert distributed.mean_count(torch.tensor([0, 1, 6, 7]), 2).tolist() == [0, 1, 3, 4]
+    # CCIPCA: directions averaged then orthonormalised, norms averaged, unstarted zero.
+    g = torch.Generator().manual_seed(0)
+    a = torch.linalg.qr(torch.randn(5, 3, generator=g, dtype=torch.float64))[0].T  # (3, 5)
+    norms = torch.tensor([3.0, 2.0, 0.0], dtype=torch.float64)
+    counts = torch.tensor([4, 4, 0])
+    merged = distributed.merge_ccipca_vectors(
+        2 * (norms[:, None] * a) * 4, 2 * norms * 4, 2 * counts
+    )
+    torch.testing.assert_close(merged, norms[:, None] * a)
+    assert torch.equal(merged[2], torch.zeros(5, dtype=torch.float64))
+    signs = distributed.agreeing_signs(-a, a)
+    assert signs.tolist() == [-1.0, -1.0, -1.0]
