@@ -267,3 +267,35 @@ def test_merge_rules() -> None:
     assert torch.equal(merged[2], torch.zeros(5, dtype=torch.float64))
     signs = distributed.agreeing_signs(-a, a)
     assert signs.tolist() == [-1.0, -1.0, -1.0]
+
+
+# --- the example ------------------------------------------------------------------------
+def _room(tmp_path: Path, launcher: list[str]) -> dict:
+    import json
+
+    args = ["--total-steps", "1200", "--sync-every", "50", "--seeds", "0", "--chunk", "150"]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    command = [*launcher, "-m", "experiments.distributed_room", *args, "--out", str(tmp_path)]
+    done = subprocess.run(
+        command, cwd=WORKER.parents[1], env=env, capture_output=True, text=True, timeout=120
+    )
+    assert done.returncode == 0, done.stderr[-3000:]
+    return json.loads((tmp_path / "results.json").read_text())
+
+
+def test_distributed_room_runs_without_torchrun(tmp_path) -> None:
+    result = _room(tmp_path, [sys.executable])
+    assert result["world_size"] == 1 and result["merges_per_rank"] == 0
+    assert result["steps_per_rank"] == 1200
+    assert len(result["runs"][0]["pvf_similarity"]["first3"]) == 3
+
+
+@needs_gloo
+def test_distributed_room_two_ranks(tmp_path) -> None:
+    torchrun = [sys.executable, "-m", "torch.distributed.run", "--standalone"]
+    result = _room(tmp_path, [*torchrun, "--nproc-per-node", "2"])
+    assert result["world_size"] == 2 and result["steps_per_rank"] == 600
+    assert result["merges_per_rank"] == 12
+    run = result["runs"][0]
+    assert run["max_weight_difference_across_ranks"] == 0.0
+    assert run["single_process"]["steps"] == 1200

@@ -1,0 +1,185 @@
+"""Data-parallel IncSFA on the visual room: every rank explores its own copy of the room,
+one set of slow features is learned from all of them.
+
+Each rank walks the room at random with its own seed (its own start cell, actions and
+pixel noise) and feeds its images to its copy of ``IncSFA(900, 8, whitening_dim=40,
+sync_every=...)``; every ``sync_every`` steps the copies are merged over
+``torch.distributed`` (:mod:`torch_incsfa.distributed`). ``total_steps`` is split
+between the ranks, so R ranks take ``total_steps / R`` sequential steps each; as for R
+parallel streams, the rate is R times larger and the half-life R times shorter (the
+same integrated rate in R times fewer steps). Rank 0 reports the PVF similarity of the
+merged features (canonical correlations with the Laplacian eigenmap of the room) and,
+with ``--compare``, that of one process on one walk of ``total_steps`` steps.
+
+Run::
+
+    torchrun --nproc-per-node 2 -m experiments.distributed_room   # 2 ranks, gloo
+    python -m experiments.distributed_room                        # 1 rank, no merges
+
+Results go to ``--out`` (``results.json``); see ``docs/distributed.md``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+import torch.distributed as dist
+
+from torch_incsfa import IncSFA
+
+from .analysis import cell_features, pvf_similarity
+from .envs import VisualRoom
+
+
+@dataclass
+class Config:
+    """One data-parallel exploration run."""
+
+    total_steps: int = 40_000
+    """Random-walk steps over all ranks (each rank takes total_steps / world_size)."""
+    sync_every: int = 100
+    """Steps of each rank between two merges."""
+    seeds: str = "0,1,2,3,4"
+    """Comma-separated seeds, one run each. A seed sets IncSFA's initial weights (the
+    same on every rank); rank r's room and walk use seed + 1000 r."""
+    noise: float = 0.05
+    """Standard deviation of the rooms' pixel noise."""
+    out_features: int = 8
+    """Slow features J."""
+    whitening_dim: int = 40
+    """Whitening dimension K."""
+    lr: float = 0.002
+    """Rate of one stream (the tuned single-process value); R ranks use R lr."""
+    lr_half_life: float = 5_000.0
+    """Half-life of one stream, in steps; R ranks use half_life / R."""
+    chunk: int = 500
+    """Images rendered and learned per call."""
+    compare: bool = True
+    """Rank 0 also runs one process on one walk of total_steps steps."""
+    out: str = "runs/distributed_room"
+    """Output directory of results.json."""
+
+
+def walk(env: VisualRoom, rng: torch.Generator, steps: int) -> torch.Tensor:
+    """``(steps, 900)`` noisy images of ``steps`` random-walk steps in ``env``."""
+    actions = torch.randint(4, (steps,), generator=rng).tolist()
+    images = torch.empty(steps, env.clean_images[0].numel())
+    for t, action in enumerate(actions):
+        images[t] = env.step_model(action)[0].reshape(-1)
+    return images
+
+
+def explore(
+    config: Config, seed: int, rank: int, world: int, steps: int, *, sync: bool = True
+) -> tuple[IncSFA, VisualRoom]:
+    """``steps`` steps of rank ``rank``'s walk, learned by a layer merging every
+    ``sync_every`` steps with the other ranks (a no-op for one rank) if ``sync``."""
+    torch.manual_seed(seed)  # identical initial weights on every rank
+    sfa = IncSFA(
+        900,
+        config.out_features,
+        whitening_dim=config.whitening_dim,
+        lr=config.lr * world,
+        lr_half_life=config.lr_half_life / world,
+        amnesia=None,
+        sync_every=config.sync_every if sync else None,
+    )
+    env = VisualRoom(None, noise=config.noise, seed=seed + 1000 * rank)
+    rng = torch.Generator().manual_seed(seed + 1000 * rank + 1)
+    for start in range(0, steps, config.chunk):
+        sfa.update(walk(env, rng, min(config.chunk, steps - start)))
+    return sfa, env
+
+
+def pvf_report(sfa: IncSFA, env: VisualRoom) -> dict:
+    return pvf_similarity(cell_features(sfa.weight, sfa.mean, env), env)
+
+
+def _median_smallest(runs: list[dict], key: str) -> float:
+    """Median over runs of the smallest of the first 3 canonical correlations."""
+    return float(torch.tensor([min(r[key]["first3"]) for r in runs]).median())
+
+
+def run_seed(config: Config, seed: int, rank: int, world: int) -> dict:
+    """One run: every rank explores, rank 0 measures (and runs the single process)."""
+    steps = config.total_steps // world
+    tick = time.perf_counter()
+    sfa, env = explore(config, seed, rank, world, steps)
+    seconds = time.perf_counter() - tick
+    spread = 0.0
+    if dist.is_initialized():  # every merge leaves identical buffers: check the map
+        first = sfa.weight.clone()
+        dist.broadcast(first, src=0)
+        difference = (sfa.weight - first).abs().max().reshape(1)
+        dist.all_reduce(difference, op=dist.ReduceOp.MAX)
+        spread = float(difference)
+    if rank != 0:
+        return {}
+    run = {
+        "seed": seed,
+        "seconds": round(seconds, 2),
+        "max_weight_difference_across_ranks": spread,
+        "pvf_similarity": pvf_report(sfa, env),
+    }
+    if config.compare and world > 1:
+        tick = time.perf_counter()
+        single, _ = explore(config, seed, 0, 1, config.total_steps, sync=False)
+        run["single_process"] = {
+            "steps": config.total_steps,
+            "seconds": round(time.perf_counter() - tick, 2),
+            "pvf_similarity": pvf_report(single, env),
+        }
+    return run
+
+
+def main(argv: list[str] | None = None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    for f in dataclasses.fields(Config):
+        flag = "--" + f.name.replace("_", "-")
+        if f.type in ("bool", bool):
+            parser.add_argument(flag, type=lambda s: s.lower() in ("1", "true", "yes"))
+        else:
+            kind = {"int": int, "float": float, "str": str}[str(f.type)]
+            parser.add_argument(flag, type=kind)
+        parser.set_defaults(**{f.name: f.default})
+    config = Config(**vars(parser.parse_args(argv)))
+    torch.set_num_threads(1)
+
+    if int(os.environ.get("WORLD_SIZE", "1")) > 1:  # started by torchrun
+        dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
+    world = dist.get_world_size() if dist.is_initialized() else 1
+    rank = dist.get_rank() if dist.is_initialized() else 0
+
+    runs = [run_seed(config, int(seed), rank, world) for seed in config.seeds.split(",")]
+    result = {}
+    if rank == 0:
+        result = {
+            "config": dataclasses.asdict(config),
+            "world_size": world,
+            "steps_per_rank": config.total_steps // world,
+            "merges_per_rank": config.total_steps // world // config.sync_every if world > 1 else 0,
+            "median_smallest_first3": _median_smallest(runs, "pvf_similarity"),
+            "runs": runs,
+        }
+        if runs and "single_process" in runs[0]:
+            result["single_process_median_smallest_first3"] = _median_smallest(
+                [r["single_process"] for r in runs], "pvf_similarity"
+            )
+        out = Path(config.out)
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "results.json").write_text(json.dumps(result, indent=2) + "\n")
+        print(json.dumps(result, indent=2))
+    if dist.is_initialized():
+        dist.destroy_process_group()
+    return result
+
+
+if __name__ == "__main__":
+    main()
