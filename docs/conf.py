@@ -64,7 +64,7 @@ html_static_path: list[str] = []
 # their source file exists. A toctree glob would do this too, but Sphinx warns about a
 # glob that matches nothing (and -W makes that fatal), so index.rst lists every page
 # and the lines of *optional* pages that do not exist yet are dropped while it is read.
-OPTIONAL_PAGES = ("visual_room", "results", "comparison", "performance")
+OPTIONAL_PAGES = ("visual_room", "results", "comparison", "performance", "distributed")
 
 
 def _drop_missing_optional_pages(app, docname: str, source: list[str]) -> None:
