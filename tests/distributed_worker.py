@@ -112,6 +112,15 @@ def quality(rank: int, world: int) -> dict:
 
 
 @scenario
+def every_step(rank: int, world: int) -> dict:
+    """sync_every=1: every rank's step from the same state, averaged."""
+    x = make_sinusoid_mixture(400, 6, noise=0.1, seed=rank).x
+    sfa = _make("IncSFA", "auto", sync_every=1, dtype=torch.float64)
+    sfa(x)
+    return {"x": x, "state": _state(sfa)}
+
+
+@scenario
 def bad_input(rank: int, world: int) -> dict:
     """Rank 1 sends a NaN and a wrongly shaped chunk between two good ones."""
     x = make_sinusoid_mixture(210, 6, noise=0.1, seed=rank).x.float()

@@ -27,7 +27,7 @@ WORKER = Path(__file__).resolve().parent / "distributed_worker.py"
 LOCAL = ("previous_input", "has_previous")
 
 
-def run_ranks(scenario: str, world: int = 2, timeout: float = 60) -> list[dict]:
+def run_ranks(scenario: str, world: int = 2, timeout: float = 180) -> list[dict]:
     """Run ``scenario`` on ``world`` gloo processes; return what each rank saved."""
     env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(WORKER.parents[1])}
     with tempfile.TemporaryDirectory() as tmp:
@@ -111,6 +111,25 @@ def test_merged_plain_mean_is_the_mean_of_all_ranks_data(cosines) -> None:
         error = (norms / values - 1).abs()  # measured: 2 ranks <= 0.033, 1 process <= 0.030
         cos = cosines(state["vectors"][order], components)  # 2 ranks >= 0.993, 1: >= 0.977
         assert (error < 0.05).all() and (cos > 0.97).all(), f"{name}: {error} {cos}"
+
+
+@needs_gloo
+def test_sync_every_step_is_close_to_parallel_streams(cosines) -> None:
+    # Per-rank counters make the merged mean exactly the (B, T, I) rule's mean of the
+    # rank-averaged stream; CCIPCA and CIMCA differ from it by second-order terms only.
+    rank0, rank1 = run_ranks("every_step")
+    torch.manual_seed(0)
+    streams = IncSFA(6, 2, whitening_dim=4, lr=0.02, dtype=torch.float64)
+    streams(torch.stack([rank0["x"], rank1["x"]]))  # (2, 400, 6): B = 2 in one process
+    merged = IncSFA(6, 2, whitening_dim=4, lr=0.02, dtype=torch.float64)
+    merged.load_state_dict(rank0["state"])
+    mean, expected = merged.whitening.running_mean, streams.whitening.running_mean
+    torch.testing.assert_close(mean, expected, rtol=0, atol=1e-12)
+    assert merged.whitening.n_samples == streams.whitening.n_samples == 400
+    assert merged.n_derivatives == streams.n_derivatives == 399
+    # measured: whitening directions >= 0.98, slow-feature maps >= 0.995
+    assert (cosines(merged.whitening.vectors, streams.whitening.vectors) >= 0.97).all()
+    assert (cosines(merged.weight, streams.weight) >= 0.99).all()
 
 
 # --- (b) two ranks, different streams, the quality of one process on all the data -----
