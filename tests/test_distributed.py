@@ -13,7 +13,7 @@ import pytest
 import torch
 from torch import Tensor
 
-from torch_incsfa import CCIPCA, IncSFA, distributed, reference
+from torch_incsfa import CCIPCA, IncSFA, _native, distributed, reference
 
 try:
     import torch.distributed as dist
@@ -68,16 +68,15 @@ def _assert_equal_states(a: dict, b: dict, keys=None) -> None:
 @needs_gloo
 def test_buffers_bit_identical_across_ranks_after_sync() -> None:
     rank0, rank1 = run_ranks("identical")
-    assert any("native" in k for k in rank0) == distributed_native_available()
+    assert any("native" in k for k in rank0) == _native.is_available()
     for key, state in rank0.items():
         other = rank1[key]
         # 240 time steps, a merge every 40: the final state is a merged one.
         n = state.get("n_samples", state.get("whitening.n_samples"))
         assert int(n) == (80 if key.endswith("streams") else 240), key
         _assert_equal_states(state, other, _merged_keys(state))
+        assert all(v.isfinite().all() for v in state.values() if v.is_floating_point())
         # The streams themselves stay local (the ranks saw different data).
-        for name in _merged_keys(state):
-            assert state[name].isfinite().all() if state[name].is_floating_point() else True
         if "IncSFA" in key:
             assert not torch.equal(state["previous_input"], other["previous_input"])
     for rank in (rank0, rank1):
@@ -85,12 +84,6 @@ def test_buffers_bit_identical_across_ranks_after_sync() -> None:
             if key.endswith("-chunked"):
                 # Merges happen after every 40 samples, however the stream was cut.
                 _assert_equal_states(rank[key], rank[key.replace("chunked", "whole")])
-
-
-def distributed_native_available() -> bool:
-    from torch_incsfa import _native
-
-    return _native.is_available()
 
 
 @needs_gloo
