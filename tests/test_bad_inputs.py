@@ -94,7 +94,10 @@ def test_bad_input_is_rejected_before_any_update(
     assert int(_n_samples(layer)) == 205
 
 
-METADATA_CASES = [case for case in BAD_INPUTS if not case[0].startswith(("nan", "inf", "-inf"))]
+# Eval mode maps any (..., in_features): 4-d input is fine there (tests/test_torchrl.py).
+METADATA_CASES = [
+    case for case in BAD_INPUTS if not case[0].startswith(("nan", "inf", "-inf", "4-d"))
+]
 
 
 @pytest.mark.parametrize(
@@ -121,13 +124,12 @@ def test_eval_mode_does_not_read_values(layer, small_stream, unchanged) -> None:
     assert torch.isfinite(torch.cat([y[:4], y[5:]])).all()
 
 
-@pytest.mark.parametrize("call", ["forward", "update", "eval"])
+@pytest.mark.parametrize("call", ["forward", "update"])
 def test_ccipca_refuses_3d_input(small_stream, unchanged, call) -> None:
+    # Learning needs one ordered stream; eval mode maps (..., in_features) row by row.
     pca = CCIPCA(IN, 3)
     pca(small_stream[:50])
     learn = pca.update if call == "update" else pca
-    if call == "eval":
-        pca.eval()
     with unchanged(pca), pytest.raises(ValueError, match=r"3-d input of shape \(2, 6, 6\)"):
         learn(small_stream[:12].reshape(2, 6, IN))
 

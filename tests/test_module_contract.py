@@ -232,6 +232,28 @@ def test_eval_forward_works_under_vmap(trained, small_stream) -> None:
     torch.testing.assert_close(torch.vmap(trained)(x), trained(x), rtol=1e-6, atol=1e-6)
 
 
+@pytest.mark.parametrize("shape", [(3, 4), (2, 3, 4), (2, 1, 3, 2)])
+def test_eval_maps_any_leading_dims(trained, small_stream, unchanged, shape) -> None:
+    # torchrl hands [B, T] batches (and more dims) to the eval map, with or without vmap.
+    trained.eval()
+    rows = small_stream[N_TRAIN : N_TRAIN + int(torch.tensor(shape).prod())]  # (N, I)
+    with unchanged(trained):
+        y = trained(rows.reshape(*shape, -1))
+        nested = torch.vmap(torch.vmap(trained))(rows.reshape(*shape, -1))
+    expected = (rows - trained.mean) @ _linear_map(trained).T  # (N, I) @ (I, J) -> (N, J)
+    torch.testing.assert_close(y, expected.reshape(*shape, -1), rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(nested, y, rtol=1e-6, atol=1e-6)
+
+
+@pytest.mark.parametrize("call", ["forward", "update"])
+def test_learning_under_vmap_raises_clearly(trained, small_stream, unchanged, call) -> None:
+    learn = trained if call == "forward" else trained.update
+    x = small_stream[N_TRAIN : N_TRAIN + 12].reshape(2, 6, -1)
+    name = type(trained).__name__
+    with unchanged(trained), pytest.raises(RuntimeError, match=rf"^{name}: cannot learn under"):
+        torch.vmap(learn)(x)
+
+
 def test_reset_running_stats_in_place(trained) -> None:
     buffers = dict(trained.named_buffers())
     trained.reset_running_stats()

@@ -7,7 +7,7 @@ from torch import Tensor
 
 from . import _native
 from ._layer import StatefulLayer
-from ._validation import check_finite, check_stream_input
+from ._validation import check_finite, check_not_vmapped, check_stream_input
 from .amnesic import Amnesia, amnesic_weights, as_amnesia
 
 _TINY = 1e-30
@@ -195,7 +195,8 @@ class CCIPCA(StatefulLayer):
         - Input: :math:`(I)` or :math:`(T, I)`, ``T`` consecutive samples, oldest first.
         - Output: :math:`(K)` or :math:`(T, K)`, components ordered by eigenvalue,
           largest first. In training mode row ``t`` is computed with the state right
-          after the update on sample ``t``.
+          after the update on sample ``t``. Eval mode projects any :math:`(..., I)`
+          to :math:`(..., K)`, purely (safe under ``torch.vmap``).
 
     Examples::
 
@@ -306,6 +307,7 @@ class CCIPCA(StatefulLayer):
 
     def _learn(self, x: Tensor, collect: bool = False) -> Tensor | None:
         check_stream_input("CCIPCA", x, self.in_features, self._device)
+        check_not_vmapped("CCIPCA", x)
         check_finite("CCIPCA", x)
         samples = x.reshape(-1, self.in_features).to(self._stats_dtype)
         native = _native.select("CCIPCA", self.backend, self._device)
@@ -377,17 +379,17 @@ class CCIPCA(StatefulLayer):
     def _project(self, x: Tensor) -> Tensor:
         _, order = self._order()
         basis = self.whitening_matrix() if self.whiten else self._unit_vectors()
-        return (x - self.running_mean) @ basis[order].T  # (T, I) @ (I, K) -> (T, K)
+        return (x - self.running_mean) @ basis[order].T  # (..., I) @ (I, K) -> (..., K)
 
     def forward(self, x: Tensor) -> Tensor:
         """Project ``x``; in training mode learn from it first, sample by sample."""
-        if self.training:
-            with torch.no_grad():
-                y = self._learn(x, collect=True)
-            assert y is not None
-        else:
-            check_stream_input("CCIPCA", x, self.in_features, self._device)
-            y = self._project(x.reshape(-1, self.in_features).to(self._stats_dtype))
+        if not self.training:
+            # Row by row over any leading dims, values never read: safe under torch.vmap.
+            check_stream_input("CCIPCA", x, self.in_features, self._device, batch_dims=True)
+            return self._project(x.to(self._stats_dtype)).to(x.dtype)  # (..., K)
+        with torch.no_grad():
+            y = self._learn(x, collect=True)
+        assert y is not None
         y = y.to(x.dtype)
         return y.squeeze(0) if x.dim() == 1 else y
 

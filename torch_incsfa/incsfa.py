@@ -9,7 +9,7 @@ from torch import Tensor
 
 from . import _native
 from ._layer import StatefulLayer
-from ._validation import check_finite, check_is_init, check_stream_input
+from ._validation import check_finite, check_is_init, check_not_vmapped, check_stream_input
 from .amnesic import Amnesia, amnesic_weights
 from .ccipca import CCIPCA, ccipca_batch_update, orthonormalize
 from .cimca import cimca_batch_update, cimca_update
@@ -97,7 +97,9 @@ class IncSFA(StatefulLayer):
           new episode starts.
         - Output: :math:`(J)`, :math:`(T, J)` or :math:`(B, T, J)`. In training mode row
           ``t`` uses the state right after learning from time step ``t``; eval mode is a
-          pure affine map, differentiable with respect to the input.
+          pure affine map, differentiable with respect to the input, that accepts any
+          leading dims :math:`(..., I)` and is safe under ``torch.vmap`` (learning under
+          ``vmap`` raises: see :doc:`torchrl`).
 
     Examples::
 
@@ -296,6 +298,7 @@ class IncSFA(StatefulLayer):
     def _learn(self, x: Tensor, is_init: Tensor | None, collect: bool) -> Tensor | None:
         # Validate everything before the first buffer changes.
         check_stream_input("IncSFA", x, self.in_features, self._device, streams=True)
+        check_not_vmapped("IncSFA", x)
         streams = x.shape[0] if x.dim() == 3 else 1
         steps = 1 if x.dim() == 1 else x.shape[-2]
         starts = None
@@ -502,9 +505,11 @@ class IncSFA(StatefulLayer):
                 y = self._learn(x, is_init, collect=True)
             assert y is not None
         else:
-            check_stream_input("IncSFA", x, self.in_features, self._device, streams=True)
+            # Any leading dims (torchrl's [B, T] batches, under vmap or not); no value is
+            # read and no buffer written, so this branch is safe under torch.vmap.
+            check_stream_input("IncSFA", x, self.in_features, self._device, batch_dims=True)
             if is_init is not None:
-                streams = x.shape[0] if x.dim() == 3 else None
+                streams = tuple(x.shape[:-2]) if x.dim() >= 3 else None
                 steps = 1 if x.dim() == 1 else x.shape[-2]
                 check_is_init("IncSFA", is_init, steps, self._device, streams)
             centred = x.to(self._stats_dtype) - self.mean
