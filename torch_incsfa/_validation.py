@@ -59,11 +59,11 @@ def check_stream_input(
     return x
 
 
-def check_not_vmapped(layer: str, x: Tensor) -> None:
+def check_not_vmapped(layer: str, x: object) -> None:
     """Refuse to learn under ``torch.vmap``: an update writes the buffers one time step
     after another, which has no batched meaning (and would fail on the first
     data-dependent branch with an obscure message)."""
-    if torch._C._functorch.is_batchedtensor(x):
+    if isinstance(x, Tensor) and torch._C._functorch.is_batchedtensor(x):
         raise RuntimeError(
             f"{layer}: cannot learn under torch.vmap (training-mode forward and update() "
             "write the buffers step by step); call .eval() for the pure map that vmap can "

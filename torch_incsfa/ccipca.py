@@ -306,8 +306,8 @@ class CCIPCA(StatefulLayer):
         self._learn(x)
 
     def _learn(self, x: Tensor, collect: bool = False) -> Tensor | None:
+        check_not_vmapped("CCIPCA", x)  # first: under vmap the shape is not the real one
         check_stream_input("CCIPCA", x, self.in_features, self._device)
-        check_not_vmapped("CCIPCA", x)
         check_finite("CCIPCA", x)
         samples = x.reshape(-1, self.in_features).to(self._stats_dtype)
         native = _native.select("CCIPCA", self.backend, self._device)

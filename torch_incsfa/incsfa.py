@@ -297,8 +297,8 @@ class IncSFA(StatefulLayer):
 
     def _learn(self, x: Tensor, is_init: Tensor | None, collect: bool) -> Tensor | None:
         # Validate everything before the first buffer changes.
+        check_not_vmapped("IncSFA", x)  # first: under vmap the shape is not the real one
         check_stream_input("IncSFA", x, self.in_features, self._device, streams=True)
-        check_not_vmapped("IncSFA", x)
         streams = x.shape[0] if x.dim() == 3 else 1
         steps = 1 if x.dim() == 1 else x.shape[-2]
         starts = None
