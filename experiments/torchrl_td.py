@@ -228,13 +228,14 @@ class Run:
         env = make_env(None, cfg)
         env.set_seed(cfg.seed)
         policy = RandomPolicy(env.action_spec)
-        collector = self._collector(env, policy, cfg.explore_steps, cfg.explore_frames_per_batch)
+        per_batch = min(cfg.explore_frames_per_batch, cfg.explore_steps)
+        collector = self._collector(env, policy, cfg.explore_steps, per_batch)
         frames = 0
         for batch in collector:
             update_features(sfa, batch)
             frames += batch.numel()
             self._tick(batch.numel())
-            if self.writer is not None and frames % 1_000 < cfg.explore_frames_per_batch:
+            if self.writer is not None and frames % 1_000 < per_batch:
                 for j, s in enumerate(sfa.slowness.tolist()):
                     self.writer.add_scalar(f"explore/slowness_{j}", s, frames)
         collector.shutdown()
