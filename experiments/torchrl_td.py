@@ -388,7 +388,7 @@ def plot_rewards(rewards: dict, results: dict, value_steps: int, path: Path) -> 
     ax.set_xlabel("frames after the reward appears (random walk, then epsilon-greedy)")
     ax.set_ylabel(f"reward per step ({SMOOTHING}-frame mean)")
     ax.set_title("torchrl collector + IncSFA + TD(0) value head (dashed: optimal)", fontsize=10)
-    ax.legend(loc="center right")
+    ax.legend(loc="upper left")  # the random-walk phase leaves that corner empty
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
