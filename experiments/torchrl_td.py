@@ -216,7 +216,7 @@ class Run:
 
     @staticmethod
     def _collector(env, policy, frames: int, frames_per_batch: int) -> Collector:
-        # Collector is torchrl's single-process collector (SyncDataCollector before 0.13).
+        # Collector: torchrl 0.14's single-process collector (the former SyncDataCollector).
         return Collector(env, policy, frames_per_batch=frames_per_batch, total_frames=frames)
 
     def _tick(self, frames: int) -> None:
