@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -204,6 +206,13 @@ def test_update_features_ccipca_and_errors() -> None:
         update_features(_fresh_sfa(), batch.exclude("is_init"))
     with pytest.raises(ValueError, match=r"batch_size \(1, 2, 10\)"):
         update_features(_fresh_sfa(), batch.reshape(1, 2, 10))
+
+
+def test_core_library_does_not_import_torchrl() -> None:
+    code = "import sys, torch_incsfa, torch_incsfa.contrib; print(sorted(m for m in sys.modules "
+    code += "if m.split('.')[0] in ('torchrl', 'tensordict')))"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]"
 
 
 # --- the experiment --------------------------------------------------------------------
