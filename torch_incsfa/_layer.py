@@ -81,6 +81,20 @@ class StatefulLayer(nn.Module):
             state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs
         )
 
+    def _persistent_buffers(self) -> list[tuple[str, Tensor, StatefulLayer, str]]:
+        """``(name, buffer, owning layer, name in the owner)`` of every buffer that goes
+        into ``state_dict``. The owner judges a shape: a container of layers (e.g.
+        :class:`~torch_incsfa.ReceptiveFields`) checks its children's buffers with their
+        rules, not its own."""
+        out = []
+        for path, module in self.named_modules():
+            owner = module if isinstance(module, StatefulLayer) else self
+            skip = module._non_persistent_buffers_set
+            for local, buf in module._buffers.items():
+                if buf is not None and local not in skip:
+                    out.append((f"{path}.{local}" if path else local, buf, owner, local))
+        return out
+
     def _checkpoint_shape_ok(self, name: str, value: Tensor, buf: Tensor) -> bool:
         """Whether a checkpoint tensor fits buffer ``name`` (a layer may accept several
         shapes, and then resizes the buffer before loading)."""
@@ -88,7 +102,7 @@ class StatefulLayer(nn.Module):
 
     def _check_checkpoint(self, state_dict: dict[str, Any], prefix: str, strict: bool) -> None:
         layer = type(self).__name__
-        for name, buf in self.named_buffers():
+        for name, buf, owner, local in self._persistent_buffers():
             key = prefix + name
             if key not in state_dict:
                 if strict:
@@ -103,7 +117,7 @@ class StatefulLayer(nn.Module):
                     f"{layer}: checkpoint entry '{key}' is a {type(value).__name__}, "
                     "expected a tensor"
                 )
-            if not self._checkpoint_shape_ok(name, value, buf):
+            if not owner._checkpoint_shape_ok(local, value, buf):
                 raise RuntimeError(
                     f"{layer}: checkpoint does not match this layer: buffer '{key}' has shape "
                     f"{tuple(value.shape)} in the checkpoint but {tuple(buf.shape)} here "

@@ -1,0 +1,356 @@
+"""Receptive fields: one stream layer per (overlapping) image patch, the first stage of a
+hierarchy."""
+
+from __future__ import annotations
+
+import inspect
+from typing import Any
+
+import torch
+from torch import Tensor, nn
+
+from ._layer import StatefulLayer
+from ._validation import check_finite, check_is_init
+from .ccipca import CCIPCA
+from .incsfa import IncSFA
+
+
+def _pair(name: str, value: int | tuple[int, int]) -> tuple[int, int]:
+    if isinstance(value, int) and not isinstance(value, bool):
+        pair = (value, value)
+    elif (
+        isinstance(value, tuple | list)
+        and len(value) == 2
+        and all(isinstance(v, int) and not isinstance(v, bool) for v in value)
+    ):
+        pair = (int(value[0]), int(value[1]))
+    else:
+        raise TypeError(f"ReceptiveFields: {name} must be an int or an (h, w) pair, got {value!r}")
+    if min(pair) < 1:
+        raise ValueError(f"ReceptiveFields: {name} must be >= 1, got {value!r}")
+    return pair
+
+
+def field_index(
+    image_size: tuple[int, int],
+    field_size: tuple[int, int],
+    stride: tuple[int, int],
+    device: torch.device | str | None = None,
+) -> Tensor:
+    """``(F, h * w)`` flat pixel indices of every field, fields in row-major order of
+    their top-left corners, pixels row-major inside a field (what ``unfold`` gives)."""
+    (height, width), (h, w), (sh, sw) = image_size, field_size, stride
+    pixels = torch.arange(height * width, device=device).reshape(height, width)
+    grid = pixels.unfold(0, h, sh).unfold(1, w, sw)  # (gH, gW, h, w)
+    return grid.reshape(-1, h * w)  # (F, h w)
+
+
+class ReceptiveFields(StatefulLayer):
+    """Split an image into receptive fields and run a stream layer on each of them.
+
+    The image is cut into ``F`` fields of ``field_size`` pixels whose top-left corners
+    are ``stride`` apart (they overlap when ``stride < field_size``), by one gather with
+    the ``(F, h w)`` index of :func:`field_index`. Each field's pixels (row-major) go to
+    a layer ``layer_cls(h * w, **layer_kwargs)``, e.g. :class:`~torch_incsfa.IncSFA` or
+    :class:`~torch_incsfa.CCIPCA`, and the ``J`` outputs of the fields are concatenated
+    field-major: field 0's ``J`` features, then field 1's, and so on, fields in
+    row-major order of their positions.
+
+    **Shared weights** (``share_weights=True``): one layer for every field. For a layer
+    with parallel streams (:class:`~torch_incsfa.IncSFA`), the ``F`` fields are ``F``
+    parallel streams of that layer: a call with ``(T, H, W)`` input is exactly the layer
+    called on the ``(F, T, h w)`` stack of the fields (each time step is *one* update
+    with the mean of the ``F`` field steps; temporal differences stay within a field).
+    A layer without streams (:class:`~torch_incsfa.CCIPCA`, which has no temporal
+    state) sees the fields of each time step one after the other, as consecutive
+    samples. In eval mode both are the single layer applied to every field.
+
+    **Independent weights** (default): ``F`` layers, one per field, in ``layers``. In
+    eval mode the ``F`` affine maps are applied in one batched contraction. In
+    training mode each field's layer learns from its own ``(T, h w)`` chunk, one call
+    per field and chunk: on the CPU each call is one run of the layer's compiled loop
+    over the ``T`` samples (see :doc:`performance`), so the Python cost is ``O(F)`` per
+    call, not per sample; feed chunks rather than single images when throughput matters
+    (``python -m benchmarks.receptive_fields`` measures it). A vectorised state with a
+    leading field dimension was not built: the CCIPCA deflation is sequential over the
+    components, so a batched PyTorch step costs hundreds of small kernels per sample,
+    slower on the CPU than ``F`` runs of the compiled loop.
+
+    Inputs are validated (shape, dtype, device, finiteness, ``is_init``) before any
+    layer learns, so a rejected call leaves every buffer as it was.
+
+    Args:
+        layer_cls: the layer class, called as ``layer_cls(h * w, **layer_kwargs)``.
+        image_size: ``H`` or ``(H, W)``.
+        field_size: ``h`` or ``(h, w)``, at most the image size.
+        stride: ``s`` or ``(s_h, s_w)``, at most the field size (no pixel left out
+            between fields), and ``(H - h)`` must be a multiple of ``s_h`` (likewise for
+            the width) so that the fields reach the last row and column.
+        share_weights: one layer for all fields instead of one per field.
+        **layer_kwargs: passed to every layer (including ``device`` and ``dtype``).
+
+    Shape:
+        - Input: one image :math:`(H W)` or :math:`(H, W)`; a stream :math:`(T, H W)` or
+          :math:`(T, H, W)`; ``B`` parallel streams :math:`(B, T, H W)` or
+          :math:`(B, T, H, W)` (layers with streams only in training mode).
+        - ``is_init``: optional bool :math:`(T)` (:math:`(B, T)`), ``True`` where an
+          episode starts; ignored by layers without temporal state.
+        - Output: :math:`(F J)`, :math:`(T, F J)` or :math:`(B, T, F J)`. Eval mode is a
+          pure affine map, differentiable with respect to the input.
+
+    Examples::
+
+        >>> rf = ReceptiveFields(IncSFA, image_size=12, field_size=6, stride=3,
+        ...                      out_features=2, whitening_dim=4, lr=0.01)
+        >>> rf.n_fields, rf.out_features
+        (9, 18)
+        >>> rf(torch.randn(50, 12, 12)).shape  # learns from 50 images
+        torch.Size([50, 18])
+    """
+
+    def __init__(
+        self,
+        layer_cls: type[nn.Module],
+        *,
+        image_size: int | tuple[int, int],
+        field_size: int | tuple[int, int],
+        stride: int | tuple[int, int],
+        share_weights: bool = False,
+        **layer_kwargs: Any,
+    ) -> None:
+        super().__init__()
+        image = _pair("image_size", image_size)
+        field = _pair("field_size", field_size)
+        step = _pair("stride", stride)
+        for axis, name in enumerate(("height", "width")):
+            if field[axis] > image[axis]:
+                raise ValueError(
+                    f"ReceptiveFields: field {name} {field[axis]} exceeds the image {name} "
+                    f"{image[axis]} (field_size={field}, image_size={image})"
+                )
+            if step[axis] > field[axis]:
+                raise ValueError(
+                    f"ReceptiveFields: stride {step[axis]} exceeds the field {name} "
+                    f"{field[axis]}: pixels between fields would be seen by no field "
+                    f"(stride={step}, field_size={field})"
+                )
+            if (image[axis] - field[axis]) % step[axis]:
+                raise ValueError(
+                    f"ReceptiveFields: fields of {name} {field[axis]} with stride "
+                    f"{step[axis]} do not end at the image border ({image[axis]}): "
+                    f"(image - field) = {image[axis] - field[axis]} must be a multiple of the "
+                    "stride, or the last pixels are seen by no field"
+                )
+        if "in_features" in layer_kwargs:
+            raise TypeError("ReceptiveFields: in_features is set from field_size, do not pass it")
+        self.image_size = image
+        self.field_size = field
+        self.stride = step
+        self.share_weights = share_weights
+        self.layer_cls = layer_cls
+        self.grid_shape = tuple(
+            (i - f) // s + 1 for i, f, s in zip(image, field, step, strict=True)
+        )
+        self.n_fields = self.grid_shape[0] * self.grid_shape[1]
+        self.field_dim = field[0] * field[1]
+        self.in_features = image[0] * image[1]
+        device = layer_kwargs.get("device")
+        # Not state: rebuilt from the hyperparameters, so kept out of the state_dict.
+        self.register_buffer("index", field_index(image, field, step, device), persistent=False)
+        n_layers = 1 if share_weights else self.n_fields
+        self.layers = nn.ModuleList(
+            layer_cls(self.field_dim, **layer_kwargs) for _ in range(n_layers)
+        )
+        first = self.layers[0]
+        features = getattr(first, "out_features", None) or getattr(first, "n_components", None)
+        if not isinstance(features, int):
+            raise TypeError(
+                f"ReceptiveFields: {layer_cls.__name__} has neither out_features nor n_components"
+            )
+        self.field_features = features
+        self.out_features = self.n_fields * features
+        self._temporal = "is_init" in inspect.signature(first.forward).parameters
+        self._streams = hasattr(first, "n_streams")
+
+    # --- helpers -------------------------------------------------------------------
+    def reset_running_stats(self) -> None:
+        """Forget everything learned, in every field's layer (in place)."""
+        for layer in self.layers:
+            layer.reset_running_stats()
+
+    def reset_stream(self) -> None:
+        """The next sample starts a new episode in every field."""
+        for layer in self.layers:
+            if hasattr(layer, "reset_stream"):
+                layer.reset_stream()
+
+    def _split(self, x: object) -> tuple[Tensor, tuple[int, ...]]:
+        """Validate the metadata of ``x``; return it flattened to ``(*lead, H W)`` and
+        its leading shape ``()``, ``(T,)`` or ``(B, T)``."""
+        height, width = self.image_size
+        if not isinstance(x, Tensor):
+            raise TypeError(f"ReceptiveFields: expected a torch.Tensor, got {type(x).__name__}")
+        if not x.is_floating_point():
+            raise TypeError(f"ReceptiveFields: expected a floating-point input, got {x.dtype}")
+        if 1 <= x.dim() <= 3 and x.shape[-1] == height * width:
+            lead = tuple(x.shape[:-1])
+        elif 2 <= x.dim() <= 4 and tuple(x.shape[-2:]) == (height, width):
+            lead = tuple(x.shape[:-2])
+            x = x.reshape(*lead, height * width)
+        else:
+            raise ValueError(
+                f"ReceptiveFields: expected an image of size {self.image_size} as "
+                f"(*, {height * width}) or (*, {height}, {width}) with at most 2 leading "
+                f"dimensions (T or B, T), got input of shape {tuple(x.shape)}"
+            )
+        if x.device != self._device and self._device.type != "meta":
+            raise RuntimeError(
+                f"ReceptiveFields: input is on {x.device} but the layer is on {self._device}"
+            )
+        return x, lead
+
+    def fields(self, x: Tensor) -> Tensor:
+        """The receptive fields of ``x``: ``(*lead, F, h w)``, a differentiable gather."""
+        flat, _ = self._split(x)
+        return flat[..., self.index]  # (*lead, H W) -> (*lead, F, h w)
+
+    def _check_is_init(self, is_init: object, lead: tuple[int, ...]) -> Tensor | None:
+        if is_init is None:
+            return None
+        steps = lead[-1] if lead else 1
+        streams = lead[0] if len(lead) == 2 else None
+        return check_is_init("ReceptiveFields", is_init, steps, self._device, streams)
+
+    def _check_layer_supports(self, lead: tuple[int, ...]) -> None:
+        if len(lead) == 2 and not self._streams:
+            raise ValueError(
+                f"ReceptiveFields: (B, T, ...) input needs a layer with parallel streams; "
+                f"{self.layer_cls.__name__} learns from (T, ...) only"
+            )
+
+    # --- learning ------------------------------------------------------------------
+    @torch.no_grad()
+    def update(self, x: Tensor, is_init: Tensor | None = None) -> None:
+        """Learn from ``x`` regardless of the training flag (see :meth:`forward`)."""
+        self._learn(x, is_init, collect=False)
+
+    def _learn(self, x: Tensor, is_init: Tensor | None, collect: bool) -> Tensor | None:
+        # Validate everything before the first layer learns.
+        flat, lead = self._split(x)
+        self._check_layer_supports(lead)
+        starts = self._check_is_init(is_init, lead)
+        check_finite("ReceptiveFields", flat)
+        fields = flat[..., self.index]  # (*lead, F, d)
+        if self.share_weights:
+            y = self._learn_shared(fields, lead, starts, collect)
+        else:
+            y = self._learn_independent(fields, starts, collect)
+        return y
+
+    def _call(self, layer: nn.Module, x: Tensor, starts: Tensor | None, collect: bool):
+        kwargs = {"is_init": starts} if self._temporal and starts is not None else {}
+        if collect:
+            # Children follow this module's training flag; one set to eval on its own
+            # (frozen) only maps.
+            return layer(x, **kwargs)
+        layer.update(x, **kwargs)
+        return None
+
+    def _learn_independent(
+        self, fields: Tensor, starts: Tensor | None, collect: bool
+    ) -> Tensor | None:
+        outputs = [
+            self._call(layer, fields[..., f, :], starts, collect)  # (*lead, d) -> (*lead, J)
+            for f, layer in enumerate(self.layers)
+        ]
+        return torch.stack(outputs, dim=-2) if collect else None  # (*lead, F, J)
+
+    def _learn_shared(
+        self, fields: Tensor, lead: tuple[int, ...], starts: Tensor | None, collect: bool
+    ) -> Tensor | None:
+        layer, n_fields, d = self.layers[0], self.n_fields, self.field_dim
+        if not self._streams:
+            # Fields of one time step in turn, as consecutive samples: (T F, d).
+            y = self._call(layer, fields.reshape(-1, d), None, collect)
+            return None if y is None else y.reshape(*lead, n_fields, -1)  # (*lead, F, J)
+        if not lead:  # one image: F streams of one step
+            streams, stream_starts = fields.unsqueeze(1), None  # (F, 1, d)
+            if starts is not None:
+                stream_starts = starts.expand(n_fields, 1)
+        elif len(lead) == 1:  # (T, F, d) -> (F, T, d)
+            streams = fields.transpose(0, 1)
+            stream_starts = None if starts is None else starts.expand(n_fields, -1)
+        else:  # (B, T, F, d) -> (B F, T, d), stream b * F + f
+            b, t = lead
+            streams = fields.permute(0, 2, 1, 3).reshape(b * n_fields, t, d)
+            stream_starts = None if starts is None else starts.repeat_interleave(n_fields, 0)
+        y = self._call(layer, streams, stream_starts, collect)  # (S, T, J)
+        if y is None:
+            return None
+        if not lead:
+            return y.squeeze(1)  # (F, J)
+        if len(lead) == 1:
+            return y.transpose(0, 1)  # (T, F, J)
+        return y.reshape(lead[0], n_fields, lead[1], -1).transpose(1, 2)  # (B, T, F, J)
+
+    # --- the eval-mode map ---------------------------------------------------------
+    def _affine_maps(self) -> tuple[Tensor, Tensor] | None:
+        """``(means (L, d), matrices (L, J, d))`` of the layers' eval maps
+        ``y = (x - mean) @ matrix.T``, or ``None`` for a layer type without one."""
+        means, matrices = [], []
+        for layer in self.layers:
+            if isinstance(layer, IncSFA):
+                mean, matrix = layer.mean, layer.weight
+            elif isinstance(layer, CCIPCA):
+                _, order = layer._order()
+                basis = layer.whitening_matrix() if layer.whiten else layer._unit_vectors()
+                mean, matrix = layer.mean, basis[order]
+            else:
+                return None
+            means.append(mean)
+            matrices.append(matrix)
+        return torch.stack(means), torch.stack(matrices)
+
+    def _map(self, fields: Tensor) -> Tensor:
+        maps = self._affine_maps()
+        if maps is None:  # an unknown layer type: its own eval forward, field by field
+            layers = (
+                self.layers
+                if len(self.layers) == self.n_fields
+                else [self.layers[0]] * self.n_fields
+            )
+            outputs = [layer(fields[..., f, :]) for f, layer in enumerate(layers)]
+            return torch.stack(outputs, dim=-2)
+        means, matrices = maps
+        centred = fields.to(means.dtype) - means  # (*lead, F, d) - (L, d)
+        # (*lead, F, d) x (L, J, d) -> (*lead, F, J), L = 1 broadcasts over the fields
+        return torch.einsum("...fd,fjd->...fj", centred, matrices.expand(self.n_fields, -1, -1))
+
+    def forward(self, x: Tensor, is_init: Tensor | None = None) -> Tensor:
+        """Features of every field, concatenated; in training mode learn first."""
+        if self.training:
+            with torch.no_grad():
+                y = self._learn(x, is_init, collect=True)
+            assert y is not None
+            lead = tuple(y.shape[:-2])
+        else:
+            flat, lead = self._split(x)
+            self._check_is_init(is_init, lead)
+            y = self._map(flat[..., self.index])
+        return y.reshape(*lead, self.out_features).to(x.dtype)
+
+    def extra_repr(self) -> str:
+        return (
+            f"in_features={self.in_features}, out_features={self.out_features}, "
+            f"layer={self.layer_cls.__name__}, image_size={self.image_size}, "
+            f"field_size={self.field_size}, stride={self.stride}, n_fields={self.n_fields}, "
+            f"share_weights={self.share_weights}"
+        )
+
+    # Children load after their parent: check each layer's own rules (e.g. IncSFA's
+    # stream buffers) up front too, so that no layer loads before a later one refuses.
+    def _check_checkpoint(self, state_dict: dict[str, Any], prefix: str, strict: bool) -> None:
+        super()._check_checkpoint(state_dict, prefix, strict)
+        for i, layer in enumerate(self.layers):
+            if isinstance(layer, StatefulLayer):
+                layer._check_checkpoint(state_dict, f"{prefix}layers.{i}.", strict)
