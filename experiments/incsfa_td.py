@@ -152,11 +152,8 @@ class IncSFATD:
         self.stop_after = stop_after
         self.stop_requested = False
         torch.manual_seed(config.seed)
-        if config.features == "incsfa":
-            self.sfa = IncSFA(**config.incsfa_config())
-        else:
-            self.sfa = make_feature_source(config.features, config)
-        self.env = VisualRoom(None, noise=config.noise, seed=config.seed)
+        self.sfa = self._make_features()
+        self.env = self._make_env(None)
         self.rng = torch.Generator().manual_seed(config.seed + 1)
         self.stage = "explore"  # "explore", then a place name per reward place
         self.phase_step = 0  # steps done in the current stage
@@ -168,6 +165,16 @@ class IncSFATD:
         self.previous_features: Tensor | None = None
         self.elapsed = 0.0
         self.writer = None
+
+    # --- what a variant of the protocol replaces (experiments.hierarchical_room) ------
+    def _make_features(self):
+        """The feature source: IncSFA, or a baseline with the feature-source interface."""
+        if self.config.features == "incsfa":
+            return IncSFA(**self.config.incsfa_config())
+        return make_feature_source(self.config.features, self.config)
+
+    def _make_env(self, reward: str | None) -> VisualRoom:
+        return VisualRoom(reward, noise=self.config.noise, seed=self.config.seed)
 
     # --- state -----------------------------------------------------------------------
     def _core_state(self) -> dict:
@@ -278,6 +285,9 @@ class IncSFATD:
             self._tick()
             if self.total_steps % cfg.log_every == 0:
                 self._log_features("explore", self.total_steps)
+        self._finish_exploration()
+
+    def _finish_exploration(self) -> None:
         if self.config.features != "incsfa":
             self.sfa.end_exploration()  # batch SFA is computed here, then fixed
         self.explore_snapshot = self._core_state()
@@ -291,7 +301,7 @@ class IncSFATD:
     def _enter_place(self, place: str, *, fresh: bool) -> None:
         cfg = self.config
         self.stage = place
-        self.env = VisualRoom(place, noise=cfg.noise, seed=cfg.seed)
+        self.env = self._make_env(place)
         self.learner = make_value_learner(
             cfg.value_learner,
             cfg.out_features + int(cfg.value_bias),

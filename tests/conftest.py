@@ -17,7 +17,7 @@ import pytest
 import torch
 from torch import Tensor, nn
 
-from torch_incsfa import CCIPCA, IncSFA
+from torch_incsfa import CCIPCA, IncSFA, ReceptiveFields
 
 # Angular frequencies of the sinusoid sources, slowest first (per sample step).
 SOURCE_FREQUENCIES = (0.03, 0.07, 0.13, 0.9, 1.3, 1.7, 2.1, 2.6)
@@ -88,15 +88,33 @@ def small_incsfa(**kwargs) -> IncSFA:
     return IncSFA(SMALL_IN, 2, whitening_dim=4, lr=0.02, **kwargs)
 
 
+def small_fields(share_weights: bool = False, **kwargs) -> ReceptiveFields:
+    # The 6 inputs as a 2x3 image: two overlapping 2x2 fields of 4 pixels each.
+    return ReceptiveFields(
+        IncSFA,
+        image_size=(2, 3),
+        field_size=2,
+        stride=1,
+        share_weights=share_weights,
+        out_features=2,
+        whitening_dim=3,
+        lr=0.02,
+        **kwargs,
+    )
+
+
 LAYER_FACTORIES: dict[str, Callable[..., nn.Module]] = {
     "CCIPCA": small_ccipca,
     "IncSFA": small_incsfa,
+    "ReceptiveFields": small_fields,
+    "ReceptiveFields-shared": lambda **kwargs: small_fields(share_weights=True, **kwargs),
 }
 
 
 @pytest.fixture(params=sorted(LAYER_FACTORIES))
 def make_layer(request: pytest.FixtureRequest) -> Callable[..., nn.Module]:
-    """Factory of a small layer (6 inputs), parametrised over CCIPCA and IncSFA.
+    """Factory of a small layer (6 inputs), parametrised over CCIPCA, IncSFA and
+    ReceptiveFields of IncSFA (independent and shared weights).
 
     Each call seeds the global RNG first, so two calls give identical layers.
     """

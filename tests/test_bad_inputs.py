@@ -7,7 +7,7 @@ import pytest
 import torch
 from torch import Tensor, nn
 
-from torch_incsfa import CCIPCA, IncSFA
+from torch_incsfa import CCIPCA, IncSFA, ReceptiveFields
 
 IN = 6  # in_features of the conftest layers
 
@@ -117,7 +117,12 @@ def test_eval_mode_does_not_read_values(layer, small_stream, unchanged) -> None:
     x = _bad(small_stream[200:210], 4, float("nan"))
     with unchanged(layer):
         y = layer(x)
-    assert torch.isnan(y[4]).all()
+    poisoned = torch.ones(y.shape[-1], dtype=torch.bool)
+    if isinstance(layer, ReceptiveFields):  # only the fields that see the NaN pixel
+        poisoned = (layer.index == IN - 1).any(1).repeat_interleave(layer.field_features)
+        assert 0 < int(poisoned.sum()) < len(poisoned)
+    assert torch.isnan(y[4, poisoned]).all()
+    assert torch.isfinite(y[4, ~poisoned]).all()
     assert torch.isfinite(torch.cat([y[:4], y[5:]])).all()
 
 
@@ -133,6 +138,8 @@ def test_ccipca_refuses_3d_input(small_stream, unchanged, call) -> None:
 
 
 def _n_samples(layer: nn.Module) -> Tensor:
+    if isinstance(layer, ReceptiveFields):
+        layer = layer.layers[-1]
     return layer.whitening.n_samples if isinstance(layer, IncSFA) else layer.n_samples
 
 

@@ -1,4 +1,5 @@
-"""The nn.Module contract, one generic suite over CCIPCA and IncSFA (cf. test_modules.py)."""
+"""The nn.Module contract, one generic suite over CCIPCA, IncSFA and ReceptiveFields (cf.
+test_modules.py)."""
 
 from __future__ import annotations
 
@@ -9,18 +10,42 @@ import pytest
 import torch
 from torch import Tensor, nn
 
-from torch_incsfa import CCIPCA, IncSFA
+from torch_incsfa import CCIPCA, IncSFA, ReceptiveFields
 
 N_TRAIN = 200
 
 
 def _linear_map(layer: nn.Module) -> Tensor:
-    """The matrix ``M`` of the eval-mode map ``y = (x - mean) @ M.T``, from public API."""
+    """The matrix ``M`` of the eval-mode map ``y = x @ M.T + b``, from public API."""
+    return _affine_map(layer)[0]
+
+
+def _affine_map(layer: nn.Module) -> tuple[Tensor, Tensor]:
+    """``(M, b)`` of the eval-mode map ``y = x @ M.T + b``, from public API; for
+    receptive fields, each field's map placed at the field's pixels (``layer.index``)."""
+    if isinstance(layer, ReceptiveFields):
+        blocks, offsets = [], []
+        for f, pixels in enumerate(layer.index):
+            sub = layer.layers[0 if layer.share_weights else f]
+            matrix, offset = _affine_map(sub)  # (J, d), (J,)
+            block = matrix.new_zeros(len(matrix), layer.in_features)
+            block[:, pixels] = matrix
+            blocks.append(block)
+            offsets.append(offset)
+        return torch.cat(blocks), torch.cat(offsets)  # field-major (F J, I), (F J,)
     if isinstance(layer, IncSFA):
-        return layer.weight
-    if layer.whiten:
-        return layer.components / layer.eigenvalues.sqrt()[:, None]
-    return layer.components
+        matrix = layer.weight
+    elif layer.whiten:
+        matrix = layer.components / layer.eigenvalues.sqrt()[:, None]
+    else:
+        matrix = layer.components
+    return matrix, -layer.mean @ matrix.T
+
+
+def _n_samples(layer: nn.Module) -> int:
+    if isinstance(layer, ReceptiveFields):
+        layer = layer.layers[-1]
+    return int((layer.whitening if isinstance(layer, IncSFA) else layer).n_samples)
 
 
 def _float_buffers(layer: nn.Module) -> dict[str, Tensor]:
@@ -30,8 +55,7 @@ def _float_buffers(layer: nn.Module) -> dict[str, Tensor]:
 @pytest.fixture
 def trained(trained_layer) -> nn.Module:
     """The layer after ``small_stream[:N_TRAIN]``, in training mode."""
-    samples = trained_layer.whitening if isinstance(trained_layer, IncSFA) else trained_layer
-    assert int(samples.n_samples) == N_TRAIN
+    assert _n_samples(trained_layer) == N_TRAIN
     return trained_layer
 
 
@@ -61,7 +85,8 @@ def test_float64_end_to_end(make_layer, small_stream) -> None:
     probe = small_stream[N_TRAIN:].double()
     out = layer(probe)
     assert out.dtype == torch.float64
-    torch.testing.assert_close(out, (probe - layer.mean) @ _linear_map(layer).T)
+    matrix, offset = _affine_map(layer)
+    torch.testing.assert_close(out, probe @ matrix.T + offset)
     assert _linear_map(layer).dtype == torch.float64
 
 
@@ -127,7 +152,8 @@ def test_reduced_precision_inputs(trained, small_stream, dtype, mode) -> None:
     # Row by row in training mode, at once in eval mode: the float32 map of the upcast
     # input, rounded once to the input dtype.
     trained.eval()
-    exact = (x.float() - trained.mean) @ _linear_map(trained).T
+    matrix, offset = _affine_map(trained)
+    exact = x.float() @ matrix.T + offset
     tolerance = 2e-2 if dtype == torch.bfloat16 else 2e-3
     torch.testing.assert_close(y[-1].float(), exact[-1], rtol=tolerance, atol=tolerance)
     if mode == "eval":
@@ -218,7 +244,8 @@ def test_whitened_ccipca_output_is_differentiable(small_stream) -> None:
 def test_eval_output_is_the_affine_map(trained, small_stream) -> None:
     trained.eval()
     x = small_stream[N_TRAIN:]
-    expected = (x - trained.mean) @ _linear_map(trained).T  # (T, I) @ (I, out) -> (T, out)
+    matrix, offset = _affine_map(trained)
+    expected = x @ matrix.T + offset  # (T, I) @ (I, out) -> (T, out)
     torch.testing.assert_close(trained(x), expected, rtol=1e-5, atol=1e-5)
     torch.testing.assert_close(trained(x[0]), expected[0], rtol=1e-5, atol=1e-5)
     if isinstance(trained, IncSFA):
@@ -245,6 +272,10 @@ def test_repr_shows_hyperparameters(make_layer) -> None:
     assert "in_features=6" in text
     if make_layer.__name__ == "CCIPCA":
         expected = ["CCIPCA(", "n_components=3", "whiten=False", "orthonormalize_every=None"]
+    elif make_layer.__name__.startswith("ReceptiveFields"):
+        shared = make_layer.__name__.endswith("shared")
+        expected = ["ReceptiveFields(", "out_features=4", "layer=IncSFA", "image_size=(2, 3)"]
+        expected += ["field_size=(2, 2)", "n_fields=2", f"share_weights={shared}", "IncSFA("]
     else:
         expected = ["IncSFA(", "out_features=2", "whitening_dim=4", "lr=0.02", "gamma=auto"]
     for part in [*expected, "amnesia=(20.0, 500.0, 2.0, 10000.0)"]:
@@ -252,7 +283,21 @@ def test_repr_shows_hyperparameters(make_layer) -> None:
 
 
 # --- mismatched checkpoints -----------------------------------------------------------
+def _fields(**kwargs) -> ReceptiveFields:
+    settings = {"image_size": (2, 3), "field_size": 2, "stride": 1, "out_features": 2}
+    settings |= {"whitening_dim": 3} | kwargs
+    return ReceptiveFields(IncSFA, **settings)
+
+
 MISMATCHED = {
+    "ReceptiveFields": {
+        "field_size": lambda: _fields(field_size=(1, 3)),  # also 2 fields, of 3 pixels
+        "out_features": lambda: _fields(out_features=1),
+    },
+    "ReceptiveFields-shared": {
+        "field_size": lambda: _fields(field_size=(1, 3), share_weights=True),
+        "whitening_dim": lambda: _fields(whitening_dim=2, out_features=1, share_weights=True),
+    },
     "CCIPCA": {
         "in_features": lambda: CCIPCA(7, 3),
         "n_components": lambda: CCIPCA(6, 2),
@@ -285,6 +330,8 @@ def test_mismatched_shapes_are_refused(trained, make_layer, small_stream, unchan
 def test_bad_checkpoints_are_refused(trained, case, unchanged) -> None:
     checkpoint = {k: v.clone() for k, v in trained.state_dict().items()}
     key = "whitening.vectors" if isinstance(trained, IncSFA) else "vectors"
+    if isinstance(trained, ReceptiveFields):  # the last layer: no earlier one may load
+        key = f"layers.{len(trained.layers) - 1}.whitening.vectors"
     if case == "missing":
         del checkpoint[key]
         pattern = rf"missing buffer '{re.escape(key)}'"

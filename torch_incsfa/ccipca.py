@@ -252,6 +252,9 @@ class CCIPCA(StatefulLayer):
         self.register_buffer("counts", torch.zeros(n_components, dtype=torch.long, device=device))
         self.register_buffer("n_samples", torch.zeros((), dtype=torch.long, device=device))
 
+    def _reference_buffer(self) -> Tensor:
+        return self.running_mean  # what the generic search would find, without the search
+
     def reset_running_stats(self) -> None:
         """Forget everything learned (in place, so references to buffers stay valid)."""
         self.running_mean.zero_()

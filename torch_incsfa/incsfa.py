@@ -188,6 +188,9 @@ class IncSFA(StatefulLayer):
         self.register_buffer("n_derivatives", torch.zeros((), dtype=torch.long, device=device))
         self.reset_running_stats()
 
+    def _reference_buffer(self) -> Tensor:
+        return self.mca_weights  # what the generic search would find, without the search
+
     def reset_running_stats(self) -> None:
         """Forget everything learned; the slow features restart from random unit
         vectors drawn from the global RNG (seed it with ``torch.manual_seed``)."""

@@ -189,19 +189,32 @@ class ReceptiveFields(StatefulLayer):
         its leading shape ``()``, ``(T,)`` or ``(B, T)``."""
         height, width = self.image_size
         if not isinstance(x, Tensor):
-            raise TypeError(f"ReceptiveFields: expected a torch.Tensor, got {type(x).__name__}")
+            raise TypeError(
+                f"ReceptiveFields: expected a torch.Tensor input, got {type(x).__name__}"
+            )
         if not x.is_floating_point():
-            raise TypeError(f"ReceptiveFields: expected a floating-point input, got {x.dtype}")
+            raise TypeError(
+                f"ReceptiveFields: expected a floating-point input, got dtype {x.dtype}; "
+                "convert it with x.float() first"
+            )
+        accepted = (
+            f"images of {height}x{width} as (*, {height * width}) or (*, {height}, {width}), "
+            "with * = (), (T,) or (B, T)"
+        )
         if 1 <= x.dim() <= 3 and x.shape[-1] == height * width:
             lead = tuple(x.shape[:-1])
         elif 2 <= x.dim() <= 4 and tuple(x.shape[-2:]) == (height, width):
             lead = tuple(x.shape[:-2])
             x = x.reshape(*lead, height * width)
+        elif not 1 <= x.dim() <= 3:
+            raise ValueError(
+                f"ReceptiveFields: expected {accepted}, got {x.dim()}-d input of shape "
+                f"{tuple(x.shape)}"
+            )
         else:
             raise ValueError(
-                f"ReceptiveFields: expected an image of size {self.image_size} as "
-                f"(*, {height * width}) or (*, {height}, {width}) with at most 2 leading "
-                f"dimensions (T or B, T), got input of shape {tuple(x.shape)}"
+                f"ReceptiveFields: expected trailing size in_features={height * width}, got "
+                f"input of shape {tuple(x.shape)} (accepted: {accepted})"
             )
         if x.device != self._device and self._device.type != "meta":
             raise RuntimeError(

@@ -150,6 +150,9 @@ class VisualRoom(EnvBase):
             ``None`` draws a uniformly random free cell, excluding the goal if any.
         walls: Wall cells; defaults to :data:`DEFAULT_WALLS`. The free cells must form a
             single connected component.
+        scale: Resolution factor: cells (and the agent) are ``5 * scale`` pixels wide, the
+            image ``30 * scale`` (e.g. ``scale=4``: 120x120). The lattice, the dynamics and
+            the per-pixel noise are the same; the default 1 is the paper's 30x30 room.
         device: Device of all tensors produced by the environment.
         dtype: Floating dtype of observations and rewards.
 
@@ -167,6 +170,7 @@ class VisualRoom(EnvBase):
         seed: int | None = None,
         start: Cell | None = None,
         walls: Iterable[Cell] = DEFAULT_WALLS,
+        scale: int = 1,
         device: torch.device | str | None = None,
         dtype: torch.dtype = torch.float32,
     ) -> None:
@@ -177,6 +181,13 @@ class VisualRoom(EnvBase):
         if not noise >= 0.0:
             raise ValueError(f"noise must be a non-negative standard deviation, got {noise}")
         self.noise: float = noise
+        if isinstance(scale, bool) or not isinstance(scale, int) or scale < 1:
+            raise ValueError(f"scale must be a positive int, got {scale!r}")
+        self.scale: int = scale
+        self.cell_px: int = CELL_PX * scale
+        """Side of one cell (and of the agent) in pixels."""
+        self.image_size: int = IMAGE_SIZE * scale
+        """Side of the observation image in pixels."""
         self.dtype: torch.dtype = dtype
         self._tdevice = torch.device(device) if device is not None else torch.device("cpu")
 
@@ -221,16 +232,13 @@ class VisualRoom(EnvBase):
         self._start_index: int | None = None if start is None else self._index[start]
 
         # ---- precomputed images ---------------------------------------------------------
-        background = torch.zeros(IMAGE_SIZE, IMAGE_SIZE, dtype=dtype, device=self._tdevice)
+        size, px = self.image_size, self.cell_px
+        background = torch.zeros(size, size, dtype=dtype, device=self._tdevice)
         for r, c in self.walls:
-            background[r * CELL_PX : (r + 1) * CELL_PX, c * CELL_PX : (c + 1) * CELL_PX] = (
-                _WALL_VALUE
-            )
-        images = background.expand(self.n_cells, IMAGE_SIZE, IMAGE_SIZE).clone()
+            background[r * px : (r + 1) * px, c * px : (c + 1) * px] = _WALL_VALUE
+        images = background.expand(self.n_cells, size, size).clone()
         for i, (r, c) in enumerate(self.free_cells):
-            images[i, r * CELL_PX : (r + 1) * CELL_PX, c * CELL_PX : (c + 1) * CELL_PX] = (
-                _AGENT_VALUE
-            )
+            images[i, r * px : (r + 1) * px, c * px : (c + 1) * px] = _AGENT_VALUE
         self._clean_images = images
 
         # ---- randomness -----------------------------------------------------------------
@@ -241,7 +249,7 @@ class VisualRoom(EnvBase):
         # ---- torchrl specs --------------------------------------------------------------
         spec_device = self._tdevice
         self.observation_spec = Composite(
-            observation=Unbounded(shape=(IMAGE_SIZE, IMAGE_SIZE), dtype=dtype, device=spec_device),
+            observation=Unbounded(shape=(size, size), dtype=dtype, device=spec_device),
             cell=Categorical(self.n_cells, shape=(), dtype=torch.long, device=spec_device),
             shape=(),
         )

@@ -1,0 +1,398 @@
+"""A hierarchy of slow feature layers against flat IncSFA on a high-resolution visual room.
+
+The room of :mod:`experiments.incsfa_td` rendered ``--scale`` times finer (default 4:
+120x120 pixels, cells of 20 pixels, the same 6x6 lattice, walls and per-pixel noise), and
+two feature learners run through the *same* IncSFA-TD protocol (exploration, then value
+learning and exploitation for each reward place; the code is
+:class:`experiments.incsfa_td.IncSFATD`, only the feature source and the room differ):
+
+* ``hierarchy``: :class:`~torch_incsfa.ReceptiveFields` of IncSFA (overlapping fields of
+  ``--field-size`` pixels, ``--stride`` apart, ``--field-features`` slow features each),
+  :class:`~torch_incsfa.QuadraticExpansion` of their concatenated outputs, then a top
+  IncSFA giving the ``--out-features`` features of the value basis. ``--training online``
+  trains every layer at once from the previous layer's training output;
+  ``--training greedy`` trains the fields alone on the first ``--greedy-fraction`` of
+  the exploration, freezes them (``.eval()``), then trains the top layer.
+* ``flat``: one IncSFA on all the pixels (14,400 at scale 4), the paper's learner.
+
+Measured for each: the PVF similarity (canonical correlations of the first 3 and 5
+features with the Laplacian eigenmap of the true transition graph), exploitation reward
+vs optimal, wall time, updates/s of the exploration and the size of the learned state.
+
+Run ``python -m experiments.hierarchical_room --help``; results go to ``--out``
+(``results.json``, ``comparison.png`` and one IncSFA-TD output folder per model).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+from torch import Tensor, nn
+
+from torch_incsfa import IncSFA, QuadraticExpansion, ReceptiveFields
+
+from .envs import VisualRoom
+from .incsfa_td import PLACES, Config, IncSFATD, parse_amnesia
+
+MODELS = ("hierarchy", "flat")
+
+
+@dataclass
+class HierConfig(Config):
+    """The IncSFA-TD configuration plus the room's resolution and the hierarchy."""
+
+    scale: int = 4
+    """Resolution factor of the room: 30 * scale pixels a side."""
+    explore_steps: int = 20_000
+    """Random-walk steps learning features without reward."""
+    value_steps: int = 2_000
+    """Random-walk steps learning theta after the reward appears."""
+    exploit_steps: int = 3_000
+    """Greedy steps (features and theta keep learning)."""
+    burn_in: int = 500
+    """First exploitation steps left out of the reward per step."""
+    field_size: int = 40
+    """Side of a receptive field in pixels (2x2 cells at scale 4)."""
+    stride: int = 20
+    """Distance between neighbouring fields in pixels (one cell at scale 4)."""
+    field_features: int = 4
+    """Slow features of each field's IncSFA."""
+    field_whitening: int = 6
+    """Whitening dimension of each field's IncSFA."""
+    share_weights: bool = False
+    """One IncSFA for all fields (the fields are its parallel streams)."""
+    training: str = "online"
+    """``online`` (all layers learn at once) or ``greedy`` (fields first, then frozen)."""
+    greedy_fraction: float = 0.5
+    """Share of the exploration spent training the fields alone (``greedy`` only)."""
+    explore_chunk: int = 100
+    """Exploration images per call of the learner. The random walk does not depend on
+    the features and the layers learn a chunk exactly as its images one by one, so
+    this changes the cost only."""
+
+    @property
+    def image_size(self) -> int:
+        return 30 * self.scale
+
+    def incsfa_config(self) -> dict:
+        """The flat IncSFA (the top layer uses the same rates)."""
+        return super().incsfa_config() | {"in_features": self.image_size**2}
+
+    def field_config(self) -> dict:
+        return {
+            "out_features": self.field_features,
+            "whitening_dim": self.field_whitening,
+            "lr": self.lr,
+            "lr_half_life": self.lr_half_life or None,
+            "amnesia": parse_amnesia(self.amnesia),
+        }
+
+
+def build_hierarchy(config: HierConfig) -> nn.Sequential:
+    """Receptive fields of IncSFA -> quadratic expansion -> top IncSFA."""
+    fields = ReceptiveFields(
+        IncSFA,
+        image_size=config.image_size,
+        field_size=config.field_size,
+        stride=config.stride,
+        share_weights=config.share_weights,
+        **config.field_config(),
+    )
+    expanded = QuadraticExpansion.out_features_for(fields.out_features)
+    top = IncSFA(**(config.incsfa_config() | {"in_features": expanded}))
+    return nn.Sequential(fields, QuadraticExpansion(fields.out_features), top)
+
+
+def state_bytes(module: nn.Module) -> int:
+    """Bytes of everything the module's state_dict holds."""
+    return sum(t.numel() * t.element_size() for t in module.state_dict().values())
+
+
+class HierarchyFeatures:
+    """An ``nn.Sequential`` stack behind the feature-source interface of
+    :mod:`experiments.feature_sources` (one noisy image in, the top features out)."""
+
+    def __init__(self, config: HierConfig) -> None:
+        self.stack = build_hierarchy(config)
+        self.greedy = config.training == "greedy"
+        self.switch_at = int(config.greedy_fraction * config.explore_steps)
+        self.steps = 0
+        self._apply_schedule()
+
+    @property
+    def out_features(self) -> int:
+        return self.stack[-1].out_features
+
+    def _apply_schedule(self) -> None:
+        # Greedy: the fields learn alone until switch_at, then are frozen for good.
+        if self.greedy and self.steps >= self.switch_at:
+            self.stack[0].eval()
+
+    def _forward(self, x: Tensor, is_init: Tensor) -> Tensor:
+        # nn.Sequential has no is_init: hand it to the layers with a temporal state.
+        for module in self.stack:
+            if isinstance(module, IncSFA | ReceptiveFields):
+                x = module(x, is_init=is_init)
+            else:
+                x = module(x)
+        return x
+
+    @torch.no_grad()
+    def learn(self, x: Tensor, is_init: Tensor) -> None:
+        """Learn from a ``(T, I)`` chunk of consecutive images."""
+        if self.greedy and self.steps < self.switch_at:
+            k = min(len(x), self.switch_at - self.steps)
+            self.stack[0](x[:k], is_init=is_init[:k])  # the rest of the stack is absent
+            self.steps += k
+            self._apply_schedule()
+            x, is_init = x[k:], is_init[k:]
+            if not len(x):
+                return
+        self._forward(x, is_init)
+        self.steps += len(x)
+        self._apply_schedule()
+
+    @torch.no_grad()
+    def __call__(self, x: Tensor, *, is_init: bool, cell: int) -> Tensor:
+        """Learn from one image, return the top layer's features ``(J,)``."""
+        if self.greedy and self.steps < self.switch_at:
+            self.learn(x.reshape(1, -1), torch.tensor([is_init]))
+            return x.new_zeros(self.out_features)
+        y = self._forward(x.reshape(1, -1), torch.tensor([is_init]))  # (1, J)
+        self.steps += 1
+        return y[0]
+
+    @torch.no_grad()
+    def cell_features(self, env: VisualRoom) -> Tensor:
+        """``(n_cells, J)`` eval-mode features of the noise-free image of every cell."""
+        flags = [m.training for m in self.stack.modules()]
+        self.stack.eval()
+        try:
+            return self.stack(env.clean_images.reshape(env.n_cells, -1)).double()
+        finally:
+            for module, flag in zip(self.stack.modules(), flags, strict=True):
+                module.training = flag
+
+    def end_exploration(self) -> None:
+        pass
+
+    def reset_stream(self) -> None:
+        for module in self.stack:
+            if isinstance(module, IncSFA | ReceptiveFields):
+                module.reset_stream()
+
+    def state_dict(self) -> dict:
+        return {"stack": self.stack.state_dict(), "steps": self.steps}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.stack.load_state_dict(state["stack"])
+        self.steps = state["steps"]
+        self.stack.train()
+        self._apply_schedule()
+
+
+class HierarchicalRoomTD(IncSFATD):
+    """IncSFA-TD with a room of ``config.scale`` and, for ``hierarchy``, the stack."""
+
+    def __init__(self, config: HierConfig, out: Path, model: str) -> None:
+        self.model = model
+        super().__init__(config, out)
+
+    def _make_features(self):
+        if self.model == "hierarchy":
+            return HierarchyFeatures(self.config)
+        return IncSFA(**self.config.incsfa_config())
+
+    def _make_env(self, reward: str | None) -> VisualRoom:
+        cfg = self.config
+        return VisualRoom(reward, noise=cfg.noise, seed=cfg.seed, scale=cfg.scale)
+
+    def _explore(self) -> None:
+        # IncSFATD._explore, a chunk of images per call (same random walk, same updates).
+        cfg = self.config
+        started = time.perf_counter()
+        while self.phase_step < cfg.explore_steps:
+            n = min(cfg.explore_chunk, cfg.explore_steps - self.phase_step)
+            frames, starts = [], []
+            for _ in range(n):
+                obs, _, teleported = self.env.step_model(self._random_action())
+                frames.append(obs.reshape(-1))
+                starts.append(teleported)
+            x, is_init = torch.stack(frames), torch.tensor(starts)  # (n, I), (n,)
+            if self.model == "hierarchy":
+                self.sfa.learn(x, is_init)
+            else:
+                self.sfa(x, is_init=is_init)
+            for _ in range(n):
+                self._tick()
+        self.explore_seconds = time.perf_counter() - started
+        self._finish_exploration()
+
+    def learner_state_bytes(self) -> int:
+        module = self.sfa.stack if self.model == "hierarchy" else self.sfa
+        return state_bytes(module)
+
+
+def run_model(config: HierConfig, model: str, out: Path, progress: bool) -> dict:
+    """One model through the whole protocol; its IncSFA-TD outputs go to ``out/model``."""
+    # The flat model goes through IncSFATD's own IncSFA path ("incsfa"); the stack
+    # through its feature-source path.
+    cfg = dataclasses.replace(config, features="incsfa" if model == "flat" else "hierarchy")
+    agent = HierarchicalRoomTD(cfg, out / model, model)
+    summary = agent.run(progress=progress, tensorboard=False)
+    explore_rate = cfg.explore_steps / agent.explore_seconds
+    return {
+        "pvf_similarity": summary["lem_similarity"],
+        "pvf_similarity_first3_min": min(summary["lem_similarity"]["first3"]),
+        "places": {
+            place: {
+                "fraction_of_optimal": r["fraction_of_optimal"],
+                "reward_per_step_exploit": r["reward_per_step_exploit"],
+                "optimal_reward_per_step": r["optimal_reward_per_step"],
+                "pvf_similarity_final": r["lem_similarity_final"],
+            }
+            for place, r in summary["places"].items()
+        },
+        "wall_time_s": summary["wall_time_s"],
+        "steps_per_second_all_phases": summary["steps_per_second"],
+        "explore_seconds": agent.explore_seconds,
+        "explore_updates_per_second": explore_rate,
+        "state_bytes": agent.learner_state_bytes(),
+    }
+
+
+def plot_comparison(results: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    models = list(results)
+    fig, axes = plt.subplots(1, 3, figsize=(12, 3.6))
+    width = 0.8 / max(len(models), 1)
+    for i, model in enumerate(models):
+        first3 = results[model]["pvf_similarity"]["first3"]
+        axes[0].bar([k + i * width for k in range(3)], first3, width, label=model)
+        places = results[model]["places"]
+        fractions = [places[p]["fraction_of_optimal"] for p in places]
+        axes[1].bar([k + i * width for k in range(len(places))], fractions, width, label=model)
+        axes[2].bar(i, results[model]["explore_updates_per_second"], 0.6, label=model)
+    axes[0].set(title="PVF similarity (first 3)", xticks=range(3), ylim=(0, 1.05))
+    axes[0].set_xticklabels(["cc1", "cc2", "cc3"])
+    axes[0].axhline(0.9, color="k", lw=0.8, ls="--")
+    first_places = list(next(iter(results.values()))["places"])
+    axes[1].set(title="exploitation reward / optimal", ylim=(0, 1.05))
+    axes[1].set_xticks(range(len(first_places)), first_places)
+    axes[1].axhline(0.9, color="k", lw=0.8, ls="--")
+    axes[2].set(title="exploration updates/s", xticks=range(len(models)))
+    axes[2].set_xticklabels(models)
+    axes[0].legend(loc="lower right")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def parse_args(argv: list[str] | None = None) -> tuple[HierConfig, argparse.Namespace]:
+    parser = argparse.ArgumentParser(
+        prog="python -m experiments.hierarchical_room", description=__doc__.split("\n\n")[0]
+    )
+    parser.add_argument("--models", default=",".join(MODELS), help="comma-separated subset")
+    parser.add_argument("--reward", choices=(*PLACES, "both"), default="both")
+    parser.add_argument("--out", type=Path, default=Path("runs/hierarchical"))
+    parser.add_argument("--threads", type=int, default=1, help="torch CPU threads")
+    parser.add_argument("--no-progress", action="store_true")
+    flags = (
+        "seed",
+        "noise",
+        "scale",
+        "explore_steps",
+        "value_steps",
+        "exploit_steps",
+        "burn_in",
+        "out_features",
+        "whitening_dim",
+        "lr",
+        "lr_half_life",
+        "amnesia",
+        "field_size",
+        "stride",
+        "field_features",
+        "field_whitening",
+        "share_weights",
+        "training",
+        "greedy_fraction",
+        "explore_chunk",
+    )
+    defaults = HierConfig()
+    for name in flags:
+        default = getattr(defaults, name)
+        kind = type(default)
+        if kind is bool:
+            kind = _parse_bool
+        parser.add_argument(
+            f"--{name.replace('_', '-')}",
+            type=kind,
+            default=default,
+            choices=("online", "greedy") if name == "training" else None,
+            help=f"(default: {default})",
+        )
+    args = parser.parse_args(argv)
+    models = tuple(m for m in args.models.split(",") if m)
+    unknown = set(models) - set(MODELS)
+    if unknown or not models:
+        parser.error(f"--models: choose from {MODELS}, got {args.models!r}")
+    args.models = models
+    values = {name: getattr(args, name) for name in flags}
+    values["places"] = PLACES if args.reward == "both" else (args.reward,)
+    return HierConfig(**values), args
+
+
+def _parse_bool(text: str) -> bool:
+    if text.lower() in ("1", "true", "yes", "on"):
+        return True
+    if text.lower() in ("0", "false", "no", "off"):
+        return False
+    raise argparse.ArgumentTypeError(f"expected true/false, got {text!r}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    config, args = parse_args(argv)
+    torch.set_num_threads(args.threads)
+    args.out.mkdir(parents=True, exist_ok=True)
+    results = {}
+    for model in args.models:
+        results[model] = run_model(config, model, args.out, progress=not args.no_progress)
+    summary = {
+        "command": "python -m experiments.hierarchical_room "
+        + " ".join(sys.argv[1:] or argv or []),
+        "config": dataclasses.asdict(config),
+        "image_size": config.image_size,
+        "results": results,
+    }
+    (args.out / "results.json").write_text(json.dumps(summary, indent=2))
+    plot_comparison(results, args.out / "comparison.png")
+    print(f"\nroom {config.image_size}x{config.image_size}, seed {config.seed}")
+    header = f"{'model':10s} {'PVF first3':>24s} {'min':>6s} "
+    header += " ".join(f"{p[:12]:>12s}" for p in config.places)
+    print(header + f" {'wall s':>7s} {'upd/s':>7s} {'state MB':>8s}")
+    for model, r in results.items():
+        first3 = "/".join(f"{c:.3f}" for c in r["pvf_similarity"]["first3"])
+        rewards = " ".join(f"{r['places'][p]['fraction_of_optimal']:12.3f}" for p in config.places)
+        print(
+            f"{model:10s} {first3:>24s} {r['pvf_similarity_first3_min']:6.3f} {rewards} "
+            f"{r['wall_time_s']:7.1f} {r['explore_updates_per_second']:7.0f} "
+            f"{r['state_bytes'] / 1e6:8.2f}"
+        )
+    print(f"results: {args.out / 'results.json'}, figure: {args.out / 'comparison.png'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
