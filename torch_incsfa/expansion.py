@@ -61,7 +61,7 @@ class QuadraticExpansion(nn.Module):
     def out_features(self) -> int:
         """Output size (needs ``in_features``)."""
         if self.in_features is None:
-            raise AttributeError(
+            raise ValueError(
                 "QuadraticExpansion: out_features needs in_features; use "
                 "QuadraticExpansion.out_features_for(n)"
             )
