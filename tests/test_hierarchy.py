@@ -257,7 +257,7 @@ def _bad_cases(n: int) -> list[tuple[str, object, object, type, str]]:
 @pytest.mark.parametrize("share_weights", [False, True])
 @pytest.mark.parametrize("case", range(6))
 def test_bad_input_leaves_buffers_unchanged(share_weights, case, unchanged) -> None:
-    name, x, is_init, error, pattern = _bad_cases(10)[case]
+    _, x, is_init, error, pattern = _bad_cases(10)[case]
     torch.manual_seed(0)
     rf = ReceptiveFields(
         IncSFA, image_size=IMAGE, field_size=FIELD, stride=STRIDE,
