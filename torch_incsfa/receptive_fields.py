@@ -9,6 +9,7 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
+from . import _native
 from ._layer import StatefulLayer
 from ._validation import check_finite, check_is_init
 from .ccipca import CCIPCA
@@ -224,8 +225,12 @@ class ReceptiveFields(StatefulLayer):
 
     def fields(self, x: Tensor) -> Tensor:
         """The receptive fields of ``x``: ``(*lead, F, h w)``, a differentiable gather."""
-        flat, _ = self._split(x)
-        return flat[..., self.index]  # (*lead, H W) -> (*lead, F, h w)
+        return self._gather(self._split(x)[0])
+
+    def _gather(self, flat: Tensor) -> Tensor:
+        # One index_select (3x faster than advanced indexing with the 2-d index on CPU).
+        picked = torch.index_select(flat, -1, self.index.reshape(-1))  # (*lead, F h w)
+        return picked.reshape(*flat.shape[:-1], self.n_fields, self.field_dim)
 
     def _check_is_init(self, is_init: object, lead: tuple[int, ...]) -> Tensor | None:
         if is_init is None:
@@ -253,7 +258,7 @@ class ReceptiveFields(StatefulLayer):
         self._check_layer_supports(lead)
         starts = self._check_is_init(is_init, lead)
         check_finite("ReceptiveFields", flat)
-        fields = flat[..., self.index]  # (*lead, F, d)
+        fields = self._gather(flat)  # (*lead, F, d)
         if self.share_weights:
             y = self._learn_shared(fields, lead, starts, collect)
         else:
@@ -272,11 +277,30 @@ class ReceptiveFields(StatefulLayer):
     def _learn_independent(
         self, fields: Tensor, starts: Tensor | None, collect: bool
     ) -> Tensor | None:
-        outputs = [
-            self._call(layer, fields[..., f, :], starts, collect)  # (*lead, d) -> (*lead, J)
-            for f, layer in enumerate(self.layers)
-        ]
+        outputs = []
+        for f, layer in enumerate(self.layers):
+            x = fields[..., f, :]  # (*lead, d)
+            native = self._direct_native(layer, x, collect)
+            if native is None:
+                outputs.append(self._call(layer, x, starts, collect))  # (*lead, J)
+                continue
+            # The input was validated above for every field: run the layer's compiled
+            # loop directly, without its per-call checks (most of a call's cost when
+            # the chunk is short, e.g. one image a step).
+            layer._set_streams(1)
+            samples = x.reshape(-1, self.field_dim).to(layer._stats_dtype)  # (T, d)
+            y = layer._learn_native(native, samples, starts, collect)  # (T, J)
+            if y is not None:
+                outputs.append(y.reshape(*x.shape[:-1], -1))
         return torch.stack(outputs, dim=-2) if collect else None  # (*lead, F, J)
+
+    def _direct_native(self, layer: nn.Module, x: Tensor, collect: bool) -> Any:
+        """The native module when ``layer`` is an IncSFA that would run it on ``x``
+        (one stream, learning), else ``None``."""
+        if not isinstance(layer, IncSFA) or x.dim() > 2 or (collect and not layer.training):
+            return None
+        native = _native.select("IncSFA", layer.backend, layer._device)
+        return native if native is not None and layer._native_compatible() else None
 
     def _learn_shared(
         self, fields: Tensor, lead: tuple[int, ...], starts: Tensor | None, collect: bool
@@ -349,7 +373,7 @@ class ReceptiveFields(StatefulLayer):
         else:
             flat, lead = self._split(x)
             self._check_is_init(is_init, lead)
-            y = self._map(flat[..., self.index])
+            y = self._map(self._gather(flat))
         return y.reshape(*lead, self.out_features).to(x.dtype)
 
     def extra_repr(self) -> str:
