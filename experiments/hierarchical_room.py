@@ -9,10 +9,11 @@ learning and exploitation for each reward place; the code is
 * ``hierarchy``: :class:`~torch_incsfa.ReceptiveFields` of IncSFA (overlapping fields of
   ``--field-size`` pixels, ``--stride`` apart, ``--field-features`` slow features each),
   :class:`~torch_incsfa.QuadraticExpansion` of their concatenated outputs, then a top
-  IncSFA giving the ``--out-features`` features of the value basis. ``--training online``
-  trains every layer at once from the previous layer's training output;
-  ``--training greedy`` trains the fields alone on the first ``--greedy-fraction`` of
-  the exploration, freezes them (``.eval()``), then trains the top layer.
+  IncSFA giving the ``--out-features`` features of the value basis. ``--training greedy``
+  (default) trains the fields alone on the first ``--greedy-fraction`` of the
+  exploration, freezes them (``.eval()``), then trains the top layer on their outputs;
+  ``--training online`` trains every layer at once from the previous layer's training
+  output.
 * ``flat``: one IncSFA on all the pixels (14,400 at scale 4), the paper's learner.
 
 Measured for each: the PVF similarity (canonical correlations of the first 3 and 5
@@ -50,14 +51,6 @@ class HierConfig(Config):
 
     scale: int = 4
     """Resolution factor of the room: 30 * scale pixels a side."""
-    explore_steps: int = 20_000
-    """Random-walk steps learning features without reward."""
-    value_steps: int = 2_000
-    """Random-walk steps learning theta after the reward appears."""
-    exploit_steps: int = 3_000
-    """Greedy steps (features and theta keep learning)."""
-    burn_in: int = 500
-    """First exploitation steps left out of the reward per step."""
     field_size: int = 40
     """Side of a receptive field in pixels (2x2 cells at scale 4)."""
     stride: int = 20
@@ -66,11 +59,14 @@ class HierConfig(Config):
     """Slow features of each field's IncSFA."""
     field_whitening: int = 6
     """Whitening dimension of each field's IncSFA."""
+    top_whitening: int = 32
+    """Whitening dimension of the top IncSFA (the room has 32 cells, so every function
+    of the cell lies in a 31-dimensional space; ``whitening_dim`` is the flat model's)."""
     share_weights: bool = False
     """One IncSFA for all fields (the fields are its parallel streams)."""
-    training: str = "online"
+    training: str = "greedy"
     """``online`` (all layers learn at once) or ``greedy`` (fields first, then frozen)."""
-    greedy_fraction: float = 0.5
+    greedy_fraction: float = 0.25
     """Share of the exploration spent training the fields alone (``greedy`` only)."""
     explore_chunk: int = 100
     """Exploration images per call of the learner. The random walk does not depend on
@@ -106,7 +102,12 @@ def build_hierarchy(config: HierConfig) -> nn.Sequential:
         **config.field_config(),
     )
     expanded = QuadraticExpansion.out_features_for(fields.out_features)
-    top = IncSFA(**(config.incsfa_config() | {"in_features": expanded}))
+    top = IncSFA(
+        **(
+            config.incsfa_config()
+            | {"in_features": expanded, "whitening_dim": config.top_whitening}
+        )
+    )
     return nn.Sequential(fields, QuadraticExpansion(fields.out_features), top)
 
 
@@ -325,6 +326,7 @@ def parse_args(argv: list[str] | None = None) -> tuple[HierConfig, argparse.Name
         "stride",
         "field_features",
         "field_whitening",
+        "top_whitening",
         "share_weights",
         "training",
         "greedy_fraction",
