@@ -59,9 +59,8 @@ class HierConfig(Config):
     """Slow features of each field's IncSFA."""
     field_whitening: int = 6
     """Whitening dimension of each field's IncSFA."""
-    top_whitening: int = 32
-    """Whitening dimension of the top IncSFA (the room has 32 cells, so every function
-    of the cell lies in a 31-dimensional space; ``whitening_dim`` is the flat model's)."""
+    top_whitening: int = 40
+    """Whitening dimension of the top IncSFA (``whitening_dim`` is the flat model's)."""
     share_weights: bool = False
     """One IncSFA for all fields (the fields are its parallel streams)."""
     training: str = "greedy"
@@ -125,6 +124,7 @@ class HierarchyFeatures:
         self.greedy = config.training == "greedy"
         self.switch_at = int(config.greedy_fraction * config.explore_steps)
         self.steps = 0
+        self._codes: Tensor | None = None  # frozen fields' outputs of the clean images
         self._apply_schedule()
 
     @property
@@ -174,9 +174,17 @@ class HierarchyFeatures:
     def cell_features(self, env: VisualRoom) -> Tensor:
         """``(n_cells, J)`` eval-mode features of the noise-free image of every cell."""
         flags = [m.training for m in self.stack.modules()]
+        frozen = not self.stack[0].training
         self.stack.eval()
         try:
-            return self.stack(env.clean_images.reshape(env.n_cells, -1)).double()
+            images = env.clean_images.reshape(env.n_cells, -1)
+            if not frozen:
+                return self.stack(images).double()
+            # Frozen fields map the (fixed) clean images to fixed codes: compute them
+            # once, not at every look-ahead of the reward phases.
+            if self._codes is None:
+                self._codes = self.stack[0](images)
+            return self.stack[1:](self._codes).double()
         finally:
             for module, flag in zip(self.stack.modules(), flags, strict=True):
                 module.training = flag
@@ -194,6 +202,7 @@ class HierarchyFeatures:
 
     def load_state_dict(self, state: dict) -> None:
         self.stack.load_state_dict(state["stack"])
+        self._codes = None
         self.steps = state["steps"]
         self.stack.train()
         self._apply_schedule()

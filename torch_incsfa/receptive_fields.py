@@ -290,8 +290,8 @@ class ReceptiveFields(StatefulLayer):
             layer._set_streams(1)
             samples = x.reshape(-1, self.field_dim).to(layer._stats_dtype)  # (T, d)
             y = layer._learn_native(native, samples, starts, collect)  # (T, J)
-            if y is not None:
-                outputs.append(y.reshape(*x.shape[:-1], -1))
+            if y is not None:  # in the input's dtype, as the layer's forward gives it
+                outputs.append(y.reshape(*x.shape[:-1], -1).to(x.dtype))
         return torch.stack(outputs, dim=-2) if collect else None  # (*lead, F, J)
 
     def _direct_native(self, layer: nn.Module, x: Tensor, collect: bool) -> Any:
