@@ -116,9 +116,9 @@ def main(argv: list[str] | None = None) -> int:
             f"{r['field_updates_per_s']:>12.0f} {r['speedup_vs_loop']:>7.2f}x"
         )
     report = {"machine": machine(), "rows": rows}
-    print(json.dumps(report, indent=2))
     if args.json is not None:
         args.json.write_text(json.dumps(report, indent=2))
+    print(json.dumps(report, indent=2))
     return 0
 
 
