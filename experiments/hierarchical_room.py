@@ -294,12 +294,13 @@ def plot_comparison(results: dict, path: Path) -> None:
         fractions = [places[p]["fraction_of_optimal"] for p in places]
         axes[1].bar([k + i * width for k in range(len(places))], fractions, width, label=model)
         axes[2].bar(i, results[model]["explore_updates_per_second"], 0.6, label=model)
-    axes[0].set(title="PVF similarity (first 3)", xticks=range(3), ylim=(0, 1.05))
-    axes[0].set_xticklabels(["cc1", "cc2", "cc3"])
+    centre = width * (len(models) - 1) / 2  # ticks under the middle of each group
+    axes[0].set(title="PVF similarity (first 3)", ylim=(0, 1.05))
+    axes[0].set_xticks([k + centre for k in range(3)], ["cc1", "cc2", "cc3"])
     axes[0].axhline(0.9, color="k", lw=0.8, ls="--")
     first_places = list(next(iter(results.values()))["places"])
     axes[1].set(title="exploitation reward / optimal", ylim=(0, 1.05))
-    axes[1].set_xticks(range(len(first_places)), first_places)
+    axes[1].set_xticks([k + centre for k in range(len(first_places))], first_places)
     axes[1].axhline(0.9, color="k", lw=0.8, ls="--")
     axes[2].set(title="exploration updates/s", xticks=range(len(models)))
     axes[2].set_xticklabels(models)

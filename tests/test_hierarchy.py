@@ -271,7 +271,8 @@ def test_bad_input_leaves_buffers_unchanged(share_weights, case, unchanged) -> N
 
 
 # --- a hierarchy on a closed-form signal -------------------------------------------------
-def test_stack_finds_a_slow_signal_no_single_field_sees() -> None:
+@pytest.mark.parametrize("training", ["online", "greedy"])
+def test_stack_finds_a_slow_signal_no_single_field_sees(training, snapshot) -> None:
     """The left field sees a phasor ``(sin a, cos a)``, the right one ``(sin b, cos b)``,
     with fast ``a = w t``, ``b = w' t``. The slowest signals of the input are
     ``cos(b - a) = cos a cos b + sin a sin b`` and ``sin(b - a)``: quadratic across the
@@ -297,9 +298,19 @@ def test_stack_finds_a_slow_signal_no_single_field_sees() -> None:
         QuadraticExpansion(fields.out_features),
         IncSFA(n_top, 2, whitening_dim=n_top, lr=0.01, lr_half_life=2000.0),
     )
-    # Training mode: all layers learn at once, each from the previous one's output.
-    for chunk in image.split(500):
-        stack(chunk)
+    chunks = image.split(500)
+    if training == "online":  # all layers learn at once, each from the previous one's output
+        for chunk in chunks:
+            stack(chunk)
+    else:  # the fields alone first, then frozen while the top layer learns
+        for chunk in chunks[:6]:
+            stack[0](chunk)
+        stack[0].eval()
+        frozen = snapshot(stack[0])
+        for chunk in chunks[6:]:
+            stack(chunk)
+        assert all(torch.equal(v, frozen[k]) for k, v in stack[0].state_dict().items())
+        assert int(stack[2].whitening.n_samples) == n - 3000
     stack.eval()
     probe = slice(n - 2000, n)
     y = stack(image[probe]).double()
