@@ -267,7 +267,8 @@ def test_eval_maps_any_leading_dims(trained, small_stream, unchanged, shape) -> 
     with unchanged(trained):
         y = trained(rows.reshape(*shape, -1))
         nested = torch.vmap(torch.vmap(trained))(rows.reshape(*shape, -1))
-    expected = (rows - trained.mean) @ _linear_map(trained).T  # (N, I) @ (I, J) -> (N, J)
+    matrix, offset = _affine_map(trained)
+    expected = rows @ matrix.T + offset  # (N, I) @ (I, J) -> (N, J)
     torch.testing.assert_close(y, expected.reshape(*shape, -1), rtol=1e-5, atol=1e-5)
     torch.testing.assert_close(nested, y, rtol=1e-6, atol=1e-6)
 

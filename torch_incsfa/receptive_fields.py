@@ -11,7 +11,7 @@ from torch import Tensor, nn
 
 from . import _native
 from ._layer import StatefulLayer
-from ._validation import check_finite, check_is_init
+from ._validation import check_finite, check_is_init, check_not_vmapped
 from .ccipca import CCIPCA
 from .incsfa import IncSFA
 
@@ -97,7 +97,9 @@ class ReceptiveFields(StatefulLayer):
         - ``is_init``: optional bool :math:`(T)` (:math:`(B, T)`), ``True`` where an
           episode starts; ignored by layers without temporal state.
         - Output: :math:`(F J)`, :math:`(T, F J)` or :math:`(B, T, F J)`. Eval mode is a
-          pure affine map, differentiable with respect to the input.
+          pure affine map, differentiable with respect to the input, of images with any
+          leading dims :math:`(..., H W)` or :math:`(..., H, W)` to :math:`(..., F J)`
+          (safe under ``torch.vmap``; learning under ``vmap`` raises).
 
     Examples::
 
@@ -185,9 +187,10 @@ class ReceptiveFields(StatefulLayer):
             if hasattr(layer, "reset_stream"):
                 layer.reset_stream()
 
-    def _split(self, x: object) -> tuple[Tensor, tuple[int, ...]]:
+    def _split(self, x: object, *, any_lead: bool = False) -> tuple[Tensor, tuple[int, ...]]:
         """Validate the metadata of ``x``; return it flattened to ``(*lead, H W)`` and
-        its leading shape ``()``, ``(T,)`` or ``(B, T)``."""
+        its leading shape ``()``, ``(T,)`` or ``(B, T)`` (any leading shape with
+        ``any_lead``: the eval map acts image by image)."""
         height, width = self.image_size
         if not isinstance(x, Tensor):
             raise TypeError(
@@ -200,14 +203,15 @@ class ReceptiveFields(StatefulLayer):
             )
         accepted = (
             f"images of {height}x{width} as (*, {height * width}) or (*, {height}, {width}), "
-            "with * = (), (T,) or (B, T)"
+            + ("with any leading dims *" if any_lead else "with * = (), (T,) or (B, T)")
         )
-        if 1 <= x.dim() <= 3 and x.shape[-1] == height * width:
+        most = x.dim() if any_lead else 3
+        if 1 <= x.dim() <= most and x.shape[-1] == height * width:
             lead = tuple(x.shape[:-1])
-        elif 2 <= x.dim() <= 4 and tuple(x.shape[-2:]) == (height, width):
+        elif 2 <= x.dim() <= most + 1 and tuple(x.shape[-2:]) == (height, width):
             lead = tuple(x.shape[:-2])
             x = x.reshape(*lead, height * width)
-        elif not 1 <= x.dim() <= 3:
+        elif not 1 <= x.dim() <= most:
             raise ValueError(
                 f"ReceptiveFields: expected {accepted}, got {x.dim()}-d input of shape "
                 f"{tuple(x.shape)}"
@@ -254,6 +258,7 @@ class ReceptiveFields(StatefulLayer):
 
     def _learn(self, x: Tensor, is_init: Tensor | None, collect: bool) -> Tensor | None:
         # Validate everything before the first layer learns.
+        check_not_vmapped("ReceptiveFields", x)  # first: under vmap the shape is not the real one
         flat, lead = self._split(x)
         self._check_layer_supports(lead)
         starts = self._check_is_init(is_init, lead)
@@ -371,8 +376,10 @@ class ReceptiveFields(StatefulLayer):
             assert y is not None
             lead = tuple(y.shape[:-2])
         else:
-            flat, lead = self._split(x)
-            self._check_is_init(is_init, lead)
+            flat, lead = self._split(x, any_lead=True)
+            if is_init is not None:  # accepted for symmetry with training mode, unused
+                steps, streams = (lead[-1], lead[:-1] or None) if lead else (1, None)
+                check_is_init("ReceptiveFields", is_init, steps, self._device, streams)
             y = self._map(self._gather(flat))
         return y.reshape(*lead, self.out_features).to(x.dtype)
 
