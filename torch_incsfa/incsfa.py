@@ -419,28 +419,40 @@ class IncSFA(StatefulLayer):
         self, native: Any, samples: Tensor, starts: Tensor | None, collect: bool
     ) -> Tensor | None:
         """The compiled loop: ``samples`` is ``(T, I)`` or ``(B, T, I)``."""
-        w, d = self.whitening, self.derivative_pca
-        state = [
-            w.running_mean,
-            w.vectors,
-            w.counts,
-            w.n_samples,
-            d.vectors,
-            d.counts,
-            d.n_samples,
-            self.mca_weights,
-            self.previous_input,
-            self.has_previous,
-            self.running_slowness,
-            self.n_derivatives,
-        ]
         no_starts = torch.empty(0, dtype=torch.bool)
         starts = no_starts if starts is None else starts.contiguous()
         shape = (*samples.shape[:-1], self.out_features)
         out = samples.new_empty(shape if collect else (0,))
         loop = native.incsfa_loop if samples.dim() == 2 else native.incsfa_streams_loop
-        loop(samples.contiguous(), starts, state, self._learning_rates(), self._hyper(), out)
+        loop(
+            samples.contiguous(),
+            starts,
+            self._native_state(),
+            self._learning_rates(),
+            self._hyper(),
+            out,
+        )
         return out if collect else None
+
+    def _native_state(self) -> list[Tensor]:
+        """The buffers the compiled loops update in place, in their order."""
+        # Straight from the buffer dicts: nn.Module attribute lookup is slow, and
+        # ReceptiveFields asks every field's layer for this on every call.
+        w, d, own = self.whitening._buffers, self.derivative_pca._buffers, self._buffers
+        return [
+            w["running_mean"],
+            w["vectors"],
+            w["counts"],
+            w["n_samples"],
+            d["vectors"],
+            d["counts"],
+            d["n_samples"],
+            own["mca_weights"],
+            own["previous_input"],
+            own["has_previous"],
+            own["running_slowness"],
+            own["n_derivatives"],
+        ]
 
     def _learn_stream(self, samples: Tensor, starts: Tensor | None, collect: bool) -> Tensor | None:
         """The reference loop of one stream: ``(T, I)`` samples, sample by sample."""

@@ -282,6 +282,9 @@ class ReceptiveFields(StatefulLayer):
     def _learn_independent(
         self, fields: Tensor, starts: Tensor | None, collect: bool
     ) -> Tensor | None:
+        batched = self._learn_fields_native(fields, starts, collect)
+        if batched is not False:
+            return batched
         outputs = []
         for f, layer in enumerate(self.layers):
             x = fields[..., f, :]  # (*lead, d)
@@ -298,6 +301,50 @@ class ReceptiveFields(StatefulLayer):
             if y is not None:  # in the input's dtype, as the layer's forward gives it
                 outputs.append(y.reshape(*x.shape[:-1], -1).to(x.dtype))
         return torch.stack(outputs, dim=-2) if collect else None  # (*lead, F, J)
+
+    def _learn_fields_native(
+        self, fields: Tensor, starts: Tensor | None, collect: bool
+    ) -> Tensor | bool | None:
+        """All fields in one call of the compiled loop (``incsfa_fields_loop``, fields
+        spread over torch's threads); ``False`` where it does not apply (other layer
+        types or backends, layers whose hyperparameters were edited apart)."""
+        first = self.layers[0]
+        native = self._direct_native(first, fields[..., 0, :], collect)
+        if native is None or not hasattr(native, "incsfa_fields_loop"):
+            return False
+
+        # One loop for all: the layers must agree on everything the loop reads besides
+        # their buffers (they do as constructed; an edited layer takes the slow path).
+        def config_of(layer: IncSFA) -> tuple:
+            return (layer._hyper(), layer.lr, layer.lr_feature_decay, layer.training,
+                    layer._stats_dtype)  # fmt: skip
+
+        config = config_of(first)
+        for layer in self.layers:
+            same = config_of(layer)
+            if same != config or not layer._native_compatible():
+                return False
+        lead = fields.shape[:-2]
+        dtype = first._stats_dtype
+        # (T, F, d) as gathered (no copy): the loop reads field f's rows F d apart.
+        x = fields.reshape(-1, self.n_fields, self.field_dim).to(dtype).contiguous()
+        for layer in self.layers:
+            layer._set_streams(1)
+        out_shape = (x.shape[0], self.n_fields, first.out_features)
+        out = x.new_empty(out_shape if collect else (0,))
+        no_starts = torch.empty(0, dtype=torch.bool)
+        native.incsfa_fields_loop(
+            x,
+            no_starts if starts is None else starts.reshape(-1).contiguous(),
+            [layer._native_state() for layer in self.layers],
+            [first._learning_rates()] * self.n_fields,
+            config[0],
+            out,
+        )
+        if not collect:
+            return None
+        y = out.reshape(*lead, self.n_fields, -1)  # (*lead, F, J)
+        return y.to(fields.dtype)
 
     def _direct_native(self, layer: nn.Module, x: Tensor, collect: bool) -> Any:
         """The native module when ``layer`` is an IncSFA that would run it on ``x``

@@ -10,6 +10,7 @@
 // tests compare both on random streams). Where the arithmetic is reordered it is said.
 
 #include <ATen/ATen.h>
+#include <ATen/Parallel.h>
 #include <torch/csrc/utils/pybind.h>
 
 #include <algorithm>
@@ -595,6 +596,8 @@ void incsfa_loop_impl(const at::Tensor& x, const at::Tensor& is_init, IncSFAStat
   const Amnesia<T> am = amnesia_of<T>(h);
   const T tiny = T(kTiny), eps = T(h.eps), tol = T(h.init_tolerance);
   const T* xs = x.data_ptr<T>();
+  // Rows may be apart by more than I (incsfa_fields_loop hands in views of (T, F, I)).
+  const int64_t x_stride = x.stride(0);
   const bool* starts = is_init.defined() && is_init.numel() > 0 ? is_init.data_ptr<bool>()
                                                                  : nullptr;
   T* m = s.mean.data_ptr<T>();
@@ -613,6 +616,7 @@ void incsfa_loop_impl(const at::Tensor& x, const at::Tensor& is_init, IncSFAStat
   int64_t nder = s.n_derivatives.item<int64_t>();
   bool has_previous = s.has_previous.item<bool>();
   const bool collect = out.defined() && out.numel() > 0;
+  const int64_t out_stride = collect ? out.stride(0) : 0;
 
   at::Tensor work = at::zeros({3, ld}, x.options());  // padding stays zero
   T* u = work.data_ptr<T>();
@@ -623,7 +627,7 @@ void incsfa_loop_impl(const at::Tensor& x, const at::Tensor& is_init, IncSFAStat
   T dnorm = std::sqrt(dot(dv, dv, K));
   row_norms(V, K, ld, norms.data(), ld);
   for (int64_t t = 0; t < steps; ++t) {
-    const T* sample = xs + t * I;
+    const T* sample = xs + t * x_stride;
     n += 1;
     const bool learns = has_previous && !(starts != nullptr && starts[t]);
     T* dptr = learns ? d : nullptr;
@@ -674,7 +678,7 @@ void incsfa_loop_impl(const at::Tensor& x, const at::Tensor& is_init, IncSFAStat
     std::copy(sample, sample + I, prev);
     has_previous = true;
     if (collect) {
-      T* y = out.data_ptr<T>() + t * J;
+      T* y = out.data_ptr<T>() + t * out_stride;
       for (int64_t i = 0; i < J; ++i) {
         T acc = T(0);
         for (int64_t j = 0; j < K; ++j) acc += W[i * K + j] * (scale[j] * proj[j]);
@@ -699,6 +703,41 @@ void incsfa_loop(const at::Tensor& x, const at::Tensor& is_init, std::vector<at:
   const Hyper h = parse_hyper(hyper);
   AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "incsfa_loop", [&] {
     incsfa_loop_impl<scalar_t>(x, is_init, s, base_lr, h, out);
+  });
+}
+
+// F independent IncSFA layers of one shape and hyperparameters (ReceptiveFields'
+// fields): x (T, F, I) as gathered, layer f learning from x[:, f] with its own state,
+// as F calls of incsfa_loop would (bit-identical), in one call from Python; out is
+// (T, F, J) (or empty). The fields are split over torch's intra-op threads (each
+// field's loop stays single-threaded).
+void incsfa_fields_loop(const at::Tensor& x, const at::Tensor& is_init,
+                        const std::vector<std::vector<at::Tensor>>& states,
+                        const std::vector<at::Tensor>& base_lrs,
+                        const std::vector<double>& hyper, at::Tensor out) {
+  check_cpu_contiguous(x, "x");
+  TORCH_CHECK(x.dim() == 3, "torch_incsfa native: fields input must be (T, F, I)");
+  const int64_t fields = x.size(1);
+  TORCH_CHECK(int64_t(states.size()) == fields && int64_t(base_lrs.size()) == fields,
+              "torch_incsfa native: one state and one rate vector per field");
+  const bool collect = out.defined() && out.numel() > 0;
+  if (collect) check_cpu_contiguous(out, "out");
+  for (const auto& state : states) {
+    TORCH_CHECK(state.size() == 12, "torch_incsfa native: expected 12 state tensors");
+    for (const auto& t : state) check_cpu_contiguous(t, "state");
+  }
+  const Hyper h = parse_hyper(hyper);
+  at::parallel_for(0, fields, 1, [&](int64_t begin, int64_t end) {
+    for (int64_t f = begin; f < end; ++f) {
+      const auto& st = states[size_t(f)];
+      IncSFAState s{st[0], st[1], st[2], st[3], st[4],  st[5],
+                    st[6], st[7], st[8], st[9], st[10], st[11]};
+      at::Tensor field_out = collect ? out.select(1, f) : out;
+      AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "incsfa_fields_loop", [&] {
+        incsfa_loop_impl<scalar_t>(x.select(1, f), is_init, s, base_lrs[size_t(f)], h,
+                                   field_out);
+      });
+    }
   });
 }
 
@@ -1139,6 +1178,8 @@ void incsfa_streams_loop(const at::Tensor& x, const at::Tensor& is_init,
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("ccipca_loop", &ccipca_loop, "CCIPCA._learn over a chunk (in place)");
   m.def("incsfa_loop", &incsfa_loop, "IncSFA._learn over a chunk of one stream (in place)");
+  m.def("incsfa_fields_loop", &incsfa_fields_loop,
+        "IncSFA._learn of F independent layers over their chunks (in place)");
   m.def("incsfa_streams_loop", &incsfa_streams_loop,
         "IncSFA._learn over a chunk of B parallel streams (in place)");
 }
