@@ -346,3 +346,33 @@ def test_hierarchical_room_cli_smoke(tmp_path) -> None:
         assert set(r["places"]) == {"inner-room"}
     assert (out / "comparison.png").stat().st_size > 0
     assert "hierarchy" in done.stdout and "flat" in done.stdout
+
+
+@pytest.mark.parametrize("threads", [1, 2])
+def test_independent_fields_native_call_is_bit_identical(threads: int) -> None:
+    # All fields in one compiled call (fields over threads) == one compiled call per layer.
+    from torch_incsfa import _native
+
+    if not _native.is_available():
+        pytest.skip("native kernels not available")
+    previous = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        torch.manual_seed(0)
+        rf = ReceptiveFields(
+            IncSFA, image_size=12, field_size=6, stride=3, out_features=2, whitening_dim=4, lr=0.01
+        )
+        torch.manual_seed(0)
+        separate = [IncSFA(36, 2, whitening_dim=4, lr=0.01) for _ in range(rf.n_fields)]
+        x = torch.randn(300, 144, generator=torch.Generator().manual_seed(3))
+        is_init = torch.zeros(300, dtype=torch.bool)
+        is_init[100] = True
+        y = rf(x, is_init=is_init)
+        fields = rf.fields(x)  # (T, F, 36)
+        expected = [layer(fields[:, f], is_init=is_init) for f, layer in enumerate(separate)]
+        assert torch.equal(y, torch.stack(expected, 1).reshape(300, -1))
+        for mine, theirs in zip(rf.layers, separate, strict=True):
+            for (name, a), b in zip(mine.named_buffers(), theirs.buffers(), strict=True):
+                assert torch.equal(a, b), name
+    finally:
+        torch.set_num_threads(previous)
