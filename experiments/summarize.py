@@ -63,7 +63,7 @@ def _stats(values: list[float]) -> str:
     return f"{statistics.median(values):.3f} [{min(values):.3f}, {max(values):.3f}]"
 
 
-def table(config: str, runs: list[dict]) -> list[str]:
+def table(config: str, runs: list[dict], jobs: int = 2) -> list[str]:
     lines = [
         f"## `--config {config}` ({len(runs)} seeds)",
         "",
@@ -95,7 +95,7 @@ def table(config: str, runs: list[dict]) -> list[str]:
             f"{_stats(everything)} |"
         )
     lines.append(
-        f"| wall time of a run (s), 2 runs in parallel on 2 cores | "
+        f"| wall time of a run (s), {jobs} run{'s' if jobs > 1 else ''} at a time on 2 cores | "
         f"{_stats([r['wall_time_s'] for r in runs])} |"
     )
     lines.append(f"| learning steps per second | {_stats([r['steps_per_second'] for r in runs])} |")
@@ -168,7 +168,7 @@ def main(argv: list[str] | None = None) -> int:
         "",
     ]
     for config, runs in by_config.items():
-        lines += [*table(config, runs), "", *targets(runs), ""]
+        lines += [*table(config, runs, args.jobs), "", *targets(runs), ""]
         tuned = runs[0]["config"]
         lines.append(
             f"Settings: eta={tuned['lr']}, J={tuned['out_features']}, "
