@@ -44,6 +44,7 @@ import torch
 from torch import Tensor, nn
 
 from .analysis import pvf_similarity
+from .cli import add_config_flags, given_values
 from .envs import VisualRoom
 from .envs.visual_room import REWARD_PRESETS
 
@@ -476,8 +477,6 @@ class AENFQ:
 
 
 def parse_args(argv: list[str] | None = None) -> tuple[Config, argparse.Namespace]:
-    from .incsfa_td import _parse_bool
-
     parser = argparse.ArgumentParser(
         prog="python -m experiments.ae_nfq", description=__doc__.split("\n\n")[0]
     )
@@ -486,36 +485,11 @@ def parse_args(argv: list[str] | None = None) -> tuple[Config, argparse.Namespac
     parser.add_argument("--threads", type=int, default=1, help="torch CPU threads")
     parser.add_argument("--no-progress", action="store_true")
     parser.add_argument("--no-tensorboard", action="store_true")
-    for f in dataclasses.fields(Config):
-        if f.name == "places":
-            continue
-        kind = _parse_bool if isinstance(f.default, bool) else type(f.default)
-        parser.add_argument(
-            f"--{f.name.replace('_', '-')}",
-            type=kind,
-            default=None,
-            help=f"{_doc(f.name)} (default: {f.default})",
-        )
+    add_config_flags(parser, Config, skip=("places",))
     args = parser.parse_args(argv)
-    values = {
-        f.name: getattr(args, f.name)
-        for f in dataclasses.fields(Config)
-        if f.name != "places" and getattr(args, f.name) is not None
-    }
+    values = given_values(args, Config)
     values["places"] = PLACES if args.reward == "both" else (args.reward,)
     return Config(**values), args
-
-
-def _doc(name: str) -> str:
-    import ast
-    import inspect
-
-    body = ast.parse(inspect.getsource(Config)).body[0].body
-    for node, doc in itertools.pairwise(body):
-        if isinstance(node, ast.AnnAssign) and getattr(node.target, "id", None) == name:
-            if isinstance(doc, ast.Expr) and isinstance(doc.value, ast.Constant):
-                return str(doc.value.value)
-    return ""
 
 
 def main(argv: list[str] | None = None) -> int:

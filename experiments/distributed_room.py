@@ -35,6 +35,7 @@ import torch.distributed as dist
 from torch_incsfa import IncSFA
 
 from .analysis import cell_features, pvf_similarity
+from .cli import add_config_flags, given_values
 from .envs import VisualRoom
 
 
@@ -141,15 +142,8 @@ def run_seed(config: Config, seed: int, rank: int, world: int) -> dict:
 
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    for f in dataclasses.fields(Config):
-        flag = "--" + f.name.replace("_", "-")
-        if f.type in ("bool", bool):
-            parser.add_argument(flag, type=lambda s: s.lower() in ("1", "true", "yes"))
-        else:
-            kind = {"int": int, "float": float, "str": str}[str(f.type)]
-            parser.add_argument(flag, type=kind)
-        parser.set_defaults(**{f.name: f.default})
-    config = Config(**vars(parser.parse_args(argv)))
+    add_config_flags(parser, Config)
+    config = Config(**given_values(parser.parse_args(argv), Config))
     torch.set_num_threads(1)
 
     if int(os.environ.get("WORLD_SIZE", "1")) > 1:  # started by torchrun

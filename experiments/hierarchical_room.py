@@ -39,6 +39,7 @@ from torch import Tensor, nn
 
 from torch_incsfa import IncSFA, QuadraticExpansion, ReceptiveFields
 
+from .cli import add_config_flags, given_values
 from .envs import VisualRoom
 from .incsfa_td import PLACES, Config, IncSFATD, parse_amnesia
 
@@ -342,36 +343,16 @@ def parse_args(argv: list[str] | None = None) -> tuple[HierConfig, argparse.Name
         "greedy_fraction",
         "explore_chunk",
     )
-    defaults = HierConfig()
-    for name in flags:
-        default = getattr(defaults, name)
-        kind = type(default)
-        if kind is bool:
-            kind = _parse_bool
-        parser.add_argument(
-            f"--{name.replace('_', '-')}",
-            type=kind,
-            default=default,
-            choices=("online", "greedy") if name == "training" else None,
-            help=f"(default: {default})",
-        )
+    add_config_flags(parser, HierConfig, only=flags, choices={"training": ("online", "greedy")})
     args = parser.parse_args(argv)
     models = tuple(m for m in args.models.split(",") if m)
     unknown = set(models) - set(MODELS)
     if unknown or not models:
         parser.error(f"--models: choose from {MODELS}, got {args.models!r}")
     args.models = models
-    values = {name: getattr(args, name) for name in flags}
+    values = given_values(args, HierConfig)
     values["places"] = PLACES if args.reward == "both" else (args.reward,)
     return HierConfig(**values), args
-
-
-def _parse_bool(text: str) -> bool:
-    if text.lower() in ("1", "true", "yes", "on"):
-        return True
-    if text.lower() in ("0", "false", "no", "off"):
-        return False
-    raise argparse.ArgumentTypeError(f"expected true/false, got {text!r}")
 
 
 def main(argv: list[str] | None = None) -> int:

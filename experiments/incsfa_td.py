@@ -26,7 +26,6 @@ from __future__ import annotations
 import argparse
 import copy
 import dataclasses
-import itertools
 import json
 import signal
 import sys
@@ -41,6 +40,7 @@ from torch_incsfa import IncSFA
 
 from .agents import make_value_learner
 from .analysis import cell_features, pvf_similarity
+from .cli import add_config_flags, given_values
 from .envs import VisualRoom
 from .envs.visual_room import REWARD_PRESETS
 from .feature_sources import FEATURE_SOURCES, make_feature_source
@@ -550,28 +550,6 @@ class IncSFATD:
         return summary
 
 
-def _parse_bool(text: str) -> bool:
-    if text.lower() in ("1", "true", "yes", "on"):
-        return True
-    if text.lower() in ("0", "false", "no", "off"):
-        return False
-    raise argparse.ArgumentTypeError(f"expected true/false, got {text!r}")
-
-
-def _field_help(name: str) -> str:
-    """The attribute docstring of a Config field, for --help."""
-    import ast
-    import inspect
-
-    tree = ast.parse(inspect.getsource(Config))
-    body = tree.body[0].body
-    for node, doc in itertools.pairwise(body):
-        if isinstance(node, ast.AnnAssign) and getattr(node.target, "id", None) == name:
-            if isinstance(doc, ast.Expr) and isinstance(doc.value, ast.Constant):
-                return f"{doc.value.value} (default: {getattr(Config, name)})"
-    return f"default: {getattr(Config, name)}"
-
-
 def parse_args(argv: list[str] | None = None) -> tuple[Config, argparse.Namespace]:
     parser = argparse.ArgumentParser(
         prog="python -m experiments.incsfa_td", description=__doc__.split("\n\n")[0]
@@ -596,26 +574,10 @@ def parse_args(argv: list[str] | None = None) -> tuple[Config, argparse.Namespac
     parser.add_argument("--no-progress", action="store_true")
     parser.add_argument("--no-tensorboard", action="store_true")
     parser.add_argument("--stop-after", type=int, default=None, help=argparse.SUPPRESS)
-    for f in dataclasses.fields(Config):
-        if f.name == "places":
-            continue
-        kind = _parse_bool if isinstance(f.default, bool) else type(f.default)
-        choices = FEATURE_SOURCES if f.name == "features" else None
-        parser.add_argument(
-            f"--{f.name.replace('_', '-')}",
-            type=kind,
-            default=None,
-            choices=choices,
-            help=_field_help(f.name),
-        )
+    add_config_flags(parser, Config, skip=("places",), choices={"features": FEATURE_SOURCES})
     args = parser.parse_args(argv)
-    values = {}
-    if args.config == "paper":
-        values |= PAPER
-    for f in dataclasses.fields(Config):
-        given = getattr(args, f.name, None)
-        if f.name != "places" and given is not None:
-            values[f.name] = given
+    values = dict(PAPER) if args.config == "paper" else {}
+    values |= given_values(args, Config)
     values["places"] = PLACES if args.reward == "both" else (args.reward,)
     return Config(**values), args
 

@@ -54,6 +54,7 @@ from torch_incsfa import IncSFA
 from torch_incsfa.contrib.torchrl import update_features
 
 from .analysis import cell_features, pvf_similarity
+from .cli import add_config_flags, given_values
 from .envs import VisualRoom
 from .envs.visual_room import REWARD_PRESETS
 from .incsfa_td import parse_amnesia
@@ -394,28 +395,6 @@ def plot_rewards(rewards: dict, results: dict, value_steps: int, path: Path) -> 
     plt.close(fig)
 
 
-def _parse_bool(text: str) -> bool:
-    if text.lower() in ("1", "true", "yes", "on"):
-        return True
-    if text.lower() in ("0", "false", "no", "off"):
-        return False
-    raise argparse.ArgumentTypeError(f"expected true/false, got {text!r}")
-
-
-def _field_help(name: str) -> str:
-    """The attribute docstring of a Config field, for --help."""
-    import ast
-    import inspect
-    import itertools
-
-    body = ast.parse(inspect.getsource(Config)).body[0].body
-    for node, doc in itertools.pairwise(body):
-        if isinstance(node, ast.AnnAssign) and getattr(node.target, "id", None) == name:
-            if isinstance(doc, ast.Expr) and isinstance(doc.value, ast.Constant):
-                return f"{doc.value.value} (default: {getattr(Config, name)})"
-    return f"default: {getattr(Config, name)}"
-
-
 def parse_args(argv: list[str] | None = None) -> tuple[Config, argparse.Namespace]:
     parser = argparse.ArgumentParser(
         prog="python -m experiments.torchrl_td", description=__doc__.split("\n\n")[0]
@@ -424,17 +403,9 @@ def parse_args(argv: list[str] | None = None) -> tuple[Config, argparse.Namespac
     parser.add_argument("--threads", type=int, default=1, help="torch CPU threads")
     parser.add_argument("--no-progress", action="store_true")
     parser.add_argument("--no-tensorboard", action="store_true")
-    for f in dataclasses.fields(Config):
-        kind = _parse_bool if isinstance(f.default, bool) else type(f.default)
-        parser.add_argument(
-            f"--{f.name.replace('_', '-')}",
-            type=kind,
-            default=f.default,
-            choices=("sgd", "adam") if f.name == "optimizer" else None,
-            help=_field_help(f.name),
-        )
+    add_config_flags(parser, Config, choices={"optimizer": ("sgd", "adam")})
     args = parser.parse_args(argv)
-    config = Config(**{f.name: getattr(args, f.name) for f in dataclasses.fields(Config)})
+    config = Config(**given_values(args, Config))
     return config, args
 
 
