@@ -398,19 +398,17 @@ void projections(const T* V, int64_t ld, int64_t K, int64_t I, const T* u, const
   }
 }
 
-// cimca.cimca_update in place on W (J, K); scratch holds J * K + J values.
+// The part of a CIMCA step both rules share: fresh (J, K) holds each row's Hebbian
+// term C w_i on entry; row i then gets the lateral terms gamma (w_j' . w_i) w_j' of the
+// rows j < i already updated in this step (sequential addition), the step
+// w_i' = (1 - lr_i) w_i - lr_i (C w_i + lateral) and its normalisation; finally W = W'.
 template <typename T>
-void cimca(T* __restrict W, int64_t J, int64_t K, const T* __restrict dz, const T* __restrict lr,
-           T gamma, T* __restrict scratch) {
-  T* __restrict fresh = scratch;          // (J, K) the rows already updated this step
-  T* __restrict response = scratch + J * K;  // (J,) responses of the old rows
-  for (int64_t i = 0; i < J; ++i) response[i] = dot(W + i * K, dz, K);
+void cimca_rows(T* __restrict W, int64_t J, int64_t K, const T* __restrict lr, T gamma,
+                T* __restrict fresh) {
   const T tiny = T(kTiny);
   for (int64_t i = 0; i < J; ++i) {
     const T* __restrict w = W + i * K;
     T* __restrict out = fresh + i * K;
-    for (int64_t k = 0; k < K; ++k) out[k] = response[i] * dz[k];
-    // Sequential addition: lateral terms from the rows j < i updated in this step.
     for (int64_t j = 0; j < i; ++j) {
       const T g = gamma * dot(fresh + j * K, w, K);
       for (int64_t k = 0; k < K; ++k) out[k] += g * fresh[j * K + k];
@@ -425,6 +423,19 @@ void cimca(T* __restrict W, int64_t J, int64_t K, const T* __restrict dz, const 
     for (int64_t k = 0; k < K; ++k) out[k] *= scale;
   }
   std::copy(fresh, fresh + J * K, W);
+}
+
+// cimca.cimca_update in place on W (J, K); scratch holds J * K + J values.
+template <typename T>
+void cimca(T* __restrict W, int64_t J, int64_t K, const T* __restrict dz, const T* __restrict lr,
+           T gamma, T* __restrict scratch) {
+  T* __restrict fresh = scratch;             // (J, K) the rows already updated this step
+  T* __restrict response = scratch + J * K;  // (J,) responses of the old rows
+  for (int64_t i = 0; i < J; ++i) response[i] = dot(W + i * K, dz, K);
+  for (int64_t i = 0; i < J; ++i) {
+    for (int64_t k = 0; k < K; ++k) fresh[i * K + k] = response[i] * dz[k];
+  }
+  cimca_rows(W, J, K, lr, gamma, fresh);
 }
 
 struct Hyper {
@@ -932,37 +943,18 @@ void derivative_batch(T* v, int64_t* count, int64_t K, const T* dz, int64_t m,
 template <typename T>
 void cimca_batch(T* W, int64_t J, int64_t K, const T* dz, int64_t m, const T* lr, T gamma,
                  std::vector<T>& work) {
-  work.resize(size_t(2 * J * K + J * m));
-  T* fresh = work.data();
-  T* response = fresh + J * K;  // (J, K) C w_i
-  T* proj = response + J * K;   // (J, m) w_i . dz_b
+  work.resize(size_t(J * K + J * m));
+  T* fresh = work.data();       // (J, K) C w_i, then the updated rows
+  T* proj = fresh + J * K;      // (J, m) w_i . dz_b
   for (int64_t i = 0; i < J; ++i) {
     for (int64_t b = 0; b < m; ++b) proj[i * m + b] = dot(W + i * K, dz + b * K, K);
     for (int64_t k = 0; k < K; ++k) {
       T acc = T(0);
       for (int64_t b = 0; b < m; ++b) acc += proj[i * m + b] * dz[b * K + k];
-      response[i * K + k] = acc / T(m);
+      fresh[i * K + k] = acc / T(m);
     }
   }
-  const T tiny = T(kTiny);
-  for (int64_t i = 0; i < J; ++i) {
-    const T* w = W + i * K;
-    T* out = fresh + i * K;
-    std::copy(response + i * K, response + (i + 1) * K, out);
-    for (int64_t j = 0; j < i; ++j) {
-      const T g = gamma * dot(fresh + j * K, w, K);
-      for (int64_t k = 0; k < K; ++k) out[k] += g * fresh[j * K + k];
-    }
-    T nn = T(0);
-    for (int64_t k = 0; k < K; ++k) {
-      const T value = (T(1) - lr[i]) * w[k] - lr[i] * out[k];
-      out[k] = value;
-      nn += value * value;
-    }
-    const T scale = T(1) / std::max(std::sqrt(nn), tiny);
-    for (int64_t k = 0; k < K; ++k) out[k] *= scale;
-  }
-  std::copy(fresh, fresh + J * K, W);
+  cimca_rows(W, J, K, lr, gamma, fresh);
 }
 
 // Frobenius norm of the batch covariance (1/m) dz^T dz (>= its largest eigenvalue),
