@@ -64,6 +64,9 @@ class Config:
     """Images rendered and learned per call."""
     compare: bool = True
     """Rank 0 also runs one process on one walk of total_steps steps."""
+    baselines: bool = False
+    """Rank 0 also learns, with the R-rank rates, its own walk alone and all R ranks'
+    walks as R parallel streams of one layer (the averaged rule the merges approximate)."""
     out: str = "runs/distributed_room"
     """Output directory of results.json."""
 
@@ -137,7 +140,39 @@ def run_seed(config: Config, seed: int, rank: int, world: int) -> dict:
             "seconds": round(time.perf_counter() - tick, 2),
             "pvf_similarity": pvf_report(single, env),
         }
+    if config.baselines and world > 1:
+        run |= same_walk_baselines(config, seed, world, steps, env)
     return run
+
+
+def same_walk_baselines(config: Config, seed: int, world: int, steps: int, env: VisualRoom) -> dict:
+    """The R-rank run's walks and rates without merges: rank 0's walk alone, and all
+    R walks as ``(R, steps, 900)`` parallel streams of one layer (rank 0 only)."""
+    alone, _ = explore(config, seed, 0, world, steps, sync=False)
+    torch.manual_seed(seed)
+    streams = IncSFA(
+        900,
+        config.out_features,
+        whitening_dim=config.whitening_dim,
+        lr=config.lr * world,
+        lr_half_life=config.lr_half_life / world,
+        amnesia=None,
+    )
+    rooms = [VisualRoom(None, noise=config.noise, seed=seed + 1000 * r) for r in range(world)]
+    rngs = [torch.Generator().manual_seed(seed + 1000 * r + 1) for r in range(world)]
+    for start in range(0, steps, config.chunk):
+        n = min(config.chunk, steps - start)
+        streams.update(
+            torch.stack([walk(room, rng, n) for room, rng in zip(rooms, rngs, strict=True)])
+        )
+    return {
+        "rank0_alone": {"steps": steps, "pvf_similarity": pvf_report(alone, env)},
+        "parallel_streams": {
+            "streams": world,
+            "steps": steps,
+            "pvf_similarity": pvf_report(streams, env),
+        },
+    }
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -162,10 +197,11 @@ def main(argv: list[str] | None = None) -> dict:
             "median_smallest_first3": _median_smallest(runs, "pvf_similarity"),
             "runs": runs,
         }
-        if runs and "single_process" in runs[0]:
-            result["single_process_median_smallest_first3"] = _median_smallest(
-                [r["single_process"] for r in runs], "pvf_similarity"
-            )
+        for key in ("single_process", "rank0_alone", "parallel_streams"):
+            if runs and key in runs[0]:
+                result[f"{key}_median_smallest_first3"] = _median_smallest(
+                    [r[key] for r in runs], "pvf_similarity"
+                )
         out = Path(config.out)
         out.mkdir(parents=True, exist_ok=True)
         (out / "results.json").write_text(json.dumps(result, indent=2) + "\n")
