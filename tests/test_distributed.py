@@ -282,10 +282,11 @@ def test_merge_rules() -> None:
 
 
 # --- the example ------------------------------------------------------------------------
-def _room(tmp_path: Path, launcher: list[str]) -> dict:
+def _room(tmp_path: Path, launcher: list[str], extra: tuple[str, ...] = ()) -> dict:
     import json
 
     args = ["--total-steps", "1200", "--sync-every", "50", "--seeds", "0", "--chunk", "150"]
+    args += extra
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     command = [*launcher, "-m", "experiments.distributed_room", *args, "--out", str(tmp_path)]
     done = subprocess.run(
@@ -305,9 +306,14 @@ def test_distributed_room_runs_without_torchrun(tmp_path) -> None:
 @needs_gloo
 def test_distributed_room_two_ranks(tmp_path) -> None:
     torchrun = [sys.executable, "-m", "torch.distributed.run", "--standalone"]
-    result = _room(tmp_path, [*torchrun, "--nproc-per-node", "2"])
+    result = _room(tmp_path, [*torchrun, "--nproc-per-node", "2"], ("--baselines", "true"))
     assert result["world_size"] == 2 and result["steps_per_rank"] == 600
     assert result["merges_per_rank"] == 12
     run = result["runs"][0]
     assert run["max_weight_difference_across_ranks"] == 0.0
     assert run["single_process"]["steps"] == 1200
+    # The same-walk baselines: rank 0's walk alone and both walks as 2 parallel streams.
+    assert run["rank0_alone"]["steps"] == 600 and run["parallel_streams"]["streams"] == 2
+    for key in ("rank0_alone", "parallel_streams"):
+        assert len(run[key]["pvf_similarity"]["first3"]) == 3
+        assert 0.0 <= result[f"{key}_median_smallest_first3"] <= 1.0
