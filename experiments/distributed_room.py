@@ -80,21 +80,27 @@ def walk(env: VisualRoom, rng: torch.Generator, steps: int) -> torch.Tensor:
     return images
 
 
-def explore(
-    config: Config, seed: int, rank: int, world: int, steps: int, *, sync: bool = True
-) -> tuple[IncSFA, VisualRoom]:
-    """``steps`` steps of rank ``rank``'s walk, learned by a layer merging every
-    ``sync_every`` steps with the other ranks (a no-op for one rank) if ``sync``."""
-    torch.manual_seed(seed)  # identical initial weights on every rank
-    sfa = IncSFA(
+def make_layer(config: Config, seed: int, world: int, sync_every: int | None = None) -> IncSFA:
+    """The layer of an R-rank run (R = world): the single-stream rates scaled to R, plain
+    averages; seeded, so that every rank starts from the same weights."""
+    torch.manual_seed(seed)
+    return IncSFA(
         900,
         config.out_features,
         whitening_dim=config.whitening_dim,
         lr=config.lr * world,
         lr_half_life=config.lr_half_life / world,
         amnesia=None,
-        sync_every=config.sync_every if sync else None,
+        sync_every=sync_every,
     )
+
+
+def explore(
+    config: Config, seed: int, rank: int, world: int, steps: int, *, sync: bool = True
+) -> tuple[IncSFA, VisualRoom]:
+    """``steps`` steps of rank ``rank``'s walk, learned by a layer merging every
+    ``sync_every`` steps with the other ranks (a no-op for one rank) if ``sync``."""
+    sfa = make_layer(config, seed, world, sync_every=config.sync_every if sync else None)
     env = VisualRoom(None, noise=config.noise, seed=seed + 1000 * rank)
     rng = torch.Generator().manual_seed(seed + 1000 * rank + 1)
     for start in range(0, steps, config.chunk):
@@ -149,15 +155,7 @@ def same_walk_baselines(config: Config, seed: int, world: int, steps: int, env: 
     """The R-rank run's walks and rates without merges: rank 0's walk alone, and all
     R walks as ``(R, steps, 900)`` parallel streams of one layer (rank 0 only)."""
     alone, _ = explore(config, seed, 0, world, steps, sync=False)
-    torch.manual_seed(seed)
-    streams = IncSFA(
-        900,
-        config.out_features,
-        whitening_dim=config.whitening_dim,
-        lr=config.lr * world,
-        lr_half_life=config.lr_half_life / world,
-        amnesia=None,
-    )
+    streams = make_layer(config, seed, world)
     rooms = [VisualRoom(None, noise=config.noise, seed=seed + 1000 * r) for r in range(world)]
     rngs = [torch.Generator().manual_seed(seed + 1000 * r + 1) for r in range(world)]
     for start in range(0, steps, config.chunk):
