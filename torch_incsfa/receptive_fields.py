@@ -348,8 +348,10 @@ class ReceptiveFields(StatefulLayer):
 
     def _direct_native(self, layer: nn.Module, x: Tensor, collect: bool) -> Any:
         """The native module when ``layer`` is an IncSFA that would run it on ``x``
-        (one stream, learning), else ``None``."""
+        (one stream, learning, no data-parallel merges to interleave), else ``None``."""
         if not isinstance(layer, IncSFA) or x.dim() > 2 or (collect and not layer.training):
+            return None
+        if layer.sync_every is not None:  # its own calls cut the chunk at the merges
             return None
         native = _native.select("IncSFA", layer.backend, layer._device)
         return native if native is not None and layer._native_compatible() else None
