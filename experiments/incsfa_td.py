@@ -438,7 +438,6 @@ class IncSFATD:
         for s in previous:
             signal.signal(s, request_stop)
         self.progress = None
-        self._started = time.perf_counter()
         try:
             self.out.mkdir(parents=True, exist_ok=True)
             if resume:

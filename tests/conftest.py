@@ -222,3 +222,38 @@ def _direction_cosines(a: Tensor, b: Tensor) -> Tensor:
 def cosines() -> Callable[[Tensor, Tensor], Tensor]:
     """``cosines(a, b)``: sign-invariant cosines between matching rows (float64)."""
     return _direction_cosines
+
+
+# --- outputs of the room experiments --------------------------------------------------
+PLACE_RESULT_KEYS = (
+    "reward_per_step_exploit",
+    "optimal_reward_per_step",
+    "steps_per_second",
+    "wall_time_s",
+    "config",
+)
+
+
+def _load_place_results(out, places, extra_keys=()) -> dict[str, dict]:
+    """Each reward place's ``results.json`` under ``out``, checked to hold the keys every
+    room experiment writes and the place's exact optimal reward rate."""
+    import json
+
+    from experiments.envs import VisualRoom
+
+    results = {}
+    for place in places:
+        result = json.loads((out / place / "results.json").read_text())
+        for key in (*PLACE_RESULT_KEYS, *extra_keys):
+            assert key in result, (place, key)
+        assert result["optimal_reward_per_step"] == pytest.approx(
+            VisualRoom(place).optimal_reward_per_step()
+        )
+        results[place] = result
+    return results
+
+
+@pytest.fixture(scope="session")
+def load_place_results() -> Callable[..., dict[str, dict]]:
+    """``load_place_results(out, places, extra_keys=())`` (see ``_load_place_results``)."""
+    return _load_place_results

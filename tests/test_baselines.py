@@ -56,7 +56,7 @@ TINY_TD = [
 ]
 
 
-def test_ae_nfq_cli_smoke_writes_every_output(tmp_path: Path) -> None:
+def test_ae_nfq_cli_smoke_writes_every_output(tmp_path: Path, load_place_results) -> None:
     out = tmp_path / "run"
     proc = subprocess.run(
         [sys.executable, "-m", "experiments.ae_nfq", "--out", str(out), *TINY_AE],
@@ -72,20 +72,8 @@ def test_ae_nfq_cli_smoke_writes_every_output(tmp_path: Path) -> None:
         assert key in summary
     # 20 AE steps, then per place (2 + 1 refit at exploit step 50) x 5 epochs.
     assert summary["gradient_steps"] == 20 + 2 * (2 + 1) * 5
+    load_place_results(out, ae_nfq.PLACES, extra_keys=("fraction_of_optimal",))
     for place in ae_nfq.PLACES:
-        result = json.loads((out / place / "results.json").read_text())
-        for key in (
-            "reward_per_step_exploit",
-            "optimal_reward_per_step",
-            "fraction_of_optimal",
-            "wall_time_s",
-            "steps_per_second",
-            "config",
-        ):
-            assert key in result, key
-        assert result["optimal_reward_per_step"] == pytest.approx(
-            VisualRoom(place).optimal_reward_per_step()
-        )
         saved = torch.load(out / place / "features.pt", weights_only=False)
         assert saved["rewards"].shape == (200,)
     saved = torch.load(out / "features.pt", weights_only=False)

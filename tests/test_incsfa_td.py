@@ -33,7 +33,7 @@ TINY = [
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def test_cli_smoke_writes_every_output(tmp_path: Path) -> None:
+def test_cli_smoke_writes_every_output(tmp_path: Path, load_place_results) -> None:
     out = tmp_path / "run"
     proc = subprocess.run(
         [sys.executable, "-m", "experiments.incsfa_td", "--out", str(out), *TINY],
@@ -51,20 +51,7 @@ def test_cli_smoke_writes_every_output(tmp_path: Path) -> None:
     assert len(summary["lem_similarity"]["first3"]) == 3
     assert len(summary["lem_similarity"]["first5"]) == 5
     env = VisualRoom("inner-room")
-    for place in incsfa_td.PLACES:
-        result = json.loads((out / place / "results.json").read_text())
-        for key in (
-            "reward_per_step_exploit",
-            "optimal_reward_per_step",
-            "lem_similarity",
-            "steps_per_second",
-            "wall_time_s",
-            "config",
-        ):
-            assert key in result, key
-        assert result["optimal_reward_per_step"] == pytest.approx(
-            VisualRoom(place).optimal_reward_per_step()
-        )
+    load_place_results(out, incsfa_td.PLACES, extra_keys=("lem_similarity",))
     for name in ("features.png", "embedding.png", "reward_per_step.png"):
         assert (out / name).stat().st_size > 10_000
     assert any((out / "tensorboard").iterdir())

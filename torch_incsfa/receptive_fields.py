@@ -282,52 +282,50 @@ class ReceptiveFields(StatefulLayer):
     def _learn_independent(
         self, fields: Tensor, starts: Tensor | None, collect: bool
     ) -> Tensor | None:
-        batched = self._learn_fields_native(fields, starts, collect)
-        if batched is not False:
-            return batched
-        outputs = []
-        for f, layer in enumerate(self.layers):
-            x = fields[..., f, :]  # (*lead, d)
-            native = self._direct_native(layer, x, collect)
-            if native is None:
-                outputs.append(self._call(layer, x, starts, collect))  # (*lead, J)
-                continue
-            # The input was validated above for every field: run the layer's compiled
-            # loop directly, without its per-call checks (most of a call's cost when
-            # the chunk is short, e.g. one image a step).
-            layer._set_streams(1)
-            samples = x.reshape(-1, self.field_dim).to(layer._stats_dtype)  # (T, d)
-            y = layer._learn_native(native, samples, starts, collect)  # (T, J)
-            if y is not None:  # in the input's dtype, as the layer's forward gives it
-                outputs.append(y.reshape(*x.shape[:-1], -1).to(x.dtype))
+        native = self._fields_loop(fields, collect)
+        if native is not None:
+            return self._learn_fields_native(native, fields, starts, collect)
+        outputs = [self._call(layer, fields[..., f, :], starts, collect)  # (*lead, J)
+                   for f, layer in enumerate(self.layers)]  # fmt: skip
         return torch.stack(outputs, dim=-2) if collect else None  # (*lead, F, J)
 
-    def _learn_fields_native(
-        self, fields: Tensor, starts: Tensor | None, collect: bool
-    ) -> Tensor | bool | None:
-        """All fields in one call of the compiled loop (``incsfa_fields_loop``, fields
-        spread over torch's threads); ``False`` where it does not apply (other layer
-        types or backends, layers whose hyperparameters were edited apart)."""
+    def _fields_loop(self, fields: Tensor, collect: bool) -> Any:
+        """The native module when all fields can learn in one compiled call, else
+        ``None``: IncSFA layers on the native backend, one stream, learning, no
+        data-parallel merges to interleave (their own calls cut chunks at the merges),
+        and agreeing on everything the loop reads besides their buffers (they do as
+        constructed; a layer edited apart takes the per-layer path)."""
         first = self.layers[0]
-        native = self._direct_native(first, fields[..., 0, :], collect)
-        if native is None or not hasattr(native, "incsfa_fields_loop"):
-            return False
+        if not isinstance(first, IncSFA) or fields.dim() > 3:
+            return None
+        native = _native.select("IncSFA", first.backend, first._device)
+        if native is None:
+            return None
 
-        # One loop for all: the layers must agree on everything the loop reads besides
-        # their buffers (they do as constructed; an edited layer takes the slow path).
         def config_of(layer: IncSFA) -> tuple:
             return (layer._hyper(), layer.lr, layer.lr_feature_decay, layer.training,
-                    layer._stats_dtype)  # fmt: skip
+                    layer._stats_dtype, layer.backend)  # fmt: skip
 
         config = config_of(first)
         for layer in self.layers:
-            same = config_of(layer)
-            if same != config or not layer._native_compatible():
-                return False
+            if collect and not layer.training:  # a frozen layer only maps
+                return None
+            if layer.sync_every is not None or not layer._native_compatible():
+                return None
+            if config_of(layer) != config:
+                return None
+        return native
+
+    def _learn_fields_native(
+        self, native: Any, fields: Tensor, starts: Tensor | None, collect: bool
+    ) -> Tensor | None:
+        """All fields in one call of the compiled loop (``incsfa_fields_loop``, fields
+        spread over torch's threads)."""
+        first = self.layers[0]
         lead = fields.shape[:-2]
-        dtype = first._stats_dtype
         # (T, F, d) as gathered (no copy): the loop reads field f's rows F d apart.
-        x = fields.reshape(-1, self.n_fields, self.field_dim).to(dtype).contiguous()
+        x = fields.reshape(-1, self.n_fields, self.field_dim).to(first._stats_dtype)
+        x = x.contiguous()
         for layer in self.layers:
             layer._set_streams(1)
         out_shape = (x.shape[0], self.n_fields, first.out_features)
@@ -338,23 +336,12 @@ class ReceptiveFields(StatefulLayer):
             no_starts if starts is None else starts.reshape(-1).contiguous(),
             [layer._native_state() for layer in self.layers],
             [first._learning_rates()] * self.n_fields,
-            config[0],
+            first._hyper(),
             out,
         )
         if not collect:
             return None
-        y = out.reshape(*lead, self.n_fields, -1)  # (*lead, F, J)
-        return y.to(fields.dtype)
-
-    def _direct_native(self, layer: nn.Module, x: Tensor, collect: bool) -> Any:
-        """The native module when ``layer`` is an IncSFA that would run it on ``x``
-        (one stream, learning, no data-parallel merges to interleave), else ``None``."""
-        if not isinstance(layer, IncSFA) or x.dim() > 2 or (collect and not layer.training):
-            return None
-        if layer.sync_every is not None:  # its own calls cut the chunk at the merges
-            return None
-        native = _native.select("IncSFA", layer.backend, layer._device)
-        return native if native is not None and layer._native_compatible() else None
+        return out.reshape(*lead, self.n_fields, -1).to(fields.dtype)  # (*lead, F, J)
 
     def _learn_shared(
         self, fields: Tensor, lead: tuple[int, ...], starts: Tensor | None, collect: bool

@@ -661,8 +661,9 @@ void incsfa_loop_impl(const at::Tensor& x, const at::Tensor& is_init, IncSFAStat
       for (int64_t j = 0; j < K; ++j) dz[j] = scale[j] * dproj[j];
       // derivative_pca: one uncentred component on dz (its running mean stays zero).
       std::copy(dz.begin(), dz.end(), dr.begin());
-      ccipca_sample(dv, K, dcnt, &dnorm, int64_t(1), K, dz.data(), dr.data(),
-                    dot(dz.data(), dz.data(), K), dot(dz.data(), dv, K), am, tol,
+      const T dz_sq = dot(dz.data(), dz.data(), K);  // |dz|^2: also the rate cap's
+      ccipca_sample(dv, K, dcnt, &dnorm, int64_t(1), K, dz.data(), dr.data(), dz_sq,
+                    dot(dz.data(), dv, K), am, tol,
                     static_cast<const T*>(nullptr), static_cast<T*>(nullptr),
                     static_cast<T*>(nullptr));
       dnorm = std::sqrt(dot(dv, dv, K));  // gamma uses it: no closed-form drift here
@@ -670,7 +671,7 @@ void incsfa_loop_impl(const at::Tensor& x, const at::Tensor& is_init, IncSFAStat
       if (n > h.mca_start) {
         const T gamma = h.gamma > 0 ? T(h.gamma) : T(h.gamma_margin) * dnorm;
         // The rate cap of IncSFA._learn_derivative: eta (|dz|^2 + gamma) < 1.
-        const T cap = T(1) / (T(1) + dot(dz.data(), dz.data(), K) + gamma);
+        const T cap = T(1) / (T(1) + dz_sq + gamma);
         for (int64_t i = 0; i < J; ++i) {
           T rate = lr0[i];
           if (h.lr_half_life > 0) rate = rate / (T(1) + T(nder) / T(h.lr_half_life));
