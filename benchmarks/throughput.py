@@ -37,7 +37,7 @@ from .common import machine, run_isolated, table, time_alternately
 from .streams import room_walk
 
 ROOT = Path(__file__).resolve().parent.parent
-SECTIONS = ("single", "paper", "streams", "room16", "scaling", "stability")
+SECTIONS = ("single", "paper", "breakdown", "streams", "room16", "scaling", "stability")
 PAPER = {"lr": 0.002, "lr_half_life": 5000.0, "amnesia": None}  # the tuned experiment
 # 16 streams: 16x the rate, 1/16 the half-life (the same integrated rate in 1/16 of the
 # steps), and amnesic whitening: CCIPCA's start-up bias decays with the number of
@@ -144,6 +144,49 @@ def bench_paper(stream: torch.Tensor, env) -> dict:
     }
 
 
+def bench_breakdown(stream: torch.Tensor) -> dict:
+    """Where the 40,000-step stream's time goes: the same updates with the periodic
+    re-orthonormalisation or the CIMCA stage switched off, side by side; and the rate
+    of one core on the products of the 64-stream step (U Z^T, M Z, V V^T)."""
+    variants = {
+        "full": {},
+        "no re-orthonormalisation": {"orthonormalize_every": None},
+        "no CIMCA stage": {"mca_start": len(stream) + 1},
+    }
+    cases = {name: (lambda kw=kw: _layer("native", **PAPER, **kw).update(stream))
+             for name, kw in variants.items()}  # fmt: skip
+    timings = time_alternately(cases, repeats=3)
+    seconds = {name: timings[name].wall for name in variants}
+    rows = [{"what": name, "seconds": t} for name, t in seconds.items()]
+    print(table(rows, ["what", "seconds"]), "(IncSFA on the room stream)\n")
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        g = torch.Generator().manual_seed(0)
+        u, z, m, v = (torch.randn(*shape, generator=g) for shape in
+                      ((64, 900), (104, 900), (40, 104), (40, 900)))  # fmt: skip
+        products = {
+            "U Z^T (64 x 104 x 900)": (lambda: u @ z.T, 64 * 104 * 900),
+            "M Z (40 x 104 x 900)": (lambda: m @ z, 40 * 104 * 900),
+            "V V^T (40 x 40 x 900)": (lambda: v @ v.T, 40 * 40 * 900),
+        }
+        gemm = {}
+        for name, (run, macs) in products.items():
+            best = time_alternately({name: lambda run=run: [run() for _ in range(200)]})
+            gemm[name] = 200 * macs / best[name].cpu / 1e9
+    finally:
+        torch.set_num_threads(threads)
+    rows = [{"product": name, "GMAC_per_s": rate} for name, rate in gemm.items()]
+    print(table(rows, ["product", "GMAC_per_s"]), "(one thread)\n")
+    return {
+        "seconds": seconds,
+        "reorthonormalisation_seconds": seconds["full"] - seconds["no re-orthonormalisation"],
+        "cimca_seconds": seconds["full"] - seconds["no CIMCA stage"],
+        "gemm_gmac_per_s_one_thread": gemm,
+    }
+
+
 def bench_streams(stream: torch.Tensor) -> dict:
     rows, result = [], {}
     for streams in (16, 64):
@@ -214,7 +257,7 @@ def main(argv: list[str] | None = None) -> int:
 
     results: dict = {"machine": machine(), "command": " ".join(sys.argv)}
     print(json.dumps(results["machine"]), "\n")
-    if {"single", "paper", "streams", "room16"} & set(sections):
+    if {"single", "paper", "breakdown", "streams", "room16"} & set(sections):
         stream, env = room_walk(40_000, seed=0)
     if "single" in sections:
         print("== one stream: I = 900, K = 40, J = 8, float32")
@@ -222,6 +265,9 @@ def main(argv: list[str] | None = None) -> int:
     if "paper" in sections:
         print("== the paper's 40,000-step stream: IncSFA against batch SFA")
         results["paper"] = bench_paper(stream, env)
+    if "breakdown" in sections:
+        print("== where the 40,000-step stream's time goes")
+        results["breakdown"] = bench_breakdown(stream)
     if "streams" in sections:
         print("== parallel streams, I = 900")
         results["streams"] = bench_streams(stream)
