@@ -37,6 +37,20 @@ def field_docs(cls: type) -> dict[str, str]:
     return docs
 
 
+_TYPES = {"float": float, "int": int, "str": str, "bool": parse_bool}
+
+
+def _flag_type(f: dataclasses.Field, default: Any) -> Any:
+    """The type a flag parses to: the default's, or for an optional field whose default
+    is ``None`` (meaning "the library's default") the annotation's other type."""
+    if default is not None:
+        return parse_bool if isinstance(default, bool) else type(default)
+    names = [part.strip() for part in str(f.type).split("|") if part.strip() != "None"]
+    if len(names) != 1 or names[0] not in _TYPES:
+        raise TypeError(f"field {f.name!r}: cannot make a flag of type {f.type!r}")
+    return _TYPES[names[0]]
+
+
 def add_config_flags(
     parser: argparse.ArgumentParser,
     cls: type,
@@ -54,14 +68,16 @@ def add_config_flags(
         if f.name in skip or (wanted is not None and f.name not in wanted):
             continue
         default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
-        kind = parse_bool if isinstance(default, bool) else type(default)
+        kind = _flag_type(f, default)
         doc = docs.get(f.name, "")
         parser.add_argument(
             f"--{f.name.replace('_', '-')}",
             type=kind,
             default=None,
             choices=choices.get(f.name),
-            help=f"{doc} (default: {default})" if doc else f"default: {default}",
+            help=f"{doc} (default: {'the library default' if default is None else default})"
+            if doc
+            else f"default: {default}",
         )
 
 

@@ -164,7 +164,9 @@ def make_feature_source(kind: str, config) -> CCIPCAFeatures | BatchSFAFeatures 
     from .incsfa_td import parse_amnesia
 
     if kind == "ccipca":
-        return CCIPCAFeatures(900, config.out_features, amnesia=parse_amnesia(config.amnesia))
+        # Plain averages unless the run asks for amnesia (as IncSFA's default).
+        amnesia = None if config.amnesia is None else parse_amnesia(config.amnesia)
+        return CCIPCAFeatures(900, config.out_features, amnesia=amnesia)
     if kind == "batch-sfa":
         return BatchSFAFeatures(
             900, config.out_features, config.whitening_dim, config.explore_steps

@@ -71,26 +71,31 @@ class Config:
     burn_in: int = 1_000
     """First exploitation steps left out of ``reward_per_step_exploit`` (theta is still
     settling there; ``reward_per_step_exploit_all`` averages over every step)."""
-    out_features: int = 8
-    """Slow features J (the value function's basis)."""
+    out_features: int = 12
+    """Slow features J (the value function's basis; the paper leaves J open)."""
     whitening_dim: int = 40
     """IncSFA's CCIPCA whitening dimension K."""
-    lr: float = 0.002
-    """IncSFA slow-feature learning rate eta at t = 0 (paper: 0.0002, constant)."""
-    lr_half_life: float = 5_000.0
-    """IncSFA rate schedule eta_t = eta / (1 + t / half_life); 0 keeps eta constant."""
-    lr_feature_decay: float = 0.0
-    """Per-feature rate decay: eta_i = eta / (1 + c i)."""
-    mca_start: int = 0
-    """Whitening warm-up: samples before the slow features start to learn."""
-    amnesia: str = "none"
+    rule: str | None = None
+    """IncSFA's slow-feature rule, ``eigen`` or ``cimca`` (the paper's); unset: the
+    library's default (``eigen``). The flags below, unset too, leave the library's
+    defaults in place: the experiment sets only J, K and the stream."""
+    lr: float | None = None
+    """rule cimca: the slow-feature learning rate eta (paper: 0.0002, constant)."""
+    lr_half_life: float | None = None
+    """rule cimca: rate schedule eta_t = eta / (1 + t / half_life)."""
+    lr_feature_decay: float | None = None
+    """rule cimca: per-feature rate decay eta_i = eta / (1 + c i)."""
+    mca_start: int | None = None
+    """Samples the whitening sees before the slow features start to learn."""
+    amnesia: str | None = None
     """Amnesic averaging of IncSFA's statistics, ``n1,n2,c,r`` or ``none`` (plain
-    averages: the exploitation phase's skewed visits then barely move the whitening)."""
-    value_learner: str = "td"
-    """``td`` (the paper's TD(0)) or ``lstd``."""
+    averages, the library's default for IncSFA)."""
+    value_learner: str = "lstd"
+    """``lstd`` (least-squares TD: the TD fixed point of all transitions so far) or
+    ``td`` (the paper's TD(0), rate ``td_lr``)."""
     td_lr: float = 0.05
     """TD(0) learning rate alpha (paper: 0.0001)."""
-    discount: float = 0.97
+    discount: float = 0.99
     """Discount factor of the value function (the paper does not give it)."""
     value_bias: bool = True
     """Append the constant function (the first, constant PVF) to the value basis."""
@@ -102,22 +107,34 @@ class Config:
     """Steps between checkpoints (also written on Ctrl-C / SIGTERM)."""
 
     def incsfa_config(self) -> dict:
-        """Keyword arguments that rebuild the layer: ``IncSFA(**incsfa_config)``."""
-        return {
+        """Keyword arguments that rebuild the layer: ``IncSFA(**incsfa_config)``: J, K
+        and whatever library setting the run overrides."""
+        config = {
             "in_features": 900,
             "out_features": self.out_features,
             "whitening_dim": self.whitening_dim,
-            "lr": self.lr,
-            "lr_half_life": self.lr_half_life or None,
-            "lr_feature_decay": self.lr_feature_decay,
-            "mca_start": self.mca_start,
-            "amnesia": parse_amnesia(self.amnesia),
         }
+        for name in LAYER_OVERRIDES:
+            value = getattr(self, name)
+            if value is not None:
+                config[name] = parse_amnesia(value) if name == "amnesia" else value
+        return config
 
 
-PAPER = {"lr": 0.0002, "lr_half_life": 0.0, "td_lr": 0.0001, "value_bias": False}
-"""The paper's values (eta, alpha, V = sum_j phi_j theta_j without a constant); what it
-leaves open (J, discount) is taken from the defaults."""
+LAYER_OVERRIDES = ("rule", "lr", "lr_half_life", "lr_feature_decay", "mca_start", "amnesia")
+"""Config fields that override one of IncSFA's defaults when set."""
+
+PAPER = {
+    "rule": "cimca",
+    "lr": 0.0002,
+    "value_learner": "td",
+    "td_lr": 0.0001,
+    "discount": 0.97,
+    "value_bias": False,
+}
+"""The paper's protocol: CIMCA at a constant eta, TD(0) at alpha, and
+V = sum_j phi_j theta_j without a constant; what it leaves open (J, the discount) is
+taken from the defaults of the previous round (discount 0.97)."""
 
 
 def parse_amnesia(text: str) -> tuple[float, ...] | None:

@@ -85,7 +85,12 @@ def small_ccipca(**kwargs) -> CCIPCA:
 
 
 def small_incsfa(**kwargs) -> IncSFA:
-    return IncSFA(SMALL_IN, 2, whitening_dim=4, lr=0.02, **kwargs)
+    return IncSFA(SMALL_IN, 2, whitening_dim=4, **kwargs)
+
+
+def small_incsfa_cimca(**kwargs) -> IncSFA:
+    """The paper's rule (CIMCA), with a rate that moves visibly in 200 samples."""
+    return IncSFA(SMALL_IN, 2, whitening_dim=4, rule="cimca", lr=0.02, **kwargs)
 
 
 def small_fields(share_weights: bool = False, **kwargs) -> ReceptiveFields:
@@ -98,7 +103,6 @@ def small_fields(share_weights: bool = False, **kwargs) -> ReceptiveFields:
         share_weights=share_weights,
         out_features=2,
         whitening_dim=3,
-        lr=0.02,
         **kwargs,
     )
 
@@ -106,6 +110,7 @@ def small_fields(share_weights: bool = False, **kwargs) -> ReceptiveFields:
 LAYER_FACTORIES: dict[str, Callable[..., nn.Module]] = {
     "CCIPCA": small_ccipca,
     "IncSFA": small_incsfa,
+    "IncSFA-cimca": small_incsfa_cimca,
     "ReceptiveFields": small_fields,
     "ReceptiveFields-shared": lambda **kwargs: small_fields(share_weights=True, **kwargs),
 }

@@ -148,7 +148,7 @@ def _n_samples(layer: nn.Module) -> Tensor:
 # --- is_init (IncSFA only) ------------------------------------------------------------
 def _new_sfa() -> IncSFA:
     torch.manual_seed(0)
-    return IncSFA(IN, 2, whitening_dim=4, lr=0.02)
+    return IncSFA(IN, 2, whitening_dim=4)
 
 
 @pytest.fixture(scope="module")
@@ -222,9 +222,21 @@ BAD_CONSTRUCTORS = [
     (lambda: CCIPCA(3, 2, amnesia=(20, 500, 2, 0)), ValueError, "r > 0"),
     (lambda: IncSFA(6, 5, whitening_dim=4), ValueError, "out_features <= whitening_dim"),
     (lambda: IncSFA(6, 2, whitening_dim=7), ValueError, "whitening_dim <= in_features"),
-    (lambda: IncSFA(6, 2, whitening_dim=4, lr=0), ValueError, "lr > 0"),
-    (lambda: IncSFA(6, 2, whitening_dim=4, mca_start=-1), ValueError, "mca_start >= 0"),
-    (lambda: IncSFA(6, 2, whitening_dim=4, gamma=0.0), ValueError, "gamma must be positive"),
+    (lambda: IncSFA(6, 2, whitening_dim=4, rule="cimca", lr=0), ValueError, "lr > 0"),
+    (lambda: IncSFA(6, 2, whitening_dim=4, mca_start=-1), ValueError, "mca_start must be >= 0"),
+    (
+        lambda: IncSFA(6, 2, whitening_dim=4, rule="cimca", gamma=0.0),
+        ValueError,
+        "gamma must be positive",
+    ),
+    (lambda: IncSFA(6, 2, whitening_dim=4, lr=0.01), ValueError, "only applies to rule='cimca'"),
+    (lambda: IncSFA(6, 2, whitening_dim=4, rule="CIMCA"), ValueError, "rule must be one of"),
+    (
+        lambda: IncSFA(6, 2, whitening_dim=4, orthonormalize_every=None),
+        ValueError,
+        "rule='eigen' needs orthonormalize_every",
+    ),
+    (lambda: CCIPCA(3, 2, orthonormalize_every="x"), ValueError, "'auto' or None"),
     (lambda: IncSFA(6, 2, whitening_dim=4, orthonormalize_every="x"), ValueError, "'auto'"),
     (lambda: IncSFA(6, 2, whitening_dim=4, dtype=torch.int32), TypeError, "must be floating"),
 ]

@@ -10,7 +10,7 @@ import pytest
 import torch
 from torch import Tensor
 
-from torch_incsfa import CCIPCA, NO_AMNESIA, Amnesia, ccipca_update, orthonormalize
+from torch_incsfa import CCIPCA, NO_AMNESIA, Amnesia, ccipca_update, orthonormalize, reference
 from torch_incsfa.amnesic import amnesic_weights
 
 N_SAMPLES = 20_000
@@ -68,13 +68,25 @@ def trained(stream: Tensor) -> CCIPCA:
 
 @pytest.fixture(scope="module")
 def trained_orthonormal(stream: Tensor) -> CCIPCA:
-    pca = CCIPCA(50, N_COMPONENTS, orthonormalize_every=N_COMPONENTS)
+    """Gram-Schmidt every K samples, without the Rayleigh-Ritz rotation."""
+    pca = CCIPCA(50, N_COMPONENTS, orthonormalize_every=N_COMPONENTS, rayleigh_ritz=False)
     pca(stream)
     return pca
 
 
+@pytest.fixture(scope="module")
+def trained_weng(stream: Tensor) -> CCIPCA:
+    """Weng's original rule: no re-orthonormalisation at all."""
+    pca = CCIPCA(50, N_COMPONENTS, orthonormalize_every=None)
+    pca(stream)
+    return pca
+
+
+FIXTURES = ["trained", "trained_orthonormal", "trained_weng"]
+
+
 # --- convergence to the true eigen-decomposition ---------------------------------------
-@pytest.mark.parametrize("fixture", ["trained", "trained_orthonormal"])
+@pytest.mark.parametrize("fixture", FIXTURES)
 def test_directions_match_eigh(request, fixture, source, cosines) -> None:
     pca = request.getfixturevalue(fixture)
     cos = cosines(pca.components, source.eigenvectors[:N_COMPONENTS])
@@ -82,7 +94,7 @@ def test_directions_match_eigh(request, fixture, source, cosines) -> None:
     assert (cos >= 0.99).all(), f"direction cosines {cos.tolist()}"
 
 
-@pytest.mark.parametrize("fixture", ["trained", "trained_orthonormal"])
+@pytest.mark.parametrize("fixture", FIXTURES)
 def test_eigenvalues_within_5_percent(request, fixture, source) -> None:
     pca = request.getfixturevalue(fixture)
     true = source.eigenvalues[:N_COMPONENTS]
@@ -133,18 +145,43 @@ def test_whiten_does_not_change_learning(stream, assert_states_close) -> None:
     assert_states_close(plain, white, rtol=0, atol=0)
 
 
-def test_orthonormalize_every_gives_orthonormal_components(trained, trained_orthonormal) -> None:
+@pytest.mark.parametrize("fixture", ["trained", "trained_orthonormal"])
+def test_orthonormalize_every_gives_orthonormal_components(request, fixture, trained_weng) -> None:
+    pca = request.getfixturevalue(fixture)
     identity = torch.eye(N_COMPONENTS, dtype=torch.float64)
-    gram = trained_orthonormal.components.double() @ trained_orthonormal.components.double().T
+    gram = pca.components.double() @ pca.components.double().T
     assert N_SAMPLES % N_COMPONENTS == 0  # the last sample triggered a Gram-Schmidt pass
     assert (gram - identity).abs().max() < 1e-5
     # Not vacuous: Weng's plain rule drifts measurably away from orthogonality.
-    plain_gram = trained.components.double() @ trained.components.double().T
+    plain_gram = trained_weng.components.double() @ trained_weng.components.double().T
     assert (plain_gram - identity).abs().max() > 1e-3
-    # Orthonormalising keeps the norms, i.e. the eigenvalue estimates.
-    torch.testing.assert_close(
-        trained_orthonormal.eigenvalues, trained.eigenvalues, rtol=0.01, atol=0
-    )
+    # Orthonormalising keeps the norms, i.e. the eigenvalue estimates (the Rayleigh-Ritz
+    # step replaces them by the Ritz values, tested below).
+    if fixture == "trained_orthonormal":
+        torch.testing.assert_close(pca.eigenvalues, trained_weng.eigenvalues, rtol=0.01, atol=0)
+
+
+def test_rayleigh_ritz_with_plain_averages_is_batch_pca() -> None:
+    # With plain averages the subspace covariance is the sample covariance restricted to
+    # the tracked subspace, so the Ritz vectors are batch PCA's (up to the samples seen
+    # before the subspace settled); CCIPCA's own vectors are not, on close eigenvalues.
+    g = torch.Generator().manual_seed(7)
+    scales = torch.tensor([5.0, 4.0, 3.0, 2.5, 2.0, 1.6] + [0.3] * 44, dtype=torch.float64)
+    basis = torch.linalg.qr(torch.randn(50, 50, generator=g, dtype=torch.float64))[0]
+    x = (torch.randn(5000, 50, generator=g, dtype=torch.float64) * scales) @ basis.T + 2.0
+    components, eigenvalues, _ = reference.pca(x, 6)
+    ritz = CCIPCA(50, 6, amnesia=None, dtype=torch.float64)
+    weng = CCIPCA(50, 6, amnesia=None, rayleigh_ritz=False, dtype=torch.float64)
+    ritz(x)
+    weng(x)
+    cos = _cosines(ritz.components, components)
+    assert (cos >= 0.99999).all(), f"Ritz vectors vs batch PCA {cos.tolist()}"
+    torch.testing.assert_close(ritz.eigenvalues, eigenvalues, rtol=3e-3, atol=0)
+    assert _cosines(weng.components, components).min() < 0.999  # not vacuous
+    # The subspace covariance in the Ritz frame is diagonal right after the rotation.
+    assert ritz.n_samples % 6 == 2  # two samples after the last re-orthonormalisation
+    off = ritz.frame_covariance - torch.diag(ritz.frame_covariance.diagonal())
+    assert off.abs().max() < 0.05 * ritz.frame_covariance.diagonal().max()
 
 
 def test_orthonormalize_every_also_holds_after_a_late_start() -> None:
@@ -196,6 +233,10 @@ def test_training_output_uses_the_state_after_each_sample(small_stream) -> None:
     first = pca(small_stream[:100])
     pca.eval()
     torch.testing.assert_close(first[-1], pca(small_stream[99]), rtol=1e-5, atol=1e-6)
+
+
+def _cosines(a: Tensor, b: Tensor) -> Tensor:
+    return (a * b).sum(1).abs() / (a.norm(dim=1) * b.norm(dim=1))
 
 
 # --- the pure update rule -------------------------------------------------------------

@@ -293,15 +293,22 @@ def test_reset_running_stats_in_place(trained) -> None:
 def test_repr_shows_hyperparameters(make_layer) -> None:
     text = repr(make_layer())
     assert "in_features=6" in text
+    plain = "amnesia=(inf, inf, 0.0, 1.0)"  # IncSFA's default: plain running averages
     if make_layer.__name__ == "CCIPCA":
-        expected = ["CCIPCA(", "n_components=3", "whiten=False", "orthonormalize_every=None"]
+        expected = ["CCIPCA(", "n_components=3", "whiten=False", "orthonormalize_every=3"]
+        expected += ["rayleigh_ritz=True", "amnesia=(20.0, 500.0, 2.0, 10000.0)"]
     elif make_layer.__name__.startswith("ReceptiveFields"):
         shared = make_layer.__name__.endswith("shared")
         expected = ["ReceptiveFields(", "out_features=4", "layer=IncSFA", "image_size=(2, 3)"]
         expected += ["field_size=(2, 2)", "n_fields=2", f"share_weights={shared}", "IncSFA("]
+        expected += ["rule='eigen'", plain]
+    elif make_layer.__name__ == "IncSFA":
+        expected = ["IncSFA(", "out_features=2", "whitening_dim=4", "rule='eigen'", plain]
+        assert "lr=" not in text and "gamma=" not in text  # no CIMCA knobs under eigen
     else:
-        expected = ["IncSFA(", "out_features=2", "whitening_dim=4", "lr=0.02", "gamma=auto"]
-    for part in [*expected, "amnesia=(20.0, 500.0, 2.0, 10000.0)"]:
+        expected = ["IncSFA(", "out_features=2", "whitening_dim=4", "rule='cimca'", "lr=0.02"]
+        expected += ["gamma=auto", plain]
+    for part in expected:
         assert part in text, (part, text)
 
 
@@ -331,6 +338,7 @@ MISMATCHED = {
         "whitening_dim": lambda: IncSFA(6, 2, whitening_dim=5),
     },
 }
+MISMATCHED["IncSFA-cimca"] = MISMATCHED["IncSFA"]
 
 
 def test_mismatched_shapes_are_refused(trained, make_layer, small_stream, unchanged) -> None:

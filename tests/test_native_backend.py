@@ -74,19 +74,23 @@ def _pair(factory, **kwargs):
     return layers
 
 
+CIMCA = {"rule": "cimca", "lr": 0.05}
 INCSFA_CASES = {
     "default": {},
-    "fixed-gamma-warm-up": {"gamma": 4.0, "mca_start": 150},
-    "schedule": {"lr_half_life": 50.0, "lr_feature_decay": 1.2},
-    "amnesic": {"amnesia": FAST_AMNESIA, "orthonormalize_every": 3},
-    "plain-average-no-gram-schmidt": {"amnesia": None, "orthonormalize_every": None},
+    "eigen-warm-up": {"mca_start": 150},
+    "eigen-amnesic": {"amnesia": FAST_AMNESIA, "orthonormalize_every": 3},
+    "cimca": CIMCA,
+    "cimca-fixed-gamma-warm-up": {**CIMCA, "gamma": 4.0, "mca_start": 150},
+    "cimca-schedule": {**CIMCA, "lr_half_life": 50.0, "lr_feature_decay": 1.2},
+    "cimca-amnesic": {**CIMCA, "amnesia": FAST_AMNESIA, "orthonormalize_every": 3},
+    "cimca-plain-average-no-gram-schmidt": {**CIMCA, "amnesia": None, "orthonormalize_every": None},
 }
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 @pytest.mark.parametrize("case", sorted(INCSFA_CASES))
 def test_incsfa_native_matches_reference(case, dtype) -> None:
-    kwargs = {"whitening_dim": 5, "lr": 0.05, "dtype": dtype, **INCSFA_CASES[case]}
+    kwargs = {"whitening_dim": 5, "dtype": dtype, **INCSFA_CASES[case]}
     reference, native = _pair(lambda **kw: IncSFA(IN, 3, **kw), **kwargs)
     x, is_init = _stream(dtype), _is_init()
     y_ref = reference(x, is_init)
@@ -101,7 +105,7 @@ def test_incsfa_native_matches_reference(case, dtype) -> None:
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 def test_incsfa_native_update_and_eval(dtype) -> None:
-    reference, native = _pair(lambda **kw: IncSFA(IN, 2, whitening_dim=4, lr=0.05, **kw))
+    reference, native = _pair(lambda **kw: IncSFA(IN, 2, whitening_dim=4, **kw))
     reference.to(dtype), native.to(dtype)
     x = _stream(dtype)
     reference.update(x)
@@ -111,13 +115,17 @@ def test_incsfa_native_update_and_eval(dtype) -> None:
     torch.testing.assert_close(native(x), reference(x), **_tolerance(dtype))
 
 
+@pytest.mark.parametrize("rayleigh_ritz", [False, True])
 @pytest.mark.parametrize("orthonormalize_every", [None, 2])
 @pytest.mark.parametrize("whiten", [False, True])
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
-def test_ccipca_native_matches_reference(orthonormalize_every, whiten, dtype) -> None:
+def test_ccipca_native_matches_reference(
+    orthonormalize_every, whiten, dtype, rayleigh_ritz
+) -> None:
     kwargs = {
         "whiten": whiten,
         "orthonormalize_every": orthonormalize_every,
+        "rayleigh_ritz": rayleigh_ritz,
         "amnesia": FAST_AMNESIA,
         "dtype": dtype,
     }
@@ -130,22 +138,32 @@ def test_ccipca_native_matches_reference(orthonormalize_every, whiten, dtype) ->
 
 
 def test_uncentred_ccipca_native_matches_reference() -> None:
-    reference, native = _pair(lambda **kw: CCIPCA(IN, 3, center=False, **kw))
+    # Without re-orthonormalisation: on this stream the third component starts from a
+    # residual just above the start tolerance, nearly dependent on the first two, and
+    # Gram-Schmidt in the native loop (Cholesky QR) and in PyTorch (Householder QR)
+    # round that row differently; the centred cases above cover re-orthonormalisation.
+    reference, native = _pair(
+        lambda **kw: CCIPCA(IN, 3, center=False, orthonormalize_every=None, **kw)
+    )
     x = _stream(torch.float64)
     reference.double(), native.double()
     torch.testing.assert_close(native(x), reference(x), rtol=1e-9, atol=1e-9)
     _assert_same_state(reference, native, torch.float64)
 
 
+RULES = {"eigen": {}, "cimca": CIMCA}
+
+
+@pytest.mark.parametrize("rule", sorted(RULES))
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
-def test_native_is_chunk_invariant_bit_for_bit(dtype, random_chunks) -> None:
+def test_native_is_chunk_invariant_bit_for_bit(dtype, rule, random_chunks) -> None:
     # The loop tracks row norms between samples; they are carried from one call to the
     # next, so splitting the stream changes nothing, not even rounding.
     x, is_init = _stream(dtype), _is_init()
     layers = []
     for _ in range(3):
         torch.manual_seed(0)
-        layers.append(IncSFA(IN, 3, whitening_dim=5, lr=0.05, backend="native", dtype=dtype))
+        layers.append(IncSFA(IN, 3, whitening_dim=5, backend="native", dtype=dtype, **RULES[rule]))
     whole = layers[0](x, is_init)
     chunked = torch.cat([layers[1](x[a:b], is_init[a:b]) for a, b in random_chunks(STEPS, 2)])
     single = torch.stack([layers[2](x[t], is_init[t : t + 1]) for t in range(STEPS)])
@@ -155,26 +173,29 @@ def test_native_is_chunk_invariant_bit_for_bit(dtype, random_chunks) -> None:
             assert torch.equal(value, other.state_dict()[key]), key
 
 
-def test_native_continues_after_a_checkpoint(tmp_path) -> None:
+@pytest.mark.parametrize("rule", sorted(RULES))
+def test_native_continues_after_a_checkpoint(tmp_path, rule) -> None:
     # A restored layer recomputes the tracked norms from its vectors: equal to rounding.
     x = _stream(torch.float64)
+    kwargs = {"backend": "native", "dtype": torch.float64, **RULES[rule]}
     torch.manual_seed(0)
-    straight = IncSFA(IN, 2, whitening_dim=4, lr=0.05, backend="native", dtype=torch.float64)
+    straight = IncSFA(IN, 2, whitening_dim=4, **kwargs)
     straight(x)
     torch.manual_seed(0)
-    first = IncSFA(IN, 2, whitening_dim=4, lr=0.05, backend="native", dtype=torch.float64)
+    first = IncSFA(IN, 2, whitening_dim=4, **kwargs)
     first(x[:150])
     torch.save(first.state_dict(), tmp_path / "sfa.pt")
     torch.manual_seed(1)
-    resumed = IncSFA(IN, 2, whitening_dim=4, lr=0.05, backend="native", dtype=torch.float64)
+    resumed = IncSFA(IN, 2, whitening_dim=4, **kwargs)
     resumed.load_state_dict(torch.load(tmp_path / "sfa.pt", weights_only=True))
     resumed(x[150:])
     _assert_same_state(straight, resumed, torch.float64)
 
 
-def test_switching_backends_mid_stream() -> None:
+@pytest.mark.parametrize("rule", sorted(RULES))
+def test_switching_backends_mid_stream(rule) -> None:
     x = _stream(torch.float64)
-    reference, mixed = _pair(lambda **kw: IncSFA(IN, 2, whitening_dim=4, lr=0.05, **kw))
+    reference, mixed = _pair(lambda **kw: IncSFA(IN, 2, whitening_dim=4, **RULES[rule], **kw))
     reference.double(), mixed.double()
     reference(x)
     mixed(x[:100])

@@ -45,9 +45,13 @@ def _starts(streams: int = STREAMS) -> Tensor:
     return flags
 
 
+CIMCA = {"rule": "cimca", "lr": 0.05}
+RULES = {"eigen": {}, "cimca": CIMCA}
+
+
 def _make(backend: str, dtype: torch.dtype = torch.float64, **kwargs) -> IncSFA:
     torch.manual_seed(0)
-    kwargs = {"whitening_dim": 5, "lr": 0.05, "amnesia": AMNESIA, **kwargs}
+    kwargs = {"whitening_dim": 5, "amnesia": AMNESIA, **kwargs}
     return IncSFA(IN, 3, backend=backend, dtype=dtype, **kwargs)
 
 
@@ -126,9 +130,10 @@ def test_cimca_batch_update_uses_the_batch_covariance() -> None:
 
 # --- the layer --------------------------------------------------------------------------
 @pytest.mark.parametrize("backend", ["torch", pytest.param("native", marks=needs_native)])
-def test_one_stream_of_three_d_input_is_the_single_stream_layer(backend) -> None:
+@pytest.mark.parametrize("rule", sorted(RULES))
+def test_one_stream_of_three_d_input_is_the_single_stream_layer(backend, rule) -> None:
     x, starts = _streams(streams=1), _starts(streams=1)
-    batched, plain = _make(backend), _make(backend)
+    batched, plain = _make(backend, **RULES[rule]), _make(backend, **RULES[rule])
     y_batched = batched(x, starts)
     y_plain = plain(x[0], starts[0])
     assert y_batched.shape == (1, STEPS, 3)
@@ -138,14 +143,16 @@ def test_one_stream_of_three_d_input_is_the_single_stream_layer(backend) -> None
 
 
 @pytest.mark.parametrize("backend", ["torch", pytest.param("native", marks=needs_native)])
-def test_streams_never_difference_across_each_other(backend) -> None:
+@pytest.mark.parametrize("rule", sorted(RULES))
+def test_streams_never_difference_across_each_other(backend, rule) -> None:
     # Every stream is constant: no temporal difference is ever non-zero, whatever the
     # values of the other streams.
     x = torch.randn(STREAMS, 1, IN, dtype=torch.float64).expand(STREAMS, 60, IN).contiguous()
-    sfa = _make(backend)
+    sfa = _make(backend, **RULES[rule])
     sfa(x)
     assert int(sfa.n_derivatives) == 59
     assert float(sfa.derivative_pca.vectors.abs().max()) == 0.0
+    assert float(sfa.derivative_covariance.abs().max()) == 0.0
     assert float(sfa.running_slowness.abs().max()) == 0.0
 
 
@@ -166,8 +173,14 @@ def test_is_init_is_per_stream() -> None:
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 @pytest.mark.parametrize(
     "kwargs",
-    [{}, {"gamma": 4.0, "mca_start": 60, "lr_half_life": 30.0}, {"orthonormalize_every": None}],
-    ids=["default", "warm-up-schedule", "no-gram-schmidt"],
+    [
+        {},
+        {"mca_start": 60},
+        CIMCA,
+        {**CIMCA, "gamma": 4.0, "mca_start": 60, "lr_half_life": 30.0},
+        {**CIMCA, "orthonormalize_every": None},
+    ],
+    ids=["default", "warm-up", "cimca", "cimca-warm-up-schedule", "cimca-no-gram-schmidt"],
 )
 def test_native_streams_match_reference(dtype, kwargs) -> None:
     x, starts = _streams(dtype), _starts()
@@ -189,9 +202,10 @@ def test_native_streams_match_reference(dtype, kwargs) -> None:
 
 
 @pytest.mark.parametrize("backend", ["torch", pytest.param("native", marks=needs_native)])
-def test_streams_are_chunk_invariant(backend, random_chunks) -> None:
+@pytest.mark.parametrize("rule", sorted(RULES))
+def test_streams_are_chunk_invariant(backend, random_chunks, rule) -> None:
     x, starts = _streams(), _starts()
-    whole, chunked = _make(backend), _make(backend)
+    whole, chunked = _make(backend, **RULES[rule]), _make(backend, **RULES[rule])
     y_whole = whole(x, starts)
     y_chunked = torch.cat(
         [chunked(x[:, a:b], starts[:, a:b]) for a, b in random_chunks(STEPS, 3)], dim=1
@@ -201,9 +215,10 @@ def test_streams_are_chunk_invariant(backend, random_chunks) -> None:
 
 
 @pytest.mark.parametrize("backend", ["torch", pytest.param("native", marks=needs_native)])
-def test_update_equals_training_forward_for_streams(backend) -> None:
+@pytest.mark.parametrize("rule", sorted(RULES))
+def test_update_equals_training_forward_for_streams(backend, rule) -> None:
     x, starts = _streams(), _starts()
-    trained, updated = _make(backend), _make(backend).eval()
+    trained, updated = _make(backend, **RULES[rule]), _make(backend, **RULES[rule]).eval()
     trained(x, starts)
     assert updated.update(x, starts) is None
     _assert_states_close(trained, updated, rtol=0, atol=0)
@@ -224,14 +239,15 @@ def test_changing_the_number_of_streams_starts_new_episodes(backend) -> None:
 
 
 @pytest.mark.parametrize("backend", ["torch", pytest.param("native", marks=needs_native)])
-def test_stream_state_round_trips_through_a_checkpoint(tmp_path, backend) -> None:
+@pytest.mark.parametrize("rule", sorted(RULES))
+def test_stream_state_round_trips_through_a_checkpoint(tmp_path, backend, rule) -> None:
     x, starts = _streams(), _starts()
-    straight = _make(backend)
+    straight = _make(backend, **RULES[rule])
     straight(x, starts)
-    first = _make(backend)
+    first = _make(backend, **RULES[rule])
     first(x[:, :80], starts[:, :80])
     torch.save(first.state_dict(), tmp_path / "sfa.pt")
-    resumed = _make(backend)  # a fresh layer has the single-stream buffers
+    resumed = _make(backend, **RULES[rule])  # a fresh layer: single-stream buffers
     resumed.load_state_dict(torch.load(tmp_path / "sfa.pt", weights_only=True))
     assert resumed.n_streams == STREAMS
     resumed(x[:, 80:], starts[:, 80:])

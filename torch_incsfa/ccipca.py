@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, NamedTuple
 
 import torch
 from torch import Tensor
@@ -11,6 +11,7 @@ from . import _native, distributed
 from ._layer import StatefulLayer
 from ._validation import check_finite, check_not_vmapped, check_stream_input
 from .amnesic import Amnesia, amnesic_weights, as_amnesia
+from .subspace import accumulate, carry, frame_change, ritz
 
 _TINY = 1e-30
 
@@ -161,6 +162,15 @@ def orthonormalize(vectors: Tensor) -> Tensor:
     return (q * signs).T * norms
 
 
+class Reframe(NamedTuple):
+    """What a re-orthonormalisation did to the frame of the subspace statistics."""
+
+    change: Tensor | None
+    """``(K, K)`` map from the old frame's coordinates to the new one's (``T`` of
+    :func:`~torch_incsfa.subspace.frame_change`, times the Ritz rotation if any);
+    ``None`` when this was the first frame (there were no statistics to carry)."""
+
+
 class CCIPCA(StatefulLayer):
     """Candid covariance-free incremental PCA as a stateful, no-grad layer.
 
@@ -173,6 +183,19 @@ class CCIPCA(StatefulLayer):
     The running mean uses the same amnesic average:
     :math:`\\bar x \\leftarrow w_1 \\bar x + w_2 x`.
 
+    **Subspace statistics and Rayleigh-Ritz.** Where eigenvalues are close, CCIPCA's
+    vectors converge slowly and keep rotating inside the subspace they span (which they
+    find quickly). With ``orthonormalize_every`` set, the layer also keeps the ``K x K``
+    running covariance of the centred samples' coordinates in an orthonormal frame of
+    that subspace (``frame``, ``frame_covariance``, ``frame_count``; same amnesic
+    weights), carried into the new frame at each re-orthonormalisation (see
+    :mod:`torch_incsfa.subspace`). With ``rayleigh_ritz`` the estimates are then
+    rotated to the eigenvectors of that covariance (the Ritz vectors, exact within the
+    subspace) and their norms set to its eigenvalues, so right after each
+    re-orthonormalisation the components are sorted and the whitening is exact inside
+    the subspace. ``O(K^2)`` per sample and ``O(I K^2 + K^3)`` per
+    re-orthonormalisation.
+
     Args:
         in_features: input size :math:`I`.
         n_components: number of principal components :math:`K \\le I` to estimate.
@@ -183,9 +206,15 @@ class CCIPCA(StatefulLayer):
         amnesia: amnesic averaging parameters ``(n1, n2, c, r)``; ``None`` for
             plain averaging. Default :class:`~torch_incsfa.amnesic.Amnesia` ``()``.
         orthonormalize_every: re-orthonormalise the estimates (Gram-Schmidt in
-            component order, norms kept) after every this many samples; ``None``
-            never (Weng's original rule). The cost, ``O(I K^2)``, is amortised to
-            ``O(I K)`` per sample when this is ``>= K``.
+            component order, norms kept) after every this many samples, and carry the
+            subspace statistics into the new frame (see below); ``"auto"`` (default):
+            every ``n_components`` samples; ``None`` never (Weng's original rule, no
+            subspace statistics). The cost, ``O(I K^2)``, is amortised to ``O(I K)``
+            per sample when this is ``>= K``.
+        rayleigh_ritz: at each re-orthonormalisation, also rotate the estimates to the
+            Ritz vectors of the subspace covariance, with the Ritz values as norms
+            (default ``True``; ``False`` keeps the Gram-Schmidt directions and CCIPCA's
+            own eigenvalue estimates).
         eps: floor on eigenvalues when whitening.
         backend: ``"auto"`` (the compiled CPU loop when available, see
             :doc:`performance`), ``"native"`` or ``"torch"`` (per-sample
@@ -241,7 +270,8 @@ class CCIPCA(StatefulLayer):
         whiten: bool = False,
         center: bool = True,
         amnesia: Amnesia | tuple[float, float, float, float] | None = Amnesia(),  # noqa: B008
-        orthonormalize_every: int | None = None,
+        orthonormalize_every: int | str | None = "auto",
+        rayleigh_ritz: bool = True,
         eps: float = 1e-8,
         backend: str = "auto",
         sync_every: int | None = None,
@@ -264,9 +294,16 @@ class CCIPCA(StatefulLayer):
             raise ValueError(
                 f"CCIPCA: n_components={n_components} exceeds in_features={in_features}"
             )
-        if orthonormalize_every is not None and orthonormalize_every < 1:
+        if orthonormalize_every == "auto":
+            orthonormalize_every = n_components
+        if orthonormalize_every is not None and (
+            isinstance(orthonormalize_every, (str, bool))
+            or not isinstance(orthonormalize_every, int)
+            or orthonormalize_every < 1
+        ):
             raise ValueError(
-                f"CCIPCA: orthonormalize_every must be >= 1 or None, got {orthonormalize_every}"
+                f"CCIPCA: orthonormalize_every must be an int >= 1, 'auto' or None, got "
+                f"{orthonormalize_every!r}"
             )
         factory_kwargs = {"device": device, "dtype": dtype}
         if dtype is not None and not dtype.is_floating_point:
@@ -277,11 +314,17 @@ class CCIPCA(StatefulLayer):
         self.center = center
         self.amnesia = as_amnesia(amnesia)
         self.orthonormalize_every = orthonormalize_every
+        self.rayleigh_ritz = bool(rayleigh_ritz)
         self.eps = eps
+        k = n_components
         self.register_buffer("running_mean", torch.zeros(in_features, **factory_kwargs))
-        self.register_buffer("vectors", torch.zeros(n_components, in_features, **factory_kwargs))
-        self.register_buffer("counts", torch.zeros(n_components, dtype=torch.long, device=device))
+        self.register_buffer("vectors", torch.zeros(k, in_features, **factory_kwargs))
+        self.register_buffer("counts", torch.zeros(k, dtype=torch.long, device=device))
         self.register_buffer("n_samples", torch.zeros((), dtype=torch.long, device=device))
+        # The subspace statistics: zero until the first re-orthonormalisation sets a frame.
+        self.register_buffer("frame", torch.zeros(k, in_features, **factory_kwargs))
+        self.register_buffer("frame_covariance", torch.zeros(k, k, **factory_kwargs))
+        self.register_buffer("frame_count", torch.zeros((), dtype=torch.long, device=device))
 
     def _reference_buffer(self) -> Tensor:
         return self.running_mean  # what the generic search would find, without the search
@@ -292,6 +335,9 @@ class CCIPCA(StatefulLayer):
         self.vectors.zero_()
         self.counts.zero_()
         self.n_samples.zero_()
+        self.frame.zero_()
+        self.frame_covariance.zero_()
+        self.frame_count.zero_()
 
     # --- learned quantities --------------------------------------------------------
     @property
@@ -382,12 +428,20 @@ class CCIPCA(StatefulLayer):
     def _learn_native(self, native, samples: Tensor, collect: bool) -> Tensor | None:
         """The compiled loop (``csrc/stream.cpp``), then the outputs of every row."""
         hyper = [*self.amnesia, 1e-3, float(self.center), float(self.orthonormalize_every or 0)]
-        hyper += [self.eps, 0.0, 0.0, 0.0, 0.0]
+        hyper += [self.eps, float(self.rayleigh_ritz), 0.0, 0.0, 0.0, 0.0, 0.0]
         rows = len(samples) if collect else 0
         proj = samples.new_empty(rows, self.n_components)  # (T, K) V u, unsorted
         norms = samples.new_empty(rows, self.n_components)  # (T, K) |v_j| after each step
-        state = (self.running_mean, self.vectors, self.counts, self.n_samples)
-        native.ccipca_loop(samples.contiguous(), *state, hyper, proj, norms)
+        state = [
+            self.running_mean,
+            self.vectors,
+            self.counts,
+            self.n_samples,
+            self.frame,
+            self.frame_covariance,
+            self.frame_count,
+        ]
+        native.ccipca_loop(samples.contiguous(), state, hyper, proj, norms)
         if not collect:
             return None
         # _project row by row: sort by eigenvalue, scale like the basis it uses.
@@ -401,35 +455,84 @@ class CCIPCA(StatefulLayer):
     def _prepare(self) -> int:
         """Read the host-side facts a call needs (one sync per call, none per sample)."""
         self._all_started = bool(self.counts.min() > 0)
+        self._framed = bool(self.frame[0].norm() > 0)
         return int(self.n_samples)
 
-    def _step(self, sample: Tensor, n: int) -> None:
-        """Update on one validated sample; ``n`` is the sample count including it."""
+    def _step(self, sample: Tensor, n: int) -> Reframe | None:
+        """Update on one validated sample; ``n`` is the sample count including it.
+        Returns what a re-orthonormalisation at this sample did, if one took place."""
         if self.center:
             w_old, w_new = amnesic_weights(self.n_samples.to(sample.dtype) + 1, self.amnesia)
             self.running_mean.mul_(w_old).add_(w_new * sample)
+        centred = sample - self.running_mean
         vectors, counts = ccipca_update(
-            self.vectors,
-            self.counts,
-            sample - self.running_mean,
-            self.amnesia,
-            all_started=self._all_started,
+            self.vectors, self.counts, centred, self.amnesia, all_started=self._all_started
         )
+        return self._finish_step(vectors, counts, centred[None], n)
+
+    def _step_streams(self, samples: Tensor, n: int) -> Reframe | None:
+        """:meth:`_step` for the ``(B, I)`` samples of one time step of ``B`` parallel
+        streams (:func:`ccipca_batch_update`; the running mean moves towards their mean)."""
+        if self.center:
+            w_old, w_new = amnesic_weights(self.n_samples.to(samples.dtype) + 1, self.amnesia)
+            self.running_mean.mul_(w_old).add_(w_new * samples.mean(0))
+        centred = samples - self.running_mean  # (B, I)
+        vectors, counts = ccipca_batch_update(self.vectors, self.counts, centred, self.amnesia)
+        return self._finish_step(vectors, counts, centred, n)
+
+    def _finish_step(
+        self, vectors: Tensor, counts: Tensor, centred: Tensor, n: int
+    ) -> Reframe | None:
+        """The part of a step after the CCIPCA update: re-orthonormalisation, subspace
+        statistics, counters. ``centred`` is ``(B, I)``."""
         if not self._all_started:
             # A component starts whenever the residual first carries a new direction,
             # which can be arbitrarily late (e.g. a stream that is constant at first):
             # check every sample until all have started, or the Gram-Schmidt pass and
             # the fast path would depend on how the stream was split into calls.
             self._all_started = bool(counts.min() > 0)
-        if (
-            self.orthonormalize_every is not None
-            and n % self.orthonormalize_every == 0
-            and self._all_started
-        ):
-            vectors = orthonormalize(vectors)
+        reframe = None
+        every = self.orthonormalize_every
+        if every is not None and n % every == 0 and self._all_started:
+            vectors, reframe = self._reframe(vectors)
         self.vectors.copy_(vectors)
         self.counts.copy_(counts)
         self.n_samples.add_(1)
+        if self._framed:
+            # Coordinates of this step's samples in the (current) frame: the unit vectors,
+            # which a re-orthonormalisation at this step has just made the frame itself.
+            units = vectors / vectors.norm(dim=1, keepdim=True).clamp_min(_TINY)  # (K, I)
+            count = self.frame_count.to(vectors.dtype) + 1
+            w_old, w_new = amnesic_weights(count, self.amnesia)
+            projections = centred @ units.T  # (B, I) @ (I, K) -> (B, K)
+            covariance = accumulate(self.frame_covariance, projections, w_old, w_new)
+            self.frame_covariance.copy_(covariance)
+            self.frame_count.add_(1)
+        return reframe
+
+    def _reframe(self, vectors: Tensor) -> tuple[Tensor, Reframe]:
+        """Re-orthonormalise ``vectors`` and move the subspace statistics into the new
+        frame (and to the Ritz vectors, with ``rayleigh_ritz``). Returns the new vectors
+        and the change of frame coordinates, for the statistics of an owning layer."""
+        norms = vectors.norm(dim=1)  # (K,)
+        units = orthonormalize(vectors) / norms.clamp_min(_TINY)[:, None]  # (K, I)
+        change = None
+        covariance = torch.zeros_like(self.frame_covariance)
+        if self._framed:
+            change = frame_change(units, self.frame)  # (K, K)
+            covariance = carry(self.frame_covariance, change)
+            if self.rayleigh_ritz and int(self.frame_count) >= self.n_components:
+                values, rotation = ritz(covariance)
+                units = rotation @ units  # (K, K) @ (K, I): the Ritz vectors
+                change = rotation @ change
+                covariance = torch.diag(values)
+                # A Ritz value of zero (no variance at all along a direction) would turn the
+                # component into a zero vector that CCIPCA can never move again.
+                norms = values.clamp_min(_TINY)
+        self.frame.copy_(units)
+        self.frame_covariance.copy_(covariance)
+        self._framed = True
+        return norms[:, None] * units, Reframe(change)
 
     def _project(self, x: Tensor) -> Tensor:
         _, order = self._order()
@@ -452,6 +555,7 @@ class CCIPCA(StatefulLayer):
         return (
             f"in_features={self.in_features}, n_components={self.n_components}, "
             f"whiten={self.whiten}, center={self.center}, amnesia={tuple(self.amnesia)}, "
-            f"orthonormalize_every={self.orthonormalize_every}, eps={self.eps}"
+            f"orthonormalize_every={self.orthonormalize_every}, "
+            f"rayleigh_ritz={self.rayleigh_ritz}, eps={self.eps}"
             + ("" if self.sync_every is None else f", sync_every={self.sync_every}")
         )

@@ -11,8 +11,18 @@ from . import _native, distributed
 from ._layer import StatefulLayer
 from ._validation import check_finite, check_is_init, check_not_vmapped, check_stream_input
 from .amnesic import Amnesia, amnesic_weights
-from .ccipca import CCIPCA, ccipca_batch_update, orthonormalize
+from .ccipca import CCIPCA, Reframe
 from .cimca import cimca_batch_update, cimca_update
+from .subspace import accumulate, carry, slow_directions
+
+RULES = ("eigen", "cimca")
+_TINY = 1e-30
+# The paper's rule and its knobs, with the values of the authors' setting.
+_CIMCA_DEFAULTS = {
+    "lr": 2e-4,
+    "gamma_margin": 1.2,
+    "lr_feature_decay": 0.0,
+}
 
 
 class IncSFA(StatefulLayer):
@@ -143,13 +153,14 @@ class IncSFA(StatefulLayer):
         out_features: int,
         *,
         whitening_dim: int,
-        lr: float = 2e-4,
+        rule: str = "eigen",
+        lr: float | None = None,
         gamma: float | None = None,
-        gamma_margin: float = 1.2,
-        lr_feature_decay: float = 0.0,
+        gamma_margin: float | None = None,
+        lr_feature_decay: float | None = None,
         lr_half_life: float | None = None,
         mca_start: int = 0,
-        amnesia: Amnesia | tuple[float, float, float, float] | None = Amnesia(),  # noqa: B008
+        amnesia: Amnesia | tuple[float, float, float, float] | None = None,
         orthonormalize_every: int | str | None = "auto",
         eps: float = 1e-8,
         backend: str = "auto",
@@ -170,15 +181,41 @@ class IncSFA(StatefulLayer):
                 f"out_features={out_features}, whitening_dim={whitening_dim}, "
                 f"in_features={in_features}"
             )
-        if lr_half_life is not None and lr_half_life <= 0:
-            raise ValueError(f"IncSFA: lr_half_life must be positive or None, got {lr_half_life}")
-        if lr <= 0 or lr_feature_decay < 0 or mca_start < 0:
-            raise ValueError(
-                f"IncSFA: need lr > 0, lr_feature_decay >= 0 and mca_start >= 0, got "
-                f"lr={lr}, lr_feature_decay={lr_feature_decay}, mca_start={mca_start}"
-            )
-        if gamma is not None and gamma <= 0:
-            raise ValueError(f"IncSFA: gamma must be positive or None, got {gamma}")
+        if rule not in RULES:
+            raise ValueError(f"IncSFA: rule must be one of {RULES}, got {rule!r}")
+        cimca_knobs = {
+            "lr": lr,
+            "gamma": gamma,
+            "gamma_margin": gamma_margin,
+            "lr_feature_decay": lr_feature_decay,
+            "lr_half_life": lr_half_life,
+        }
+        if rule == "eigen":
+            given = [name for name, value in cimca_knobs.items() if value is not None]
+            if given:
+                raise ValueError(
+                    f"IncSFA: {', '.join(given)} only appl{'ies' if len(given) == 1 else 'y'} "
+                    "to rule='cimca' (the default rule='eigen' has no learning rate: it "
+                    "solves for the slow features of its running statistics)"
+                )
+        else:
+            lr = _CIMCA_DEFAULTS["lr"] if lr is None else lr
+            gamma_margin = _CIMCA_DEFAULTS["gamma_margin"] if gamma_margin is None else gamma_margin
+            if lr_feature_decay is None:
+                lr_feature_decay = _CIMCA_DEFAULTS["lr_feature_decay"]
+            if lr_half_life is not None and lr_half_life <= 0:
+                raise ValueError(
+                    f"IncSFA: lr_half_life must be positive or None, got {lr_half_life}"
+                )
+            if lr <= 0 or lr_feature_decay < 0:
+                raise ValueError(
+                    f"IncSFA: need lr > 0 and lr_feature_decay >= 0, got lr={lr}, "
+                    f"lr_feature_decay={lr_feature_decay}"
+                )
+            if gamma is not None and gamma <= 0:
+                raise ValueError(f"IncSFA: gamma must be positive or None, got {gamma}")
+        if mca_start < 0:
+            raise ValueError(f"IncSFA: mca_start must be >= 0, got {mca_start}")
         if orthonormalize_every == "auto":
             orthonormalize_every = whitening_dim
         elif isinstance(orthonormalize_every, str):
@@ -186,10 +223,16 @@ class IncSFA(StatefulLayer):
                 f"IncSFA: orthonormalize_every must be an int, None or 'auto', got "
                 f"{orthonormalize_every!r}"
             )
+        if rule == "eigen" and orthonormalize_every is None:
+            raise ValueError(
+                "IncSFA: rule='eigen' needs orthonormalize_every (its statistics move with "
+                "the whitening's frame at each re-orthonormalisation); use 'auto' or an int"
+            )
         factory_kwargs = {"device": device, "dtype": dtype}
         self.in_features = in_features
         self.out_features = out_features
         self.whitening_dim = whitening_dim
+        self.rule = rule
         self.lr = lr
         self.gamma = gamma
         self.gamma_margin = gamma_margin
@@ -203,14 +246,24 @@ class IncSFA(StatefulLayer):
             whiten=True,
             amnesia=amnesia,
             orthonormalize_every=orthonormalize_every,
+            # The slow-feature solve uses the subspace statistics directly; rotating the
+            # whitening basis to the Ritz vectors would only move the CIMCA weights' frame.
+            rayleigh_ritz=False,
             eps=eps,
             backend=backend,
             **factory_kwargs,
         )
         self.amnesia = self.whitening.amnesia
         self.orthonormalize_every = orthonormalize_every
+        # The gamma estimator of rule='cimca' (unused by rule='eigen').
         self.derivative_pca = CCIPCA(
-            whitening_dim, 1, center=False, amnesia=amnesia, backend=backend, **factory_kwargs
+            whitening_dim,
+            1,
+            center=False,
+            amnesia=amnesia,
+            orthonormalize_every=None,
+            backend=backend,
+            **factory_kwargs,
         )
         self.register_buffer(
             "mca_weights", torch.empty(out_features, whitening_dim, **factory_kwargs)
@@ -219,6 +272,10 @@ class IncSFA(StatefulLayer):
         self.register_buffer("has_previous", torch.zeros((), dtype=torch.bool, device=device))
         self.register_buffer("running_slowness", torch.zeros(out_features, **factory_kwargs))
         self.register_buffer("n_derivatives", torch.zeros((), dtype=torch.long, device=device))
+        # rule='eigen': the temporal differences' covariance in the whitening's frame.
+        k = whitening_dim
+        self.register_buffer("derivative_covariance", torch.zeros(k, k, **factory_kwargs))
+        self.register_buffer("derivative_count", torch.zeros((), dtype=torch.long, device=device))
         self.reset_running_stats()
 
     def _reference_buffer(self) -> Tensor:
@@ -236,6 +293,8 @@ class IncSFA(StatefulLayer):
         self.has_previous.fill_(False)
         self.running_slowness.zero_()
         self.n_derivatives.zero_()
+        self.derivative_covariance.zero_()
+        self.derivative_count.zero_()
 
     def reset_stream(self) -> None:
         """Forget the previous sample of every stream: the next one starts a new episode."""
@@ -308,19 +367,28 @@ class IncSFA(StatefulLayer):
 
     @property
     def slowness(self) -> Tensor:
-        """``(out_features,)`` running mean of each feature's squared temporal
-        difference :math:`E[\\dot y_i^2]` (smaller is slower)."""
+        """``(out_features,)`` each feature's mean squared temporal difference
+        :math:`E[\\dot y_i^2]` (smaller is slower): under ``rule='eigen'`` the generalised
+        eigenvalues of the last solve (exact for the running statistics, the features
+        having unit variance there), under ``rule='cimca'`` a running mean of the
+        squared responses."""
         return self.running_slowness
 
     @property
-    def current_gamma(self) -> Tensor:
-        """The :math:`\\gamma` used by the next update (fixed or estimated)."""
+    def current_gamma(self) -> Tensor | None:
+        """The :math:`\\gamma` the next CIMCA step uses (fixed or estimated); ``None``
+        under ``rule='eigen'``, which has no such step."""
+        if self.rule == "eigen":
+            return None
         if self.gamma is not None:
             return torch.tensor(self.gamma, dtype=self._stats_dtype, device=self._device)
         return self.gamma_margin * self.derivative_pca.vectors[0].norm()
 
     def _learning_rates(self) -> Tensor:
+        """``(J,)`` CIMCA's rates before the schedule (zeros under ``rule='eigen'``)."""
         index = torch.arange(self.out_features, dtype=self._stats_dtype, device=self._device)
+        if self.rule == "eigen":
+            return torch.zeros_like(index)
         return self.lr / (1 + self.lr_feature_decay * index)
 
     # --- learning ------------------------------------------------------------------
@@ -396,6 +464,7 @@ class IncSFA(StatefulLayer):
         return (
             self.derivative_pca.amnesia == self.whitening.amnesia == self.amnesia
             and self.whitening.center
+            and not self.whitening.rayleigh_ritz
             and not self.derivative_pca.center
             and self.derivative_pca.orthonormalize_every is None
         )
@@ -409,8 +478,10 @@ class IncSFA(StatefulLayer):
             1.0,
             float(every or 0),
             self.whitening.eps,  # what CCIPCA.whitening_scale floors the eigenvalues with
+            float(self.whitening.rayleigh_ritz),
+            float(self.rule == "eigen"),
             float(self.gamma or 0.0),
-            self.gamma_margin,
+            float(self.gamma_margin or 0.0),
             float(self.lr_half_life or 0.0),
             float(self.mca_start),
         ]
@@ -444,6 +515,9 @@ class IncSFA(StatefulLayer):
             w["vectors"],
             w["counts"],
             w["n_samples"],
+            w["frame"],
+            w["frame_covariance"],
+            w["frame_count"],
             d["vectors"],
             d["counts"],
             d["n_samples"],
@@ -452,31 +526,34 @@ class IncSFA(StatefulLayer):
             own["has_previous"],
             own["running_slowness"],
             own["n_derivatives"],
+            own["derivative_covariance"],
+            own["derivative_count"],
         ]
 
     def _learn_stream(self, samples: Tensor, starts: Tensor | None, collect: bool) -> Tensor | None:
         """The reference loop of one stream: ``(T, I)`` samples, sample by sample."""
         steps = [False] * len(samples) if starts is None else starts.tolist()
-        n = self.whitening._prepare()
+        w = self.whitening
+        n = w._prepare()
         self.derivative_pca._prepare()
         has_previous = bool(self.has_previous)
         lrs = self._learning_rates()
         outputs = []
-        vectors = self.whitening.vectors  # (K, I), updated in place by each step
         for sample, starts_episode in zip(samples, steps, strict=True):
             n += 1
-            self.whitening._step(sample, n)
-            # Whitened coordinates without forming S: S u = scale * (V u).
-            scale = self.whitening.whitening_scale()  # (K,)
-            learns = has_previous and not starts_episode
-            if learns:
-                derivative = scale * (vectors @ (sample - self.previous_input))  # (K,)
-                self._learn_derivative(derivative, n, lrs)
+            reframe = w._step(sample, n)
+            self._follow_frame(reframe)
+            if has_previous and not starts_episode:
+                raw = w.vectors @ (sample - self.previous_input)  # (K, I) @ (I,) -> (K,)
+                self._learn_derivatives(raw[None], n, lrs)
+            self._solve_at(reframe, n)
             self.previous_input.copy_(sample)
             has_previous = True
             if collect:
-                centred = sample - self.whitening.running_mean
-                outputs.append(self.mca_weights @ (scale * (vectors @ centred)))  # (J,)
+                # Whitened coordinates without forming S: S u = scale * (V u).
+                centred = sample - w.running_mean
+                z = w.whitening_scale() * (w.vectors @ centred)  # (K,)
+                outputs.append(self.mca_weights @ z)  # (J,)
         self.has_previous.fill_(has_previous)
         if not collect:
             return None
@@ -492,33 +569,26 @@ class IncSFA(StatefulLayer):
         # Host-side facts, read once per call: which stream learns a derivative when.
         flags = [[False] * n_steps] * n_streams if starts is None else starts.tolist()
         has_previous = self.has_previous.tolist()
-        n = int(w.n_samples)
+        n = w._prepare()
+        self.derivative_pca._prepare()
         lrs = self._learning_rates()
         outputs = []
         for t in range(n_steps):
             x = samples[:, t]  # (B, I)
             n += 1
-            if w.center:
-                w_old, w_new = amnesic_weights(w.n_samples.to(x.dtype) + 1, w.amnesia)
-                w.running_mean.mul_(w_old).add_(w_new * x.mean(0))
-            centred = x - w.running_mean  # (B, I)
-            vectors, counts = ccipca_batch_update(w.vectors, w.counts, centred, w.amnesia)
-            every = w.orthonormalize_every
-            if every is not None and n % every == 0 and bool(counts.min() > 0):
-                vectors = orthonormalize(vectors)
-            w.vectors.copy_(vectors)
-            w.counts.copy_(counts)
-            w.n_samples.add_(1)
-            scale = w.whitening_scale()  # (K,)
+            reframe = w._step_streams(x, n)
+            self._follow_frame(reframe)
             learns = [b for b in range(n_streams) if has_previous[b] and not flags[b][t]]
             if learns:
                 index = torch.tensor(learns, device=x.device)
                 difference = x[index] - self.previous_input[index]  # (m, I)
-                self._learn_derivatives(difference @ w.vectors.T * scale, n, lrs)  # (m, K)
+                self._learn_derivatives(difference @ w.vectors.T, n, lrs)  # (m, K)
+            self._solve_at(reframe, n)
             self.previous_input.copy_(x)
             has_previous = [True] * n_streams
             if collect:
-                z = centred @ w.vectors.T * scale  # (B, I) @ (I, K) -> (B, K)
+                centred = x - w.running_mean  # (B, I)
+                z = centred @ w.vectors.T * w.whitening_scale()  # (B, I) @ (I, K) -> (B, K)
                 outputs.append(z @ self.mca_weights.T)  # (B, K) @ (K, J) -> (B, J)
         if n_steps:
             self.has_previous.fill_(True)
@@ -528,44 +598,85 @@ class IncSFA(StatefulLayer):
             return samples.new_empty(n_streams, 0, self.out_features)
         return torch.stack(outputs, dim=1)  # (B, T, J)
 
-    def _learn_derivative(self, derivative: Tensor, n: int, lrs: Tensor) -> None:
-        self.derivative_pca._step(derivative, 0)
-        if n > self.mca_start:
-            gamma = self.current_gamma
-            if self.lr_half_life is not None:
-                lrs = lrs / (1 + self.n_derivatives.to(lrs.dtype) / self.lr_half_life)
-            # A step is stable only while eta (|dz|^2 + gamma) < 1. While the whitening is
-            # young its eigenvalue estimates are tiny and dz can be huge: cap the rate there
-            # (inactive in steady state, where |dz|^2 is about 2 whitening_dim at most).
-            lrs = torch.minimum(lrs, 1 / (1 + derivative @ derivative + gamma))
-            weights = cimca_update(self.mca_weights, derivative, lrs, gamma)
-            self.mca_weights.copy_(weights)
-        w_old, w_new = amnesic_weights(self.n_derivatives.to(derivative.dtype) + 1, self.amnesia)
-        speed = (self.mca_weights @ derivative).square()  # (J,)
-        self.running_slowness.mul_(w_old).add_(w_new * speed)
+    def _follow_frame(self, reframe: Reframe | None) -> None:
+        """Carry the derivative statistics along when the whitening's frame moved."""
+        if self.rule == "eigen" and reframe is not None and reframe.change is not None:
+            self.derivative_covariance.copy_(carry(self.derivative_covariance, reframe.change))
+
+    def _learn_derivatives(self, raw: Tensor, n: int, lrs: Tensor) -> None:
+        """Learn from the ``(m, K)`` projections ``V d`` of the temporal differences of one
+        time step on the whitening's (unnormalised) vectors; ``m = 1`` for one stream."""
+        w = self.whitening
+        derivatives = raw * w.whitening_scale()  # (m, K) whitened: S d
+        if self.rule == "eigen":
+            if w._framed:
+                coordinates = raw / w.vectors.norm(dim=1).clamp_min(_TINY)  # (m, K): F d
+                count = self.derivative_count.to(raw.dtype) + 1
+                w_old, w_new = amnesic_weights(count, self.amnesia)
+                covariance = accumulate(self.derivative_covariance, coordinates, w_old, w_new)
+                self.derivative_covariance.copy_(covariance)
+                self.derivative_count.add_(1)
+        else:
+            self._cimca_step(derivatives, n, lrs)
+            # CIMCA's features move every step: their slowness is a running average of
+            # the squared responses (rule 'eigen' reads it off each solve instead).
+            w_old, w_new = amnesic_weights(self.n_derivatives.to(raw.dtype) + 1, self.amnesia)
+            speed = (derivatives @ self.mca_weights.T).square().mean(0)  # (m, J) -> (J,)
+            self.running_slowness.mul_(w_old).add_(w_new * speed)
         self.n_derivatives.add_(1)
 
-    def _learn_derivatives(self, derivatives: Tensor, n: int, lrs: Tensor) -> None:
-        """:meth:`_learn_derivative` for the ``(m, K)`` derivatives of one time step."""
-        d = self.derivative_pca
-        vectors, counts = ccipca_batch_update(d.vectors, d.counts, derivatives, d.amnesia)
-        d.vectors.copy_(vectors)
-        d.counts.copy_(counts)
-        d.n_samples.add_(1)
-        if n > self.mca_start:
-            gamma = self.current_gamma
-            if self.lr_half_life is not None:
-                lrs = lrs / (1 + self.n_derivatives.to(lrs.dtype) / self.lr_half_life)
-            # The cap of _learn_derivative with |dz|^2 = ||dz dz^T|| generalised to the
-            # Frobenius norm of the batch covariance (>= its largest eigenvalue).
-            covariance = derivatives.T @ derivatives / len(derivatives)  # (K, K)
-            lrs = torch.minimum(lrs, 1 / (1 + torch.linalg.matrix_norm(covariance) + gamma))
+    def _cimca_step(self, derivatives: Tensor, n: int, lrs: Tensor) -> None:
+        """rule='cimca': the gamma estimator and one CIMCA step on ``(m, K)`` whitened
+        derivatives (the per-sample rule for one, the batch-mean rule for several)."""
+        single = len(derivatives) == 1
+        if single:
+            self.derivative_pca._step(derivatives[0], 0)
+        else:
+            self.derivative_pca._step_streams(derivatives, 0)
+        if n <= self.mca_start:
+            return
+        gamma = self.current_gamma
+        if self.lr_half_life is not None:
+            lrs = lrs / (1 + self.n_derivatives.to(lrs.dtype) / self.lr_half_life)
+        # A step is stable only while eta (|dz|^2 + gamma) < 1. While the whitening is
+        # young its eigenvalue estimates are tiny and dz can be huge: cap the rate there
+        # (inactive in steady state, where |dz|^2 is about 2 whitening_dim at most). For
+        # several derivatives |dz|^2 = ||dz dz^T|| becomes the Frobenius norm of their
+        # mean outer product (>= its largest eigenvalue).
+        if single:
+            size = derivatives[0] @ derivatives[0]
+        else:
+            size = torch.linalg.matrix_norm(derivatives.T @ derivatives / len(derivatives))
+        lrs = torch.minimum(lrs, 1 / (1 + size + gamma))
+        if single:
+            weights = cimca_update(self.mca_weights, derivatives[0], lrs, gamma)
+        else:
             weights = cimca_batch_update(self.mca_weights, derivatives, lrs, gamma)
-            self.mca_weights.copy_(weights)
-        w_old, w_new = amnesic_weights(self.n_derivatives.to(derivatives.dtype) + 1, self.amnesia)
-        speed = (derivatives @ self.mca_weights.T).square().mean(0)  # (m, J) -> (J,)
-        self.running_slowness.mul_(w_old).add_(w_new * speed)
-        self.n_derivatives.add_(1)
+        self.mca_weights.copy_(weights)
+
+    def _solve_at(self, reframe: Reframe | None, n: int) -> None:
+        """rule='eigen': at each re-orthonormalisation of the whitening (once there are
+        at least ``whitening_dim`` samples and derivatives in its frame), the slow
+        features become the slow directions of the subspace statistics."""
+        if self.rule != "eigen" or reframe is None or n <= self.mca_start:
+            return
+        w, k = self.whitening, self.whitening_dim
+        if int(w.frame_count) < k or int(self.derivative_count) < k:
+            return
+        # z = S u has coordinates F u / sqrt(max(lambda, eps)) (CCIPCA.whitening_scale):
+        # the features' coefficients on z are those on F u times that root.
+        root = w.vectors.norm(dim=1).clamp_min(self.eps).sqrt()  # (K,)
+        solved = slow_directions(
+            w.frame_covariance,
+            self.derivative_covariance,
+            self.out_features,
+            eps=self.eps,
+            reference=(self.mca_weights / root).T,  # (K, J): the current features
+        )
+        if solved is not None:
+            directions, slowness = solved  # (K, J), (J,)
+            self.mca_weights.copy_(directions.T * root)  # (J, K)
+            self.running_slowness.copy_(slowness)
 
     def forward(self, x: Tensor, is_init: Tensor | None = None) -> Tensor:
         """Slow features of ``x``; in training mode learn from ``x`` first, in order.
@@ -592,13 +703,18 @@ class IncSFA(StatefulLayer):
         return y.squeeze(0) if x.dim() == 1 and y.dim() == 2 else y
 
     def extra_repr(self) -> str:
-        gamma = "auto" if self.gamma is None else self.gamma
-        return (
+        text = (
             f"in_features={self.in_features}, out_features={self.out_features}, "
-            f"whitening_dim={self.whitening_dim}, lr={self.lr}, gamma={gamma}, "
-            f"gamma_margin={self.gamma_margin}, lr_feature_decay={self.lr_feature_decay}, "
-            f"lr_half_life={self.lr_half_life}, "
-            f"mca_start={self.mca_start}, amnesia={tuple(self.amnesia)}, "
+            f"whitening_dim={self.whitening_dim}, rule={self.rule!r}, "
+        )
+        if self.rule == "cimca":
+            gamma = "auto" if self.gamma is None else self.gamma
+            text += (
+                f"lr={self.lr}, gamma={gamma}, gamma_margin={self.gamma_margin}, "
+                f"lr_feature_decay={self.lr_feature_decay}, lr_half_life={self.lr_half_life}, "
+            )
+        return (
+            text + f"mca_start={self.mca_start}, amnesia={tuple(self.amnesia)}, "
             f"orthonormalize_every={self.orthonormalize_every}"
             + ("" if self.sync_every is None else f", sync_every={self.sync_every}")
         )

@@ -398,6 +398,177 @@ void projections(const T* V, int64_t ld, int64_t K, int64_t I, const T* u, const
   }
 }
 
+// ------------------------------------------------------------------------------------
+// The subspace statistics (subspace.py): K x K running second moments in an orthonormal
+// frame F (K, I) of CCIPCA's subspace, carried into the new frame at every
+// re-orthonormalisation. The K x K linear algebra goes through ATen in float64, as the
+// Python reference does.
+// ------------------------------------------------------------------------------------
+
+// subspace.accumulate: S = w_old S + w_new mean_b p_b p_b^T for the B rows of P (B, K).
+template <typename T>
+void accumulate_outer(T* __restrict S, int64_t K, const T* __restrict P, int64_t B, T w_old,
+                      T w_new) {
+  const T c = w_new / T(B);
+  for (int64_t i = 0; i < K; ++i) {
+    T* __restrict row = S + i * K;
+#pragma omp simd
+    for (int64_t j = 0; j < K; ++j) row[j] *= w_old;
+    for (int64_t b = 0; b < B; ++b) {
+      const T* __restrict p = P + b * K;
+      const T pi = c * p[i];
+#pragma omp simd
+      for (int64_t j = 0; j < K; ++j) row[j] += pi * p[j];
+    }
+  }
+}
+
+template <typename T>
+at::Tensor double_copy(const T* data, int64_t rows, int64_t cols) {
+  return wrap(const_cast<T*>(data), rows, cols).to(at::kDouble);
+}
+
+template <typename T>
+void store(const at::Tensor& src, T* dst) {
+  at::Tensor value = src.to(c10::CppTypeToScalarType<T>::value).contiguous();
+  std::copy(value.data_ptr<T>(), value.data_ptr<T>() + value.numel(), dst);
+}
+
+// The frame statistics of one CCIPCA layer, in place on its buffers.
+template <typename T>
+struct Frame {
+  T* F;             // (K, I) orthonormal rows, contiguous
+  T* covariance;    // (K, K)
+  int64_t* count;   // samples averaged into it
+  int64_t K, I;
+  bool framed;      // a frame has been set (its rows are non-zero)
+  bool rayleigh_ritz;
+
+  Frame(at::Tensor& frame, at::Tensor& cov, at::Tensor& cnt, bool rr)
+      : F(frame.data_ptr<T>()), covariance(cov.data_ptr<T>()), count(cnt.data_ptr<int64_t>()),
+        K(frame.size(0)), I(frame.size(1)), rayleigh_ritz(rr) {
+    framed = K > 0 && dot(F, F, I) > T(0);
+  }
+
+  // CCIPCA._finish_step's accumulation: the B samples' frame coordinates P (B, K).
+  void add(const T* P, int64_t B, const Amnesia<T>& am) {
+    T w_old, w_new;
+    amnesic_weights(T(*count + 1), am, &w_old, &w_new);
+    accumulate_outer(covariance, K, P, B, w_old, w_new);
+    *count += 1;
+  }
+
+  // CCIPCA._reframe, after orthonormalize_rows has made the rows of V (ld apart, zero
+  // beyond I) orthogonal with their norms kept. Moves the frame (and, with
+  // rayleigh_ritz, V) and writes the change of coordinates into change (K, K); returns
+  // whether there is one (false on the first frame). norms (K) is updated with V, summed
+  // over the padded rows like the row_norms at the start of a call (bit-identical
+  // whatever the cut of a stream into calls).
+  bool reframe(T* V, int64_t ld, T* norms, T* change) {
+    const T tiny = T(kTiny);
+    row_norms(V, K, ld, norms, ld);
+    std::vector<T> inv(K);
+    for (int64_t j = 0; j < K; ++j) inv[j] = T(1) / std::max(norms[j], tiny);
+    at::Tensor rows = wrap(V, K, I, ld);
+    bool has_change = false;
+    at::Tensor cov_new;
+    at::Tensor rotation;  // (K, K) double, rows: Ritz vectors in frame coordinates
+    at::Tensor values;
+    if (framed) {
+      at::Tensor vf;
+      {
+        BlasThreads threads(double(K) * K * I);
+        vf = at::mm(rows, wrap(F, K, I).t());  // (K, K) V F^T
+      }
+      at::Tensor t = vf.to(at::kDouble) * wrap(inv.data(), K, 1).to(at::kDouble);  // Q F^T
+      // Carried in the statistics dtype, like subspace.carry in the reference.
+      at::Tensor t_stats = t.to(c10::CppTypeToScalarType<T>::value);
+      at::Tensor cov = wrap(covariance, K, K);
+      cov_new = at::mm(at::mm(t_stats, cov), t_stats.t());
+      has_change = true;
+      if (rayleigh_ritz && *count >= K) {
+        at::Tensor sym = cov_new.to(at::kDouble);
+        sym = (sym + sym.t()) / 2;
+        auto eig = at::linalg_eigh(sym);
+        values = std::get<0>(eig).flip({0});
+        rotation = std::get<1>(eig).flip({1}).t().contiguous();
+        t_stats = at::mm(rotation.to(t_stats.scalar_type()), t_stats);
+        cov_new = at::diag(values).to(t_stats.scalar_type());
+      }
+      store(t_stats, change);
+    }
+    if (rotation.defined()) {
+      // V' = diag(values) R diag(1/|v|) V and F = R diag(1/|v|) V: one product.
+      at::Tensor r = rotation.to(c10::CppTypeToScalarType<T>::value) *
+                     wrap(inv.data(), 1, K);  // R diag(1/|v|)
+      at::Tensor q;
+      {
+        BlasThreads threads(double(K) * K * I);
+        q = at::mm(r, rows).contiguous();  // (K, I) the Ritz vectors
+      }
+      const T* qd = q.data_ptr<T>();
+      const double* vd = values.data_ptr<double>();
+      for (int64_t j = 0; j < K; ++j) {
+        const T value = std::max(T(vd[j]), tiny);
+        std::copy(qd + j * I, qd + (j + 1) * I, F + j * I);
+        T* v = V + j * ld;
+        for (int64_t i = 0; i < I; ++i) v[i] = value * qd[j * I + i];
+      }
+      row_norms(V, K, ld, norms, ld);
+    } else {
+      for (int64_t j = 0; j < K; ++j) {
+        const T* v = V + j * ld;
+        T* f = F + j * I;
+        for (int64_t i = 0; i < I; ++i) f[i] = v[i] * inv[j];
+      }
+    }
+    if (cov_new.defined()) {
+      store(cov_new, covariance);
+    } else {
+      std::fill(covariance, covariance + K * K, T(0));
+    }
+    framed = true;
+    return has_change;
+  }
+};
+
+// subspace.carry on a statistic of an owning layer (IncSFA's derivative covariance).
+template <typename T>
+void carry_in_place(T* S, int64_t K, const T* change) {
+  at::Tensor t = wrap(const_cast<T*>(change), K, K);
+  store(at::mm(at::mm(t, wrap(S, K, K)), t.t()), S);
+}
+
+// IncSFA._solve_at (subspace.slow_directions): W (J, K) <- the slow directions of
+// (C, dC), coefficients on the whitened coordinates z_j = (F u)_j / root_j; signs agree
+// with the current W; slowness (J) <- their eigenvalues. False (nothing written) if
+// C + eps I is not positive definite.
+template <typename T>
+bool solve_slow(const T* C, const T* dC, int64_t K, int64_t J, double eps, const T* norms,
+                T* W, T* slowness) {
+  at::Tensor c = double_copy(C, K, K);
+  c = (c + c.t()) / 2 + eps * at::eye(K, at::TensorOptions().dtype(at::kDouble));
+  at::Tensor d = double_copy(dC, K, K);
+  d = (d + d.t()) / 2;
+  auto chol = at::linalg_cholesky_ex(c);
+  if (std::get<1>(chol).item<int>() != 0) return false;
+  at::Tensor factor = std::get<0>(chol);
+  at::Tensor half = at::linalg_solve_triangular(factor, d, /*upper=*/false);
+  at::Tensor whitened = at::linalg_solve_triangular(factor, half.t(), /*upper=*/false);
+  auto eig = at::linalg_eigh((whitened + whitened.t()) / 2);
+  at::Tensor lowest = std::get<1>(eig).narrow(1, 0, J);
+  at::Tensor directions = at::linalg_solve_triangular(factor.t(), lowest, /*upper=*/true);
+  std::vector<double> root(K);
+  for (int64_t j = 0; j < K; ++j) root[j] = std::sqrt(std::max(double(norms[j]), eps));
+  at::Tensor roots = at::from_blob(root.data(), {K}, at::TensorOptions().dtype(at::kDouble));
+  at::Tensor reference = (double_copy(W, J, K) / roots).t();  // (K, J)
+  at::Tensor agreement = (directions * at::mm(c, reference)).sum(0);
+  directions = directions * at::where(agreement < 0, -1.0, 1.0);
+  store((directions.t() * roots).contiguous(), W);
+  store(std::get<0>(eig).narrow(0, 0, J).contiguous(), slowness);
+  return true;
+}
+
 // The part of a CIMCA step both rules share: fresh (J, K) holds each row's Hebbian
 // term C w_i on entry; row i then gets the lateral terms gamma (w_j' . w_i) w_j' of the
 // rows j < i already updated in this step (sequential addition), the step
@@ -444,7 +615,9 @@ struct Hyper {
   bool center;
   int64_t orthonormalize_every;  // 0: never
   double eps;
+  bool rayleigh_ritz;
   // IncSFA only
+  bool eigen;    // rule: true 'eigen', false 'cimca'
   double gamma;  // <= 0: gamma_margin * |derivative eigenvector|
   double gamma_margin;
   double lr_half_life;  // <= 0: constant rates
@@ -452,9 +625,10 @@ struct Hyper {
 };
 
 Hyper parse_hyper(const std::vector<double>& h) {
-  TORCH_CHECK(h.size() == 12, "torch_incsfa native: expected 12 hyperparameters");
-  return Hyper{h[0], h[1], h[2], h[3], h[4], h[5] != 0.0, static_cast<int64_t>(h[6]), h[7],
-               h[8], h[9], h[10], static_cast<int64_t>(h[11])};
+  TORCH_CHECK(h.size() == 14, "torch_incsfa native: expected 14 hyperparameters");
+  return Hyper{h[0],  h[1],        h[2],  h[3],  h[4],  h[5] != 0.0,
+               static_cast<int64_t>(h[6]), h[7], h[8] != 0.0, h[9] != 0.0,
+               h[10], h[11], h[12], static_cast<int64_t>(h[13])};
 }
 
 template <typename T>
@@ -530,7 +704,8 @@ struct AlignedRows {
 // ------------------------------------------------------------------------------------
 template <typename T>
 void ccipca_loop_impl(const at::Tensor& x, at::Tensor& mean, at::Tensor& vectors,
-                      at::Tensor& counts, at::Tensor& n_samples, const Hyper& h,
+                      at::Tensor& counts, at::Tensor& n_samples, at::Tensor& frame,
+                      at::Tensor& frame_cov, at::Tensor& frame_count, const Hyper& h,
                       at::Tensor& out_proj, at::Tensor& out_norms) {
   const int64_t steps = x.size(0), I = x.size(1), K = vectors.size(0);
   const Amnesia<T> am = amnesia_of<T>(h);
@@ -542,10 +717,12 @@ void ccipca_loop_impl(const at::Tensor& x, at::Tensor& mean, at::Tensor& vectors
   int64_t* cnt = counts.data_ptr<int64_t>();
   int64_t n = n_samples.item<int64_t>();
   const bool collect = out_proj.defined() && out_proj.numel() > 0;
+  Frame<T> fr(frame, frame_cov, frame_count, h.rayleigh_ritz);
   at::Tensor work = at::zeros({2, ld}, x.options());  // padding stays zero
   T* u = work.data_ptr<T>();
   T* r = u + ld;
-  std::vector<T> norms(K), proj(K), units(h.orthonormalize_every > 0 ? K * I : 0), coef(K);
+  std::vector<T> norms(K), proj(K), units(h.orthonormalize_every > 0 ? K * I : 0), coef(K),
+      coords(K), change(K * K);
   row_norms(V, K, ld, norms.data(), ld);
   for (int64_t t = 0; t < steps; ++t) {
     const T* sample = xs + t * I;
@@ -553,17 +730,19 @@ void ccipca_loop_impl(const at::Tensor& x, at::Tensor& mean, at::Tensor& vectors
     T rr, a;
     prepare_sample(sample, m, h.center, n, am, I, V, static_cast<const T*>(nullptr), u, r,
                    static_cast<T*>(nullptr), &rr, &a);
-    T* pj = collect ? proj.data() : nullptr;
+    T* pj = (collect || fr.framed) ? proj.data() : nullptr;
     ccipca_sample(V, ld, cnt, norms.data(), K, ld, u, r, rr, a, am, T(h.init_tolerance),
                   static_cast<const T*>(nullptr), static_cast<T*>(nullptr), pj);
     if (h.orthonormalize_every > 0 && n % h.orthonormalize_every == 0 &&
         *std::min_element(cnt, cnt + K) > 0) {
       orthonormalize_rows(V, K, I, ld, units.data(), coef.data());
-      row_norms(V, K, ld, norms.data(), ld);
-      if (collect) {
-        projections(V, ld, K, I, u, static_cast<const T*>(nullptr), proj.data(),
-                    static_cast<T*>(nullptr));
-      }
+      fr.reframe(V, ld, norms.data(), change.data());
+      projections(V, ld, K, I, u, static_cast<const T*>(nullptr), proj.data(),
+                  static_cast<T*>(nullptr));
+    }
+    if (fr.framed) {
+      for (int64_t j = 0; j < K; ++j) coords[j] = proj[j] / std::max(norms[j], T(kTiny));
+      fr.add(coords.data(), 1, am);
     }
     if (collect) {
       T* op = out_proj.data_ptr<T>() + t * K;
@@ -576,27 +755,199 @@ void ccipca_loop_impl(const at::Tensor& x, at::Tensor& mean, at::Tensor& vectors
   n_samples.fill_(n);
 }
 
-void ccipca_loop(const at::Tensor& x, at::Tensor mean, at::Tensor vectors, at::Tensor counts,
-                 at::Tensor n_samples, const std::vector<double>& hyper, at::Tensor out_proj,
-                 at::Tensor out_norms) {
-  for (const at::Tensor* t : {&x, static_cast<const at::Tensor*>(&mean),
-                              static_cast<const at::Tensor*>(&vectors),
-                              static_cast<const at::Tensor*>(&counts)}) {
-    check_cpu_contiguous(*t, "state");
-  }
+void ccipca_loop(const at::Tensor& x, std::vector<at::Tensor> state,
+                 const std::vector<double>& hyper, at::Tensor out_proj, at::Tensor out_norms) {
+  TORCH_CHECK(state.size() == 7, "torch_incsfa native: expected 7 CCIPCA state tensors");
+  check_cpu_contiguous(x, "x");
+  for (auto& t : state) check_cpu_contiguous(t, "state");
   const Hyper h = parse_hyper(hyper);
   AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "ccipca_loop", [&] {
-    ccipca_loop_impl<scalar_t>(x, mean, vectors, counts, n_samples, h, out_proj, out_norms);
+    ccipca_loop_impl<scalar_t>(x, state[0], state[1], state[2], state[3], state[4], state[5],
+                               state[6], h, out_proj, out_norms);
   });
 }
 
 // ------------------------------------------------------------------------------------
 // IncSFA layer: the loop of IncSFA._learn / _learn_derivative for one stream.
 // ------------------------------------------------------------------------------------
+// ccipca_batch_update for the one-component derivative CCIPCA (dimension K, m samples).
+template <typename T>
+void derivative_batch(T* v, int64_t* count, int64_t K, const T* dz, int64_t m,
+                      const Amnesia<T>& am, T init_tolerance) {
+  const T tiny = T(kTiny);
+  if (*count > 0) {
+    T w_old, w_new;
+    amnesic_weights(T(*count + 1), am, &w_old, &w_new);
+    const T norm = std::max(std::sqrt(dot(v, v, K)), tiny);
+    std::vector<T> coef(m);
+    for (int64_t b = 0; b < m; ++b) coef[b] = w_new * dot(dz + b * K, v, K) / norm;
+    for (int64_t k = 0; k < K; ++k) {
+      T acc = T(0);
+      for (int64_t b = 0; b < m; ++b) acc += coef[b] * dz[b * K + k];
+      v[k] = w_old * v[k] + acc / T(m);
+    }
+    *count += 1;
+    return;
+  }
+  for (int64_t b = 0; b < m; ++b) {
+    const T rr = dot(dz + b * K, dz + b * K, K);
+    if (rr > init_tolerance * init_tolerance * rr) {
+      std::copy(dz + b * K, dz + (b + 1) * K, v);
+      *count += 1;
+      return;
+    }
+  }
+}
+
+// cimca_batch_update in place on W (J, K) with the batch covariance of dz (m, K).
+template <typename T>
+void cimca_batch(T* W, int64_t J, int64_t K, const T* dz, int64_t m, const T* lr, T gamma,
+                 std::vector<T>& work) {
+  work.resize(size_t(J * K + J * m));
+  T* fresh = work.data();       // (J, K) C w_i, then the updated rows
+  T* proj = fresh + J * K;      // (J, m) w_i . dz_b
+  for (int64_t i = 0; i < J; ++i) {
+    for (int64_t b = 0; b < m; ++b) proj[i * m + b] = dot(W + i * K, dz + b * K, K);
+    for (int64_t k = 0; k < K; ++k) {
+      T acc = T(0);
+      for (int64_t b = 0; b < m; ++b) acc += proj[i * m + b] * dz[b * K + k];
+      fresh[i * K + k] = acc / T(m);
+    }
+  }
+  cimca_rows(W, J, K, lr, gamma, fresh);
+}
+
+// Frobenius norm of the batch covariance (1/m) dz^T dz (>= its largest eigenvalue),
+// via the smaller of the two Gram matrices (both have the same Frobenius norm).
+template <typename T>
+T covariance_norm(T* dz, int64_t m, int64_t K, std::vector<T>& scratch) {
+  const int64_t n = std::min(m, K);
+  scratch.resize(size_t(n * n));
+  at::Tensor gram = wrap(scratch.data(), n, n);
+  at::Tensor d = wrap(dz, m, K);
+  BlasThreads threads(double(n) * n * std::max(m, K));
+  if (m <= K) {
+    at::mm_out(gram, d, d.t());
+  } else {
+    at::mm_out(gram, d.t(), d);
+  }
+  return std::sqrt(sumsq(scratch.data(), n * n)) / T(m);
+}
+
 struct IncSFAState {
   at::Tensor mean, vectors, counts, n_samples;                // whitening CCIPCA
+  at::Tensor frame, frame_covariance, frame_count;            // its subspace statistics
   at::Tensor d_vectors, d_counts, d_n_samples;                // derivative_pca (1 comp.)
   at::Tensor weights, previous, has_previous, slowness, n_derivatives;
+  at::Tensor derivative_covariance, derivative_count;         // rule 'eigen'
+};
+
+// IncSFA._native_state, in its order.
+IncSFAState incsfa_state(const std::vector<at::Tensor>& t) {
+  TORCH_CHECK(t.size() == 17, "torch_incsfa native: expected 17 IncSFA state tensors");
+  for (const auto& tensor : t) check_cpu_contiguous(tensor, "state");
+  return IncSFAState{t[0],  t[1],  t[2],  t[3],  t[4],  t[5],  t[6],  t[7], t[8],
+                     t[9],  t[10], t[11], t[12], t[13], t[14], t[15], t[16]};
+}
+
+// The slow-feature part of one time step, shared by the single-stream and the
+// parallel-stream loops (IncSFA._learn_derivatives): dz (m, K) the whitened
+// derivatives, coords (m, K) their frame coordinates F d.
+template <typename T>
+struct SlowFeatures {
+  const Hyper& h;
+  const Amnesia<T>& am;
+  int64_t K, J;
+  T* W;
+  T* slow;
+  T* dv;
+  int64_t* dcnt;
+  T* dcov;
+  int64_t* dcov_count;
+  const T* lr0;
+  int64_t dn, nder;
+  T dnorm;
+  std::vector<T> lr, scratch, work, gwork;
+
+  SlowFeatures(IncSFAState& s, const Hyper& hyper, const Amnesia<T>& a, const at::Tensor& base_lr)
+      : h(hyper), am(a), K(s.vectors.size(0)), J(s.weights.size(0)),
+        W(s.weights.data_ptr<T>()), slow(s.slowness.data_ptr<T>()),
+        dv(s.d_vectors.data_ptr<T>()), dcnt(s.d_counts.data_ptr<int64_t>()),
+        dcov(s.derivative_covariance.data_ptr<T>()),
+        dcov_count(s.derivative_count.data_ptr<int64_t>()), lr0(base_lr.data_ptr<T>()),
+        dn(s.d_n_samples.item<int64_t>()), nder(s.n_derivatives.item<int64_t>()),
+        lr(size_t(J)), scratch(size_t(J * K + J)) {
+    dnorm = std::sqrt(dot(dv, dv, K));
+  }
+
+  void store(IncSFAState& s) const {
+    s.d_n_samples.fill_(dn);
+    s.n_derivatives.fill_(nder);
+  }
+
+  // rule 'cimca': the gamma estimator and one CIMCA step (per-sample rule for m = 1,
+  // batch-mean rule otherwise), as IncSFA._cimca_step.
+  void cimca_step(T* dz, int64_t m, int64_t n, T tol) {
+    T dz_sq = T(0);
+    if (m == 1) {
+      dz_sq = dot(dz, dz, K);  // |dz|^2: also the rate cap's
+      std::vector<T> dr(dz, dz + K);
+      ccipca_sample(dv, K, dcnt, &dnorm, int64_t(1), K, dz, dr.data(), dz_sq, dot(dz, dv, K),
+                    am, tol, static_cast<const T*>(nullptr), static_cast<T*>(nullptr),
+                    static_cast<T*>(nullptr));
+    } else {
+      derivative_batch(dv, dcnt, K, dz, m, am, tol);
+    }
+    dnorm = std::sqrt(dot(dv, dv, K));  // gamma uses it: no closed-form drift here
+    dn += 1;
+    if (n <= h.mca_start) return;
+    const T gamma = h.gamma > 0 ? T(h.gamma) : T(h.gamma_margin) * dnorm;
+    const T size = m == 1 ? dz_sq : covariance_norm(dz, m, K, gwork);
+    const T cap = T(1) / (T(1) + size + gamma);
+    for (int64_t i = 0; i < J; ++i) {
+      T rate = lr0[i];
+      if (h.lr_half_life > 0) rate = rate / (T(1) + T(nder) / T(h.lr_half_life));
+      lr[i] = std::min(rate, cap);
+    }
+    if (m == 1) {
+      cimca(W, J, K, dz, lr.data(), gamma, scratch.data());
+    } else {
+      cimca_batch(W, J, K, dz, m, lr.data(), gamma, work);
+    }
+  }
+
+  void learn(T* dz, const T* coords, int64_t m, int64_t n, bool framed, T tol) {
+    if (h.eigen) {
+      if (framed) {
+        T w_old, w_new;
+        amnesic_weights(T(*dcov_count + 1), am, &w_old, &w_new);
+        accumulate_outer(dcov, K, coords, m, w_old, w_new);
+        *dcov_count += 1;
+      }
+    } else {
+      cimca_step(dz, m, n, tol);
+      T w_old, w_new;
+      amnesic_weights(T(nder + 1), am, &w_old, &w_new);
+      for (int64_t i = 0; i < J; ++i) {
+        T speed = T(0);
+        for (int64_t q = 0; q < m; ++q) {
+          const T response = dot(W + i * K, dz + q * K, K);
+          speed += response * response;
+        }
+        slow[i] = slow[i] * w_old + w_new * (speed / T(m));
+      }
+    }
+    nder += 1;
+  }
+
+  // IncSFA._follow_frame and IncSFA._solve_at, after a re-orthonormalisation.
+  void follow(bool has_change, const T* change) {
+    if (h.eigen && has_change) carry_in_place(dcov, K, change);
+  }
+  void solve_at(int64_t n, int64_t frame_count, const T* C, const T* norms) {
+    if (!h.eigen || n <= h.mca_start || frame_count < K || *dcov_count < K) return;
+    solve_slow(C, dcov, K, J, h.eps, norms, W, slow);
+  }
 };
 
 template <typename T>
@@ -616,26 +967,21 @@ void incsfa_loop_impl(const at::Tensor& x, const at::Tensor& is_init, IncSFAStat
   T* V = rows.data;
   const int64_t ld = rows.ld;
   int64_t* cnt = s.counts.data_ptr<int64_t>();
-  T* dv = s.d_vectors.data_ptr<T>();
-  int64_t* dcnt = s.d_counts.data_ptr<int64_t>();
   T* W = s.weights.data_ptr<T>();
   T* prev = s.previous.data_ptr<T>();
-  T* slow = s.slowness.data_ptr<T>();
-  const T* lr0 = base_lr.data_ptr<T>();
   int64_t n = s.n_samples.item<int64_t>();
-  int64_t dn = s.d_n_samples.item<int64_t>();
-  int64_t nder = s.n_derivatives.item<int64_t>();
   bool has_previous = s.has_previous.item<bool>();
   const bool collect = out.defined() && out.numel() > 0;
   const int64_t out_stride = collect ? out.stride(0) : 0;
+  Frame<T> fr(s.frame, s.frame_covariance, s.frame_count, h.rayleigh_ritz);
+  SlowFeatures<T> sf(s, h, am, base_lr);
 
   at::Tensor work = at::zeros({3, ld}, x.options());  // padding stays zero
   T* u = work.data_ptr<T>();
   T* r = u + ld;
   T* d = r + ld;
-  std::vector<T> norms(K), proj(K), dproj(K), scale(K), dz(K), dr(K), lr(J),
-      scratch(J * K + J), units(h.orthonormalize_every > 0 ? K * I : 0), coef(K);
-  T dnorm = std::sqrt(dot(dv, dv, K));
+  std::vector<T> norms(K), proj(K), dproj(K), scale(K), dz(K), coords(K), dcoords(K),
+      change(K * K), units(h.orthonormalize_every > 0 ? K * I : 0), coef(K);
   row_norms(V, K, ld, norms.data(), ld);
   for (int64_t t = 0; t < steps; ++t) {
     const T* sample = xs + t * x_stride;
@@ -644,49 +990,34 @@ void incsfa_loop_impl(const at::Tensor& x, const at::Tensor& is_init, IncSFAStat
     T* dptr = learns ? d : nullptr;
     T rr, a;
     prepare_sample(sample, m, h.center, n, am, I, V, prev, u, r, dptr, &rr, &a);
-    T* pj = collect ? proj.data() : nullptr;
+    T* pj = (collect || fr.framed) ? proj.data() : nullptr;
     ccipca_sample(V, ld, cnt, norms.data(), K, ld, u, r, rr, a, am, tol, dptr, dproj.data(),
                   pj);
+    bool reframed = false, has_change = false;
     if (h.orthonormalize_every > 0 && n % h.orthonormalize_every == 0 &&
         *std::min_element(cnt, cnt + K) > 0) {
       orthonormalize_rows(V, K, I, ld, units.data(), coef.data());
-      row_norms(V, K, ld, norms.data(), ld);
-      projections(V, ld, K, I, u, dptr, pj, dproj.data());
+      has_change = fr.reframe(V, ld, norms.data(), change.data());
+      reframed = true;
+      projections(V, ld, K, I, u, dptr, proj.data(), dproj.data());
+      sf.follow(has_change, change.data());
+    }
+    if (fr.framed) {  // CCIPCA._finish_step: the sample in the frame's coordinates
+      for (int64_t j = 0; j < K; ++j) coords[j] = proj[j] / std::max(norms[j], tiny);
+      fr.add(coords.data(), 1, am);
     }
     // CCIPCA.whitening_scale: S u = scale * (V u) without forming S.
     for (int64_t j = 0; j < K; ++j) {
       scale[j] = T(1) / (std::max(norms[j], tiny) * std::sqrt(std::max(norms[j], eps)));
     }
     if (learns) {
-      for (int64_t j = 0; j < K; ++j) dz[j] = scale[j] * dproj[j];
-      // derivative_pca: one uncentred component on dz (its running mean stays zero).
-      std::copy(dz.begin(), dz.end(), dr.begin());
-      const T dz_sq = dot(dz.data(), dz.data(), K);  // |dz|^2: also the rate cap's
-      ccipca_sample(dv, K, dcnt, &dnorm, int64_t(1), K, dz.data(), dr.data(), dz_sq,
-                    dot(dz.data(), dv, K), am, tol,
-                    static_cast<const T*>(nullptr), static_cast<T*>(nullptr),
-                    static_cast<T*>(nullptr));
-      dnorm = std::sqrt(dot(dv, dv, K));  // gamma uses it: no closed-form drift here
-      dn += 1;
-      if (n > h.mca_start) {
-        const T gamma = h.gamma > 0 ? T(h.gamma) : T(h.gamma_margin) * dnorm;
-        // The rate cap of IncSFA._learn_derivative: eta (|dz|^2 + gamma) < 1.
-        const T cap = T(1) / (T(1) + dz_sq + gamma);
-        for (int64_t i = 0; i < J; ++i) {
-          T rate = lr0[i];
-          if (h.lr_half_life > 0) rate = rate / (T(1) + T(nder) / T(h.lr_half_life));
-          lr[i] = std::min(rate, cap);
-        }
-        cimca(W, J, K, dz.data(), lr.data(), gamma, scratch.data());
+      for (int64_t j = 0; j < K; ++j) {
+        dz[j] = scale[j] * dproj[j];
+        dcoords[j] = dproj[j] / std::max(norms[j], tiny);
       }
-      T w_old, w_new;
-      amnesic_weights(T(nder + 1), am, &w_old, &w_new);
-      for (int64_t i = 0; i < J; ++i) {
-        const T response = dot(W + i * K, dz.data(), K);
-        slow[i] = slow[i] * w_old + w_new * (response * response);
-      }
-      nder += 1;
+      sf.learn(dz.data(), dcoords.data(), 1, n, fr.framed, tol);
     }
+    if (reframed) sf.solve_at(n, *fr.count, fr.covariance, norms.data());
     std::copy(sample, sample + I, prev);
     has_previous = true;
     if (collect) {
@@ -700,18 +1031,14 @@ void incsfa_loop_impl(const at::Tensor& x, const at::Tensor& is_init, IncSFAStat
   }
   rows.store(s.vectors.data_ptr<T>(), K, I);
   s.n_samples.fill_(n);
-  s.d_n_samples.fill_(dn);
-  s.n_derivatives.fill_(nder);
+  sf.store(s);
   s.has_previous.fill_(has_previous);
 }
 
 void incsfa_loop(const at::Tensor& x, const at::Tensor& is_init, std::vector<at::Tensor> state,
                  const at::Tensor& base_lr, const std::vector<double>& hyper, at::Tensor out) {
-  TORCH_CHECK(state.size() == 12, "torch_incsfa native: expected 12 state tensors");
-  for (auto& t : state) check_cpu_contiguous(t, "state");
+  IncSFAState s = incsfa_state(state);
   check_cpu_contiguous(x, "x");
-  IncSFAState s{state[0], state[1], state[2], state[3], state[4], state[5],
-                state[6], state[7], state[8], state[9], state[10], state[11]};
   const Hyper h = parse_hyper(hyper);
   AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "incsfa_loop", [&] {
     incsfa_loop_impl<scalar_t>(x, is_init, s, base_lr, h, out);
@@ -734,16 +1061,12 @@ void incsfa_fields_loop(const at::Tensor& x, const at::Tensor& is_init,
               "torch_incsfa native: one state and one rate vector per field");
   const bool collect = out.defined() && out.numel() > 0;
   if (collect) check_cpu_contiguous(out, "out");
-  for (const auto& state : states) {
-    TORCH_CHECK(state.size() == 12, "torch_incsfa native: expected 12 state tensors");
-    for (const auto& t : state) check_cpu_contiguous(t, "state");
-  }
+  std::vector<IncSFAState> field_states;
+  for (const auto& state : states) field_states.push_back(incsfa_state(state));
   const Hyper h = parse_hyper(hyper);
   at::parallel_for(0, fields, 1, [&](int64_t begin, int64_t end) {
     for (int64_t f = begin; f < end; ++f) {
-      const auto& st = states[size_t(f)];
-      IncSFAState s{st[0], st[1], st[2], st[3], st[4],  st[5],
-                    st[6], st[7], st[8], st[9], st[10], st[11]};
+      IncSFAState& s = field_states[size_t(f)];
       at::Tensor field_out = collect ? out.select(1, f) : out;
       AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "incsfa_fields_loop", [&] {
         incsfa_loop_impl<scalar_t>(x.select(1, f), is_init, s, base_lrs[size_t(f)], h,
@@ -911,70 +1234,6 @@ void ccipca_batch_gram(const T* G, const T* PQ, int64_t K, int64_t B, int64_t* c
   }
 }
 
-// ccipca_batch_update for the one-component derivative CCIPCA (dimension K, m samples).
-template <typename T>
-void derivative_batch(T* v, int64_t* count, int64_t K, const T* dz, int64_t m,
-                      const Amnesia<T>& am, T init_tolerance) {
-  const T tiny = T(kTiny);
-  if (*count > 0) {
-    T w_old, w_new;
-    amnesic_weights(T(*count + 1), am, &w_old, &w_new);
-    const T norm = std::max(std::sqrt(dot(v, v, K)), tiny);
-    std::vector<T> coef(m);
-    for (int64_t b = 0; b < m; ++b) coef[b] = w_new * dot(dz + b * K, v, K) / norm;
-    for (int64_t k = 0; k < K; ++k) {
-      T acc = T(0);
-      for (int64_t b = 0; b < m; ++b) acc += coef[b] * dz[b * K + k];
-      v[k] = w_old * v[k] + acc / T(m);
-    }
-    *count += 1;
-    return;
-  }
-  for (int64_t b = 0; b < m; ++b) {
-    const T rr = dot(dz + b * K, dz + b * K, K);
-    if (rr > init_tolerance * init_tolerance * rr) {
-      std::copy(dz + b * K, dz + (b + 1) * K, v);
-      *count += 1;
-      return;
-    }
-  }
-}
-
-// cimca_batch_update in place on W (J, K) with the batch covariance of dz (m, K).
-template <typename T>
-void cimca_batch(T* W, int64_t J, int64_t K, const T* dz, int64_t m, const T* lr, T gamma,
-                 std::vector<T>& work) {
-  work.resize(size_t(J * K + J * m));
-  T* fresh = work.data();       // (J, K) C w_i, then the updated rows
-  T* proj = fresh + J * K;      // (J, m) w_i . dz_b
-  for (int64_t i = 0; i < J; ++i) {
-    for (int64_t b = 0; b < m; ++b) proj[i * m + b] = dot(W + i * K, dz + b * K, K);
-    for (int64_t k = 0; k < K; ++k) {
-      T acc = T(0);
-      for (int64_t b = 0; b < m; ++b) acc += proj[i * m + b] * dz[b * K + k];
-      fresh[i * K + k] = acc / T(m);
-    }
-  }
-  cimca_rows(W, J, K, lr, gamma, fresh);
-}
-
-// Frobenius norm of the batch covariance (1/m) dz^T dz (>= its largest eigenvalue),
-// via the smaller of the two Gram matrices (both have the same Frobenius norm).
-template <typename T>
-T covariance_norm(T* dz, int64_t m, int64_t K, std::vector<T>& scratch) {
-  const int64_t n = std::min(m, K);
-  scratch.resize(size_t(n * n));
-  at::Tensor gram = wrap(scratch.data(), n, n);
-  at::Tensor d = wrap(dz, m, K);
-  BlasThreads threads(double(n) * n * std::max(m, K));
-  if (m <= K) {
-    at::mm_out(gram, d, d.t());
-  } else {
-    at::mm_out(gram, d.t(), d);
-  }
-  return std::sqrt(sumsq(scratch.data(), n * n)) / T(m);
-}
-
 template <typename T>
 void incsfa_streams_impl(const at::Tensor& x, const at::Tensor& is_init, IncSFAState& s,
                          const at::Tensor& base_lr, const Hyper& h, at::Tensor& out) {
@@ -987,17 +1246,13 @@ void incsfa_streams_impl(const at::Tensor& x, const at::Tensor& is_init, IncSFAS
                                                                  : nullptr;
   T* m = s.mean.data_ptr<T>();
   int64_t* cnt = s.counts.data_ptr<int64_t>();
-  T* dv = s.d_vectors.data_ptr<T>();
-  int64_t* dcnt = s.d_counts.data_ptr<int64_t>();
   T* W = s.weights.data_ptr<T>();
   T* prev = s.previous.data_ptr<T>();
   bool* has_prev = s.has_previous.data_ptr<bool>();
-  T* slow = s.slowness.data_ptr<T>();
-  const T* lr0 = base_lr.data_ptr<T>();
   int64_t n = s.n_samples.item<int64_t>();
-  int64_t dn = s.d_n_samples.item<int64_t>();
-  int64_t nder = s.n_derivatives.item<int64_t>();
   const bool collect = out.defined() && out.numel() > 0;
+  Frame<T> fr(s.frame, s.frame_covariance, s.frame_count, h.rayleigh_ritz);
+  SlowFeatures<T> sf(s, h, am, base_lr);
 
   // Two (K + B, I) workspaces [V; U], swapped every step: V' of one step is written
   // into the other's first K rows, whose next B rows hold the differences D meanwhile.
@@ -1006,8 +1261,9 @@ void incsfa_streams_impl(const at::Tensor& x, const at::Tensor& is_init, IncSFAS
   // alignment, and a stream cut into calls must give the same bits).
   const int64_t ld = (I + 15) / 16 * 16;
   at::Tensor zbuf = at::zeros({2 * C, ld}, x.options());
-  std::vector<T> r(size_t(B * I)), xbar(I), norms(K), scale(K), dz(size_t(B * K)), lr(J),
-      units(h.orthonormalize_every > 0 ? K * I : 0), coef(K), work, dproj(size_t(B * K));
+  std::vector<T> r(size_t(B * I)), xbar(I), norms(K), scale(K), dz(size_t(B * K)),
+      units(h.orthonormalize_every > 0 ? K * I : 0), coef(K), dproj(size_t(B * K)),
+      coords(size_t(B * K)), dcoords(size_t(B * K)), change(size_t(K * K));
   std::vector<T> G(K * K), PQ(size_t(B * C)), M(size_t(K * C)), proj(size_t(B * K)), gwork;
   std::vector<int64_t> learners;
   T* Zc = zbuf.data_ptr<T>();
@@ -1078,9 +1334,13 @@ void incsfa_streams_impl(const at::Tensor& x, const at::Tensor& is_init, IncSFAS
       for (int64_t b = 0; b < B; ++b) std::copy(U + b * ld, U + b * ld + I, r.data() + b * I);
       ccipca_batch_explicit(Zo, ld, cnt, K, I, r.data(), B, am, tol);
     }
+    bool reframed = false;
     if (h.orthonormalize_every > 0 && n % h.orthonormalize_every == 0 &&
         *std::min_element(cnt, cnt + K) > 0) {
       orthonormalize_rows(Zo, K, I, ld, units.data(), coef.data());
+      const bool has_change = fr.reframe(Zo, ld, norms.data(), change.data());
+      sf.follow(has_change, change.data());
+      reframed = true;
       outputs_from_gram = false;
     }
     products(Zo, K, Zo, K, G.data());  // G' for the next step; its diagonal: the norms
@@ -1093,7 +1353,7 @@ void incsfa_streams_impl(const at::Tensor& x, const at::Tensor& is_init, IncSFAS
       BlasThreads threads(double(mcount) * K * I);
       at::mm_out(dst, wrap(D, mcount, I, ld), wrap(Zo, K, I, ld).t());  // D V'^T
     }
-    if (collect) {
+    if (collect || fr.framed) {
       if (outputs_from_gram) {
         // U V'^T = [P | Q] M^T, no pass over I.
         at::Tensor dst = wrap(proj.data(), B, K);
@@ -1103,34 +1363,24 @@ void incsfa_streams_impl(const at::Tensor& x, const at::Tensor& is_init, IncSFAS
         products(U, B, Zo, K, proj.data());
       }
     }
+    if (fr.framed) {  // CCIPCA._finish_step: the B samples in the frame's coordinates
+      for (int64_t b = 0; b < B; ++b) {
+        for (int64_t j = 0; j < K; ++j) {
+          coords[b * K + j] = proj[b * K + j] / std::max(norms[j], tiny);
+        }
+      }
+      fr.add(coords.data(), B, am);
+    }
     if (mcount > 0) {
       for (int64_t q = 0; q < mcount; ++q) {
-        for (int64_t j = 0; j < K; ++j) dz[q * K + j] = scale[j] * dproj[q * K + j];
-      }
-      derivative_batch(dv, dcnt, K, dz.data(), mcount, am, tol);
-      dn += 1;
-      if (n > h.mca_start) {
-        const T gamma = h.gamma > 0 ? T(h.gamma) : T(h.gamma_margin) * std::sqrt(dot(dv, dv, K));
-        const T cap = T(1) / (T(1) + covariance_norm(dz.data(), mcount, K, gwork) + gamma);
-        for (int64_t i = 0; i < J; ++i) {
-          T rate = lr0[i];
-          if (h.lr_half_life > 0) rate = rate / (T(1) + T(nder) / T(h.lr_half_life));
-          lr[i] = std::min(rate, cap);
+        for (int64_t j = 0; j < K; ++j) {
+          dz[q * K + j] = scale[j] * dproj[q * K + j];
+          dcoords[q * K + j] = dproj[q * K + j] / std::max(norms[j], tiny);
         }
-        cimca_batch(W, J, K, dz.data(), mcount, lr.data(), gamma, work);
       }
-      T w_old, w_new;
-      amnesic_weights(T(nder + 1), am, &w_old, &w_new);
-      for (int64_t i = 0; i < J; ++i) {
-        T speed = T(0);
-        for (int64_t q = 0; q < mcount; ++q) {
-          const T response = dot(W + i * K, dz.data() + q * K, K);
-          speed += response * response;
-        }
-        slow[i] = slow[i] * w_old + w_new * (speed / T(mcount));
-      }
-      nder += 1;
+      sf.learn(dz.data(), dcoords.data(), mcount, n, fr.framed, tol);
     }
+    if (reframed) sf.solve_at(n, *fr.count, fr.covariance, norms.data());
     if (collect) {
       T* y = out.data_ptr<T>();
       for (int64_t b = 0; b < B; ++b) {
@@ -1147,19 +1397,15 @@ void incsfa_streams_impl(const at::Tensor& x, const at::Tensor& is_init, IncSFAS
   T* V = s.vectors.data_ptr<T>();
   for (int64_t j = 0; j < K; ++j) std::copy(Zc + j * ld, Zc + j * ld + I, V + j * I);
   s.n_samples.fill_(n);
-  s.d_n_samples.fill_(dn);
-  s.n_derivatives.fill_(nder);
+  sf.store(s);
 }
 
 void incsfa_streams_loop(const at::Tensor& x, const at::Tensor& is_init,
                          std::vector<at::Tensor> state, const at::Tensor& base_lr,
                          const std::vector<double>& hyper, at::Tensor out) {
-  TORCH_CHECK(state.size() == 12, "torch_incsfa native: expected 12 state tensors");
   TORCH_CHECK(x.dim() == 3, "torch_incsfa native: expected (B, T, I) input");
-  for (auto& t : state) check_cpu_contiguous(t, "state");
+  IncSFAState s = incsfa_state(state);
   check_cpu_contiguous(x, "x");
-  IncSFAState s{state[0], state[1], state[2], state[3], state[4], state[5],
-                state[6], state[7], state[8], state[9], state[10], state[11]};
   const Hyper h = parse_hyper(hyper);
   AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "incsfa_streams_loop", [&] {
     incsfa_streams_impl<scalar_t>(x, is_init, s, base_lr, h, out);

@@ -1,0 +1,103 @@
+"""The K x K subspace statistics (torch_incsfa.subspace) against direct computations."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from torch_incsfa.subspace import accumulate, carry, frame_change, ritz, slow_directions
+
+
+def _orthonormal_rows(k: int, n: int, g: torch.Generator) -> torch.Tensor:
+    return torch.linalg.qr(torch.randn(n, k, generator=g, dtype=torch.float64))[0].T
+
+
+def test_carry_equals_recomputing_in_the_new_frame() -> None:
+    # Two frames of the same 4-d subspace of R^12: the covariance of the samples'
+    # coordinates, carried from one to the other, is exactly the covariance computed
+    # in the other frame.
+    g = torch.Generator().manual_seed(0)
+    frame = _orthonormal_rows(4, 12, g)  # (4, 12)
+    rotation = torch.linalg.qr(torch.randn(4, 4, generator=g, dtype=torch.float64))[0]
+    new_frame = rotation @ frame
+    samples = torch.randn(500, 4, generator=g, dtype=torch.float64) @ frame  # in the span
+    old = samples @ frame.T  # (500, 4) coordinates
+    new = samples @ new_frame.T
+    carried = carry(old.T @ old / 500, frame_change(new_frame, frame))
+    torch.testing.assert_close(carried, new.T @ new / 500, rtol=1e-12, atol=1e-12)
+
+
+def test_carry_drops_what_leaves_the_subspace() -> None:
+    g = torch.Generator().manual_seed(1)
+    basis = _orthonormal_rows(3, 10, g)
+    frame, new_frame = basis[:2], basis[1:]  # share one direction
+    change = frame_change(new_frame, frame)  # (2, 2)
+    torch.testing.assert_close(change, torch.tensor([[0.0, 1.0], [0.0, 0.0]], dtype=torch.float64))
+    statistic = torch.tensor([[4.0, 1.0], [1.0, 9.0]], dtype=torch.float64)
+    carried = carry(statistic, change)
+    # Only the shared direction's variance survives, in the new frame's first slot.
+    torch.testing.assert_close(carried, torch.tensor([[9.0, 0.0], [0.0, 0.0]], dtype=torch.float64))
+
+
+def test_accumulate_is_the_running_average() -> None:
+    g = torch.Generator().manual_seed(2)
+    batches = torch.randn(50, 3, 5, generator=g, dtype=torch.float64)  # 50 steps of B = 3
+    statistic = torch.zeros(5, 5, dtype=torch.float64)
+    for n, batch in enumerate(batches, start=1):
+        statistic = accumulate(statistic, batch, 1 - 1 / n, 1 / n)
+    flat = batches.reshape(-1, 5)
+    torch.testing.assert_close(statistic, flat.T @ flat / len(flat), rtol=1e-12, atol=1e-12)
+
+
+def test_ritz_is_the_sorted_eigendecomposition() -> None:
+    g = torch.Generator().manual_seed(3)
+    a = torch.randn(6, 6, generator=g, dtype=torch.float64)
+    covariance = a @ a.T
+    values, rotation = ritz(covariance)
+    assert (values[:-1] >= values[1:]).all()
+    torch.testing.assert_close(rotation @ rotation.T, torch.eye(6, dtype=torch.float64))
+    torch.testing.assert_close(rotation @ covariance @ rotation.T, torch.diag(values))
+    np.testing.assert_allclose(
+        values.numpy(), np.sort(np.linalg.eigvalsh(covariance.numpy()))[::-1]
+    )
+
+
+@pytest.mark.parametrize("n_out", [1, 3, 6])
+def test_slow_directions_solve_the_generalised_eigenproblem(n_out) -> None:
+    g = torch.Generator().manual_seed(4)
+    a = torch.randn(6, 6, generator=g, dtype=torch.float64)
+    b = torch.randn(6, 6, generator=g, dtype=torch.float64)
+    covariance, derivative = a @ a.T + 0.1 * torch.eye(6, dtype=torch.float64), b @ b.T
+    solved = slow_directions(covariance, derivative, n_out, eps=0.0)
+    assert solved is not None
+    directions, slowness = solved  # (6, J), (J,)
+    # Unit variance, uncorrelated, and D-diagonal with the J smallest generalised
+    # eigenvalues (numpy: the eigenvalues of C^-1 D).
+    gram = directions.T @ covariance @ directions
+    torch.testing.assert_close(gram, torch.eye(n_out, dtype=torch.float64), rtol=0, atol=1e-10)
+    torch.testing.assert_close(
+        directions.T @ derivative @ directions, torch.diag(slowness), rtol=0, atol=1e-10
+    )
+    expected = np.sort(
+        np.linalg.eigvals(np.linalg.solve(covariance.numpy(), derivative.numpy())).real
+    )
+    np.testing.assert_allclose(slowness.numpy(), expected[:n_out], rtol=1e-9)
+
+
+def test_slow_directions_keep_the_reference_signs() -> None:
+    g = torch.Generator().manual_seed(5)
+    a = torch.randn(5, 5, generator=g, dtype=torch.float64)
+    b = torch.randn(5, 5, generator=g, dtype=torch.float64)
+    covariance, derivative = a @ a.T + torch.eye(5, dtype=torch.float64), b @ b.T
+    first, _ = slow_directions(covariance, derivative, 3, eps=0.0)
+    flipped = first * torch.tensor([1.0, -1.0, -1.0], dtype=torch.float64)
+    again, _ = slow_directions(covariance, derivative, 3, eps=0.0, reference=flipped)
+    torch.testing.assert_close(again, flipped)
+
+
+def test_slow_directions_need_a_positive_definite_covariance() -> None:
+    singular = torch.zeros(4, 4, dtype=torch.float64)
+    assert slow_directions(singular, torch.eye(4, dtype=torch.float64), 2, eps=0.0) is None
+    # the eps ridge makes it solvable (directions of no variance get variance eps)
+    assert slow_directions(singular, torch.eye(4, dtype=torch.float64), 2, eps=1e-3) is not None

@@ -1,0 +1,130 @@
+"""Second-moment statistics inside CCIPCA's tracked subspace: the ``K x K`` side of the layers.
+
+CCIPCA finds the principal subspace quickly, but where eigenvalues are close (the
+one-hot-like codes of a sprite moving on a grid have a nearly flat spectrum) its
+vectors have no preferred orientation inside that subspace: they keep rotating, and
+their norms, the eigenvalue estimates, are noisy. Whitening with them gives a signal
+that is not white, and the slow features inherit the error.
+
+So the layers also keep ``K x K`` running averages of the projections of the data on
+an orthonormal *frame* :math:`F` of the tracked subspace: the covariance of the centred
+input :math:`E[(F u)(F u)^\\top]` (CCIPCA) and of the temporal differences
+:math:`E[(F \\dot x)(F \\dot x)^\\top]` (IncSFA). Between re-orthonormalisations each
+sample is projected on the current unit vectors of CCIPCA (which move by ``O(1/n)`` per
+sample); at each re-orthonormalisation the frame moves to the new orthonormal basis
+:math:`Q` and every statistic is carried into it,
+
+.. math::
+
+    S \\leftarrow T S T^\\top, \\qquad T = Q F^\\top, \\qquad F \\leftarrow Q,
+
+so a statistic always holds consistent coordinates, however far the vectors have
+rotated since the stream began. What these statistics give exactly, within the
+subspace, is what CCIPCA's vectors give only approximately: the covariance (a
+Rayleigh-Ritz step, :func:`ritz`) and the slow directions (:func:`slow_directions`, a
+generalised eigenproblem). Everything here is ``O(K^2)`` or ``O(K^3)``; the only
+``O(I K^2)`` product, :func:`frame_change`, runs once per re-orthonormalisation, so per
+sample the cost stays ``O(I K)`` amortised.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+
+def frame_change(new_frame: Tensor, frame: Tensor) -> Tensor:
+    """``(K, K)`` map :math:`T = Q F^\\top` from coordinates in ``frame`` to coordinates in
+    ``new_frame`` (both ``(K, I)`` with orthonormal rows): for a vector in the span of
+    ``frame``, ``new_frame @ x == T @ (frame @ x)``. Whatever of ``frame``'s span lies
+    outside the new one is dropped."""
+    return new_frame @ frame.T  # (K, I) @ (I, K) -> (K, K)
+
+
+def carry(statistic: Tensor, change: Tensor) -> Tensor:
+    """A second moment expressed in the old frame, expressed in the new one:
+    :math:`T S T^\\top`."""
+    return change @ statistic @ change.T  # (K, K) @ (K, K) @ (K, K)
+
+
+def accumulate(statistic: Tensor, projections: Tensor, w_old: Tensor, w_new: Tensor) -> Tensor:
+    """One step of a running second moment: ``w_old S + w_new mean_b(p_b p_b^T)``.
+
+    Args:
+        statistic: ``(K, K)`` the running average so far.
+        projections: ``(B, K)`` the projections of the ``B`` samples of one time step
+            (``B = 1`` for one stream).
+        w_old, w_new: the (amnesic) weights of this step.
+    """
+    outer = projections.T @ projections / projections.shape[0]  # (K, B) @ (B, K) -> (K, K)
+    return w_old * statistic + w_new * outer
+
+
+def ritz(covariance: Tensor) -> tuple[Tensor, Tensor]:
+    """Rayleigh-Ritz inside the subspace: the eigendecomposition of the frame covariance.
+
+    Args:
+        covariance: ``(K, K)`` covariance of the data's coordinates in a frame.
+
+    Returns:
+        ``(values, rotation)``: the Ritz values, largest first, ``(K,)``, and the
+        ``(K, K)`` orthogonal ``rotation`` whose rows are the Ritz vectors in frame
+        coordinates, so ``rotation @ frame`` are the Ritz vectors themselves and the
+        covariance in that rotated frame is ``diag(values)``. Computed in float64 and
+        returned in ``covariance``'s dtype.
+    """
+    symmetric = covariance.double()
+    values, vectors = torch.linalg.eigh((symmetric + symmetric.T) / 2)  # ascending
+    return values.flip(0).to(covariance.dtype), vectors.flip(1).T.to(covariance.dtype)
+
+
+def slow_directions(
+    covariance: Tensor,
+    derivative_covariance: Tensor,
+    n_out: int,
+    *,
+    eps: float,
+    reference: Tensor | None = None,
+) -> tuple[Tensor, Tensor] | None:
+    """Linear SFA inside the subspace: the generalised eigenproblem
+    :math:`\\dot C g = \\lambda C g`, smallest :math:`\\lambda` first.
+
+    With :math:`C` the frame covariance of the input and :math:`\\dot C` that of the
+    temporal differences, the slow feature :math:`y_i = g_i^\\top (F u)` has unit
+    variance (:math:`g_i^\\top C g_i = 1`) and slowness :math:`E[\\dot y_i^2] =
+    \\lambda_i`: batch SFA on the running statistics, restricted to the tracked
+    subspace. Solved as an ordinary symmetric eigenproblem after a Cholesky whitening
+    :math:`C + \\epsilon I = L L^\\top`, in float64.
+
+    Args:
+        covariance: ``(K, K)`` :math:`C`.
+        derivative_covariance: ``(K, K)`` :math:`\\dot C`.
+        n_out: number of slow directions ``J <= K``.
+        eps: ridge added to :math:`C` (the layers' eigenvalue floor): directions with
+            less variance than that are not amplified beyond it.
+        reference: optional ``(K, J)`` earlier directions in the same coordinates; each
+            new direction takes the sign that correlates positively with its reference
+            (the features keep their signs from one solve to the next).
+
+    Returns:
+        ``(directions, slowness)``: ``(K, J)`` columns :math:`g_i` and ``(J,)``
+        :math:`\\lambda_i`, in ``covariance``'s dtype; ``None`` if :math:`C + \\epsilon I` is
+        not positive definite (too few samples yet).
+    """
+    dtype = covariance.dtype
+    c = covariance.double()
+    c = (c + c.T) / 2 + eps * torch.eye(c.shape[0], dtype=torch.float64, device=c.device)
+    d = derivative_covariance.double()
+    d = (d + d.T) / 2
+    factor, info = torch.linalg.cholesky_ex(c)
+    if int(info) != 0:
+        return None
+    # M = L^-1 D L^-T: the derivative covariance of the whitened coordinates L^-1 F u.
+    half = torch.linalg.solve_triangular(factor, d, upper=False)  # L^-1 D
+    whitened = torch.linalg.solve_triangular(factor, half.T, upper=False)  # L^-1 D L^-T
+    values, vectors = torch.linalg.eigh((whitened + whitened.T) / 2)  # ascending
+    directions = torch.linalg.solve_triangular(factor.T, vectors[:, :n_out], upper=True)
+    if reference is not None:
+        agreement = (directions * (c @ reference.double())).sum(0)  # (J,) cov(y_new, y_old)
+        directions = directions * torch.where(agreement < 0, -1.0, 1.0).to(torch.float64)
+    return directions.to(dtype), values[:n_out].to(dtype)
