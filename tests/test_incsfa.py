@@ -136,9 +136,13 @@ def test_features_are_white(benchmark, features) -> None:
 
 
 def test_whitening_stage_is_nearly_white(benchmark) -> None:
-    # CCIPCA's own estimates (no Rayleigh-Ritz inside IncSFA): white up to the rotation
-    # of its vectors between the close eigenvalues 8.9 and 8.6 (0.108 on seed 6).
-    *_, data, sfa = benchmark
+    # CCIPCA's own estimates (no Rayleigh-Ritz inside IncSFA) with CIMCA's
+    # re-orthonormalisation every K samples: white up to the rotation of its vectors
+    # between the close eigenvalues 8.9 and 8.6 (0.108 on seed 6). The eigen rule does
+    # not use them (its statistics hold the metric) and re-orthonormalises every 4 K.
+    rule, _, data, sfa = benchmark
+    if rule != "cimca":
+        pytest.skip("the eigen rule does not whiten with CCIPCA's estimates")
     z = (data.x.float() - sfa.mean) @ sfa.whitening.whitening_matrix().T
     deviation = torch.cov(z.double().T) - torch.eye(8, dtype=torch.float64)
     assert deviation.abs().max() <= 0.15, f"whitened covariance - I:\n{deviation}"
@@ -323,8 +327,10 @@ def test_mca_start_delays_the_slow_features(small_stream, rule) -> None:
     assert torch.equal(sfa.mca_weights, start)
     assert sfa.whitening.n_samples == 100 and sfa.n_derivatives == 99
     # cimca steps at every sample, eigen solves at the next re-orthonormalisation (every
-    # whitening_dim = 4 samples).
-    sfa(small_stream[100:104])
+    # 4 whitening_dim = 16 samples: at sample 112).
+    sfa(small_stream[100:111])
+    assert torch.equal(sfa.mca_weights, start) == (rule == "eigen")
+    sfa(small_stream[111:112])
     assert not torch.equal(sfa.mca_weights, start)
 
 

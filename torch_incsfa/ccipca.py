@@ -185,15 +185,16 @@ class CCIPCA(StatefulLayer):
 
     **Subspace statistics and Rayleigh-Ritz.** Where eigenvalues are close, CCIPCA's
     vectors converge slowly and keep rotating inside the subspace they span (which they
-    find quickly). With ``orthonormalize_every`` set, the layer also keeps the ``K x K``
-    running covariance of the centred samples' coordinates in an orthonormal frame of
-    that subspace (``frame``, ``frame_covariance``, ``frame_count``; same amnesic
-    weights), carried into the new frame at each re-orthonormalisation (see
-    :mod:`torch_incsfa.subspace`). With ``rayleigh_ritz`` the estimates are then
-    rotated to the eigenvectors of that covariance (the Ritz vectors, exact within the
-    subspace) and their norms set to its eigenvalues, so right after each
-    re-orthonormalisation the components are sorted and the whitening is exact inside
-    the subspace. ``O(K^2)`` per sample and ``O(I K^2 + K^3)`` per
+    find quickly). With ``track_subspace`` the layer also keeps the ``K x K`` running
+    covariance of the centred samples' coordinates in an orthonormal frame of that
+    subspace (``frame``, ``frame_covariance``, ``frame_count``; same amnesic weights),
+    carried into the new frame at each re-orthonormalisation (see
+    :mod:`torch_incsfa.subspace`); the first frame is set as soon as every component
+    has started. With ``rayleigh_ritz`` the estimates are then rotated, at each
+    re-orthonormalisation, to the eigenvectors of that covariance (the Ritz vectors,
+    exact within the subspace) and their norms set to its eigenvalues, so right after
+    each re-orthonormalisation the components are sorted and the whitening is exact
+    inside the subspace. ``O(K^2)`` per sample and ``O(I K^2 + K^3)`` per
     re-orthonormalisation.
 
     Args:
@@ -215,6 +216,9 @@ class CCIPCA(StatefulLayer):
             Ritz vectors of the subspace covariance, with the Ritz values as norms
             (default ``True``; ``False`` keeps the Gram-Schmidt directions and CCIPCA's
             own eigenvalue estimates).
+        track_subspace: keep the subspace statistics (``None``, the default: when
+            ``rayleigh_ritz`` needs them; IncSFA's slow-feature solve asks for them
+            without the rotation). Needs ``orthonormalize_every``.
         eps: floor on eigenvalues when whitening.
         backend: ``"auto"`` (the compiled CPU loop when available, see
             :doc:`performance`), ``"native"`` or ``"torch"`` (per-sample
@@ -272,6 +276,7 @@ class CCIPCA(StatefulLayer):
         amnesia: Amnesia | tuple[float, float, float, float] | None = Amnesia(),  # noqa: B008
         orthonormalize_every: int | str | None = "auto",
         rayleigh_ritz: bool = True,
+        track_subspace: bool | None = None,
         eps: float = 1e-8,
         backend: str = "auto",
         sync_every: int | None = None,
@@ -314,7 +319,13 @@ class CCIPCA(StatefulLayer):
         self.center = center
         self.amnesia = as_amnesia(amnesia)
         self.orthonormalize_every = orthonormalize_every
+        if orthonormalize_every is None:
+            # Without re-orthonormalisations there is no frame to keep statistics in.
+            if track_subspace:
+                raise ValueError("CCIPCA: track_subspace needs orthonormalize_every")
+            rayleigh_ritz = track_subspace = False
         self.rayleigh_ritz = bool(rayleigh_ritz)
+        self.track_subspace = self.rayleigh_ritz if track_subspace is None else track_subspace
         self.eps = eps
         k = n_components
         self.register_buffer("running_mean", torch.zeros(in_features, **factory_kwargs))
@@ -428,7 +439,8 @@ class CCIPCA(StatefulLayer):
     def _learn_native(self, native, samples: Tensor, collect: bool) -> Tensor | None:
         """The compiled loop (``csrc/stream.cpp``), then the outputs of every row."""
         hyper = [*self.amnesia, 1e-3, float(self.center), float(self.orthonormalize_every or 0)]
-        hyper += [self.eps, float(self.rayleigh_ritz), 0.0, 0.0, 0.0, 0.0, 0.0]
+        hyper += [self.eps, float(self.rayleigh_ritz), float(self.track_subspace)]
+        hyper += [0.0, 0.0, 0.0, 0.0, 0.0]
         rows = len(samples) if collect else 0
         proj = samples.new_empty(rows, self.n_components)  # (T, K) V u, unsorted
         norms = samples.new_empty(rows, self.n_components)  # (T, K) |v_j| after each step
@@ -493,18 +505,21 @@ class CCIPCA(StatefulLayer):
             self._all_started = bool(counts.min() > 0)
         reframe = None
         every = self.orthonormalize_every
-        if every is not None and n % every == 0 and self._all_started:
+        # The first frame comes as soon as every component has started, so the subspace
+        # statistics start early; then every `every` samples.
+        first_frame = self.track_subspace and not self._framed
+        if every is not None and self._all_started and (n % every == 0 or first_frame):
             vectors, reframe = self._reframe(vectors)
         self.vectors.copy_(vectors)
         self.counts.copy_(counts)
         self.n_samples.add_(1)
         if self._framed:
-            # Coordinates of this step's samples in the (current) frame: the unit vectors,
-            # which a re-orthonormalisation at this step has just made the frame itself.
-            units = vectors / vectors.norm(dim=1, keepdim=True).clamp_min(_TINY)  # (K, I)
+            # Coordinates in the frame itself, fixed between re-orthonormalisations: the
+            # statistic then holds one basis exactly, however the vectors move meanwhile
+            # (the drift would mix fast directions into the slowest ones).
             count = self.frame_count.to(vectors.dtype) + 1
             w_old, w_new = amnesic_weights(count, self.amnesia)
-            projections = centred @ units.T  # (B, I) @ (I, K) -> (B, K)
+            projections = centred @ self.frame.T  # (B, I) @ (I, K) -> (B, K)
             covariance = accumulate(self.frame_covariance, projections, w_old, w_new)
             self.frame_covariance.copy_(covariance)
             self.frame_count.add_(1)
@@ -516,6 +531,8 @@ class CCIPCA(StatefulLayer):
         and the change of frame coordinates, for the statistics of an owning layer."""
         norms = vectors.norm(dim=1)  # (K,)
         units = orthonormalize(vectors) / norms.clamp_min(_TINY)[:, None]  # (K, I)
+        if not self.track_subspace:
+            return orthonormalize(vectors), Reframe(None)
         change = None
         covariance = torch.zeros_like(self.frame_covariance)
         if self._framed:
@@ -556,6 +573,7 @@ class CCIPCA(StatefulLayer):
             f"in_features={self.in_features}, n_components={self.n_components}, "
             f"whiten={self.whiten}, center={self.center}, amnesia={tuple(self.amnesia)}, "
             f"orthonormalize_every={self.orthonormalize_every}, "
-            f"rayleigh_ritz={self.rayleigh_ritz}, eps={self.eps}"
+            f"rayleigh_ritz={self.rayleigh_ritz}, track_subspace={self.track_subspace}, "
+            f"eps={self.eps}"
             + ("" if self.sync_every is None else f", sync_every={self.sync_every}")
         )

@@ -16,6 +16,21 @@ from .cimca import cimca_batch_update, cimca_update
 from .subspace import accumulate, carry, slow_directions
 
 RULES = ("eigen", "cimca")
+
+
+def solve_due(reframed: bool, count: int, whitening_dim: int, every: int) -> bool:
+    """Whether the eigen rule solves for its slow features at this sample: at every
+    re-orthonormalisation, and before the first regular one of the frame's life also
+    whenever its sample ``count`` reaches ``K 2^j`` (the first features come after
+    about 2 K samples instead of ``every``)."""
+    if reframed:
+        return True
+    if count >= every or count < whitening_dim or count % whitening_dim:
+        return False
+    multiple = count // whitening_dim
+    return multiple & (multiple - 1) == 0  # a power of two
+
+
 _TINY = 1e-30
 # The paper's rule and its knobs, with the values of the authors' setting.
 _CIMCA_DEFAULTS = {
@@ -217,7 +232,10 @@ class IncSFA(StatefulLayer):
         if mca_start < 0:
             raise ValueError(f"IncSFA: mca_start must be >= 0, got {mca_start}")
         if orthonormalize_every == "auto":
-            orthonormalize_every = whitening_dim
+            # CIMCA needs a nearly orthonormal whitening at every step; the eigen rule
+            # only needs the frame to follow the subspace (its statistics hold the
+            # metric), and its solve is O(K^3): every 4 K samples keeps both amortised.
+            orthonormalize_every = 4 * whitening_dim if rule == "eigen" else whitening_dim
         elif isinstance(orthonormalize_every, str):
             raise ValueError(
                 f"IncSFA: orthonormalize_every must be an int, None or 'auto', got "
@@ -249,6 +267,7 @@ class IncSFA(StatefulLayer):
             # The slow-feature solve uses the subspace statistics directly; rotating the
             # whitening basis to the Ritz vectors would only move the CIMCA weights' frame.
             rayleigh_ritz=False,
+            track_subspace=rule == "eigen",
             eps=eps,
             backend=backend,
             **factory_kwargs,
@@ -465,6 +484,7 @@ class IncSFA(StatefulLayer):
             self.derivative_pca.amnesia == self.whitening.amnesia == self.amnesia
             and self.whitening.center
             and not self.whitening.rayleigh_ritz
+            and self.whitening.track_subspace == (self.rule == "eigen")
             and not self.derivative_pca.center
             and self.derivative_pca.orthonormalize_every is None
         )
@@ -479,6 +499,7 @@ class IncSFA(StatefulLayer):
             float(every or 0),
             self.whitening.eps,  # what CCIPCA.whitening_scale floors the eigenvalues with
             float(self.whitening.rayleigh_ritz),
+            float(self.whitening.track_subspace),
             float(self.rule == "eigen"),
             float(self.gamma or 0.0),
             float(self.gamma_margin or 0.0),
@@ -544,8 +565,7 @@ class IncSFA(StatefulLayer):
             reframe = w._step(sample, n)
             self._follow_frame(reframe)
             if has_previous and not starts_episode:
-                raw = w.vectors @ (sample - self.previous_input)  # (K, I) @ (I,) -> (K,)
-                self._learn_derivatives(raw[None], n, lrs)
+                self._learn_derivatives((sample - self.previous_input)[None], n, lrs)
             self._solve_at(reframe, n)
             self.previous_input.copy_(sample)
             has_previous = True
@@ -581,8 +601,7 @@ class IncSFA(StatefulLayer):
             learns = [b for b in range(n_streams) if has_previous[b] and not flags[b][t]]
             if learns:
                 index = torch.tensor(learns, device=x.device)
-                difference = x[index] - self.previous_input[index]  # (m, I)
-                self._learn_derivatives(difference @ w.vectors.T, n, lrs)  # (m, K)
+                self._learn_derivatives(x[index] - self.previous_input[index], n, lrs)
             self._solve_at(reframe, n)
             self.previous_input.copy_(x)
             has_previous = [True] * n_streams
@@ -603,14 +622,15 @@ class IncSFA(StatefulLayer):
         if self.rule == "eigen" and reframe is not None and reframe.change is not None:
             self.derivative_covariance.copy_(carry(self.derivative_covariance, reframe.change))
 
-    def _learn_derivatives(self, raw: Tensor, n: int, lrs: Tensor) -> None:
-        """Learn from the ``(m, K)`` projections ``V d`` of the temporal differences of one
-        time step on the whitening's (unnormalised) vectors; ``m = 1`` for one stream."""
+    def _learn_derivatives(self, differences: Tensor, n: int, lrs: Tensor) -> None:
+        """Learn from the ``(m, I)`` temporal differences ``d`` of one time step (``m = 1``
+        for one stream)."""
         w = self.whitening
+        raw = differences @ w.vectors.T  # (m, I) @ (I, K) -> (m, K): V d
         derivatives = raw * w.whitening_scale()  # (m, K) whitened: S d
         if self.rule == "eigen":
             if w._framed:
-                coordinates = raw / w.vectors.norm(dim=1).clamp_min(_TINY)  # (m, K): F d
+                coordinates = differences @ w.frame.T  # (m, K): F d, as CCIPCA's statistic
                 count = self.derivative_count.to(raw.dtype) + 1
                 w_old, w_new = amnesic_weights(count, self.amnesia)
                 covariance = accumulate(self.derivative_covariance, coordinates, w_old, w_new)
@@ -655,13 +675,17 @@ class IncSFA(StatefulLayer):
         self.mca_weights.copy_(weights)
 
     def _solve_at(self, reframe: Reframe | None, n: int) -> None:
-        """rule='eigen': at each re-orthonormalisation of the whitening (once there are
-        at least ``whitening_dim`` samples and derivatives in its frame), the slow
-        features become the slow directions of the subspace statistics."""
-        if self.rule != "eigen" or reframe is None or n <= self.mca_start:
+        """rule='eigen': the slow features become the slow directions of the subspace
+        statistics (:func:`~torch_incsfa.subspace.slow_directions`) at each
+        re-orthonormalisation of the whitening, and while its statistics are young also
+        when they hold K, 2K, 4K, ... samples (:func:`solve_due`)."""
+        if self.rule != "eigen" or n <= self.mca_start:
             return
         w, k = self.whitening, self.whitening_dim
-        if int(w.frame_count) < k or int(self.derivative_count) < k:
+        count, derivatives = int(w.frame_count), int(self.derivative_count)
+        if not solve_due(reframe is not None, count, k, w.orthonormalize_every):
+            return
+        if count < k or derivatives < k:
             return
         # z = S u has coordinates F u / sqrt(max(lambda, eps)) (CCIPCA.whitening_scale):
         # the features' coefficients on z are those on F u times that root.

@@ -398,6 +398,46 @@ void projections(const T* V, int64_t ld, int64_t K, int64_t I, const T* u, const
   }
 }
 
+struct Hyper {
+  double n1, n2, c, r;
+  double init_tolerance;
+  bool center;
+  int64_t orthonormalize_every;  // 0: never
+  double eps;
+  bool rayleigh_ritz;
+  bool track_subspace;
+  // IncSFA only
+  bool eigen;    // rule: true 'eigen', false 'cimca'
+  double gamma;  // <= 0: gamma_margin * |derivative eigenvector|
+  double gamma_margin;
+  double lr_half_life;  // <= 0: constant rates
+  int64_t mca_start;
+};
+
+// The layers' _hyper() lists (CCIPCA._learn_native, IncSFA._hyper), slot by slot.
+Hyper parse_hyper(const std::vector<double>& h) {
+  TORCH_CHECK(h.size() == 15, "torch_incsfa native: expected 15 hyperparameters");
+  return Hyper{h[0],        h[1],        h[2],        h[3],  h[4],
+               h[5] != 0.0, static_cast<int64_t>(h[6]), h[7],
+               h[8] != 0.0, h[9] != 0.0, h[10] != 0.0, h[11], h[12], h[13],
+               static_cast<int64_t>(h[14])};
+}
+
+// CCIPCA._finish_step: whether this sample re-orthonormalises. The first frame of the
+// subspace statistics comes as soon as every component has started.
+inline bool reframe_due(const Hyper& h, int64_t n, bool all_started, bool framed) {
+  return h.orthonormalize_every > 0 && all_started &&
+         (n % h.orthonormalize_every == 0 || (h.track_subspace && !framed));
+}
+
+// incsfa.solve_due.
+inline bool solve_due(bool reframed, int64_t count, int64_t K, int64_t every) {
+  if (reframed) return true;
+  if (count >= every || count < K || count % K != 0) return false;
+  const int64_t multiple = count / K;
+  return (multiple & (multiple - 1)) == 0;
+}
+
 // ------------------------------------------------------------------------------------
 // The subspace statistics (subspace.py): K x K running second moments in an orthonormal
 // frame F (K, I) of CCIPCA's subspace, carried into the new frame at every
@@ -405,7 +445,10 @@ void projections(const T* V, int64_t ld, int64_t K, int64_t I, const T* u, const
 // Python reference does.
 // ------------------------------------------------------------------------------------
 
-// subspace.accumulate: S = w_old S + w_new mean_b p_b p_b^T for the B rows of P (B, K).
+// subspace.accumulate: S = w_old S + w_new mean_b p_b p_b^T for the B rows of P (B, K),
+// on the upper triangle only (j >= i): the statistic is symmetric, and mirror() writes
+// the lower triangle before anything reads the whole matrix. The upper entries are the
+// reference's (p_i p_j = p_j p_i exactly).
 template <typename T>
 void accumulate_outer(T* __restrict S, int64_t K, const T* __restrict P, int64_t B, T w_old,
                       T w_new) {
@@ -413,13 +456,20 @@ void accumulate_outer(T* __restrict S, int64_t K, const T* __restrict P, int64_t
   for (int64_t i = 0; i < K; ++i) {
     T* __restrict row = S + i * K;
 #pragma omp simd
-    for (int64_t j = 0; j < K; ++j) row[j] *= w_old;
+    for (int64_t j = i; j < K; ++j) row[j] *= w_old;
     for (int64_t b = 0; b < B; ++b) {
       const T* __restrict p = P + b * K;
       const T pi = c * p[i];
 #pragma omp simd
-      for (int64_t j = 0; j < K; ++j) row[j] += pi * p[j];
+      for (int64_t j = i; j < K; ++j) row[j] += pi * p[j];
     }
+  }
+}
+
+template <typename T>
+void mirror(T* S, int64_t K) {
+  for (int64_t i = 0; i < K; ++i) {
+    for (int64_t j = i + 1; j < K; ++j) S[j * K + i] = S[i * K + j];
   }
 }
 
@@ -442,12 +492,41 @@ struct Frame {
   int64_t* count;   // samples averaged into it
   int64_t K, I;
   bool framed;      // a frame has been set (its rows are non-zero)
-  bool rayleigh_ritz;
+  bool rayleigh_ritz, track;
 
-  Frame(at::Tensor& frame, at::Tensor& cov, at::Tensor& cnt, bool rr)
+  Frame(at::Tensor& frame, at::Tensor& cov, at::Tensor& cnt, const Hyper& h)
       : F(frame.data_ptr<T>()), covariance(cov.data_ptr<T>()), count(cnt.data_ptr<int64_t>()),
-        K(frame.size(0)), I(frame.size(1)), rayleigh_ritz(rr) {
-    framed = K > 0 && dot(F, F, I) > T(0);
+        K(frame.size(0)), I(frame.size(1)), rayleigh_ritz(h.rayleigh_ritz),
+        track(h.track_subspace) {
+    framed = track && K > 0 && dot(F, F, I) > T(0);
+  }
+
+  // The end of a call: the buffer holds the whole symmetric matrix.
+  void finish() { mirror(covariance, K); }
+
+  // F x for one (I,) vector: its coordinates in the frame, which stays fixed between
+  // re-orthonormalisations (CCIPCA._finish_step, IncSFA._learn_derivatives).
+  void coordinates(const T* x, T* out) const {
+    for (int64_t j = 0; j < K; ++j) out[j] = dot(F + j * I, x, I);
+  }
+
+  // F^T of B rows ld apart, into (B, K): one GEMM (the parallel-stream loop).
+  void coordinates(const T* rows, int64_t B, int64_t ld, T* out) const {
+    at::Tensor dst = wrap(out, B, K);
+    BlasThreads threads(double(B) * K * I);
+    at::mm_out(dst, wrap(const_cast<T*>(rows), B, I, ld), wrap(F, K, I).t());
+  }
+
+  // One re-orthonormalisation of V (K rows, ld apart, zero beyond I) in place, then
+  // reframe() if the statistics are tracked; norms (K) follow V. Returns whether change
+  // holds a change of frame coordinates.
+  bool anchor(T* V, int64_t ld, T* norms, T* change, T* units, T* coef) {
+    orthonormalize_rows(V, K, I, ld, units, coef);
+    if (!track) {
+      row_norms(V, K, ld, norms, ld);
+      return false;
+    }
+    return reframe(V, ld, norms, change);
   }
 
   // CCIPCA._finish_step's accumulation: the B samples' frame coordinates P (B, K).
@@ -465,7 +544,11 @@ struct Frame {
   // over the padded rows like the row_norms at the start of a call (bit-identical
   // whatever the cut of a stream into calls).
   bool reframe(T* V, int64_t ld, T* norms, T* change) {
+    // Small products and a K x K eigensolver: single-threaded BLAS/LAPACK, as in the
+    // loops (threads forked per call cost more than the work, on busy cores 100x more).
+    BlasThreads threads(double(K) * K * I);
     const T tiny = T(kTiny);
+    mirror(covariance, K);
     row_norms(V, K, ld, norms, ld);
     std::vector<T> inv(K);
     for (int64_t j = 0; j < K; ++j) inv[j] = T(1) / std::max(norms[j], tiny);
@@ -475,11 +558,7 @@ struct Frame {
     at::Tensor rotation;  // (K, K) double, rows: Ritz vectors in frame coordinates
     at::Tensor values;
     if (framed) {
-      at::Tensor vf;
-      {
-        BlasThreads threads(double(K) * K * I);
-        vf = at::mm(rows, wrap(F, K, I).t());  // (K, K) V F^T
-      }
+      at::Tensor vf = at::mm(rows, wrap(F, K, I).t());  // (K, K) V F^T
       at::Tensor t = vf.to(at::kDouble) * wrap(inv.data(), K, 1).to(at::kDouble);  // Q F^T
       // Carried in the statistics dtype, like subspace.carry in the reference.
       at::Tensor t_stats = t.to(c10::CppTypeToScalarType<T>::value);
@@ -501,11 +580,7 @@ struct Frame {
       // V' = diag(values) R diag(1/|v|) V and F = R diag(1/|v|) V: one product.
       at::Tensor r = rotation.to(c10::CppTypeToScalarType<T>::value) *
                      wrap(inv.data(), 1, K);  // R diag(1/|v|)
-      at::Tensor q;
-      {
-        BlasThreads threads(double(K) * K * I);
-        q = at::mm(r, rows).contiguous();  // (K, I) the Ritz vectors
-      }
+      at::Tensor q = at::mm(r, rows).contiguous();  // (K, I) the Ritz vectors
       const T* qd = q.data_ptr<T>();
       const double* vd = values.data_ptr<double>();
       for (int64_t j = 0; j < K; ++j) {
@@ -535,6 +610,7 @@ struct Frame {
 // subspace.carry on a statistic of an owning layer (IncSFA's derivative covariance).
 template <typename T>
 void carry_in_place(T* S, int64_t K, const T* change) {
+  BlasThreads threads(double(K) * K * K);
   at::Tensor t = wrap(const_cast<T*>(change), K, K);
   store(at::mm(at::mm(t, wrap(S, K, K)), t.t()), S);
 }
@@ -546,6 +622,7 @@ void carry_in_place(T* S, int64_t K, const T* change) {
 template <typename T>
 bool solve_slow(const T* C, const T* dC, int64_t K, int64_t J, double eps, const T* norms,
                 T* W, T* slowness) {
+  BlasThreads threads(double(K) * K * K);  // K x K LAPACK: one thread (see BlasThreads)
   at::Tensor c = double_copy(C, K, K);
   c = (c + c.t()) / 2 + eps * at::eye(K, at::TensorOptions().dtype(at::kDouble));
   at::Tensor d = double_copy(dC, K, K);
@@ -607,28 +684,6 @@ void cimca(T* __restrict W, int64_t J, int64_t K, const T* __restrict dz, const 
     for (int64_t k = 0; k < K; ++k) fresh[i * K + k] = response[i] * dz[k];
   }
   cimca_rows(W, J, K, lr, gamma, fresh);
-}
-
-struct Hyper {
-  double n1, n2, c, r;
-  double init_tolerance;
-  bool center;
-  int64_t orthonormalize_every;  // 0: never
-  double eps;
-  bool rayleigh_ritz;
-  // IncSFA only
-  bool eigen;    // rule: true 'eigen', false 'cimca'
-  double gamma;  // <= 0: gamma_margin * |derivative eigenvector|
-  double gamma_margin;
-  double lr_half_life;  // <= 0: constant rates
-  int64_t mca_start;
-};
-
-Hyper parse_hyper(const std::vector<double>& h) {
-  TORCH_CHECK(h.size() == 14, "torch_incsfa native: expected 14 hyperparameters");
-  return Hyper{h[0],  h[1],        h[2],  h[3],  h[4],  h[5] != 0.0,
-               static_cast<int64_t>(h[6]), h[7], h[8] != 0.0, h[9] != 0.0,
-               h[10], h[11], h[12], static_cast<int64_t>(h[13])};
 }
 
 template <typename T>
@@ -717,7 +772,7 @@ void ccipca_loop_impl(const at::Tensor& x, at::Tensor& mean, at::Tensor& vectors
   int64_t* cnt = counts.data_ptr<int64_t>();
   int64_t n = n_samples.item<int64_t>();
   const bool collect = out_proj.defined() && out_proj.numel() > 0;
-  Frame<T> fr(frame, frame_cov, frame_count, h.rayleigh_ritz);
+  Frame<T> fr(frame, frame_cov, frame_count, h);
   at::Tensor work = at::zeros({2, ld}, x.options());  // padding stays zero
   T* u = work.data_ptr<T>();
   T* r = u + ld;
@@ -730,18 +785,18 @@ void ccipca_loop_impl(const at::Tensor& x, at::Tensor& mean, at::Tensor& vectors
     T rr, a;
     prepare_sample(sample, m, h.center, n, am, I, V, static_cast<const T*>(nullptr), u, r,
                    static_cast<T*>(nullptr), &rr, &a);
-    T* pj = (collect || fr.framed) ? proj.data() : nullptr;
+    T* pj = collect ? proj.data() : nullptr;
     ccipca_sample(V, ld, cnt, norms.data(), K, ld, u, r, rr, a, am, T(h.init_tolerance),
                   static_cast<const T*>(nullptr), static_cast<T*>(nullptr), pj);
-    if (h.orthonormalize_every > 0 && n % h.orthonormalize_every == 0 &&
-        *std::min_element(cnt, cnt + K) > 0) {
-      orthonormalize_rows(V, K, I, ld, units.data(), coef.data());
-      fr.reframe(V, ld, norms.data(), change.data());
-      projections(V, ld, K, I, u, static_cast<const T*>(nullptr), proj.data(),
-                  static_cast<T*>(nullptr));
+    if (reframe_due(h, n, *std::min_element(cnt, cnt + K) > 0, fr.framed)) {
+      fr.anchor(V, ld, norms.data(), change.data(), units.data(), coef.data());
+      if (collect) {
+        projections(V, ld, K, I, u, static_cast<const T*>(nullptr), proj.data(),
+                    static_cast<T*>(nullptr));
+      }
     }
     if (fr.framed) {
-      for (int64_t j = 0; j < K; ++j) coords[j] = proj[j] / std::max(norms[j], T(kTiny));
+      fr.coordinates(u, coords.data());
       fr.add(coords.data(), 1, am);
     }
     if (collect) {
@@ -753,6 +808,7 @@ void ccipca_loop_impl(const at::Tensor& x, at::Tensor& mean, at::Tensor& vectors
   }
   rows.store(vectors.data_ptr<T>(), K, I);
   n_samples.fill_(n);
+  fr.finish();
 }
 
 void ccipca_loop(const at::Tensor& x, std::vector<at::Tensor> state,
@@ -883,6 +939,7 @@ struct SlowFeatures {
   void store(IncSFAState& s) const {
     s.d_n_samples.fill_(dn);
     s.n_derivatives.fill_(nder);
+    mirror(dcov, K);  // accumulate_outer wrote the upper triangle
   }
 
   // rule 'cimca': the gamma estimator and one CIMCA step (per-sample rule for m = 1,
@@ -942,11 +999,18 @@ struct SlowFeatures {
 
   // IncSFA._follow_frame and IncSFA._solve_at, after a re-orthonormalisation.
   void follow(bool has_change, const T* change) {
-    if (h.eigen && has_change) carry_in_place(dcov, K, change);
+    if (!h.eigen || !has_change) return;
+    mirror(dcov, K);
+    carry_in_place(dcov, K, change);
   }
-  void solve_at(int64_t n, int64_t frame_count, const T* C, const T* norms) {
-    if (!h.eigen || n <= h.mca_start || frame_count < K || *dcov_count < K) return;
-    solve_slow(C, dcov, K, J, h.eps, norms, W, slow);
+  template <typename Fr>
+  void solve_at(bool reframed, int64_t n, Fr& fr, const T* norms) {
+    if (!h.eigen || n <= h.mca_start) return;
+    if (!solve_due(reframed, *fr.count, K, h.orthonormalize_every)) return;
+    if (*fr.count < K || *dcov_count < K) return;
+    fr.finish();
+    mirror(dcov, K);
+    solve_slow(fr.covariance, dcov, K, J, h.eps, norms, W, slow);
   }
 };
 
@@ -973,7 +1037,7 @@ void incsfa_loop_impl(const at::Tensor& x, const at::Tensor& is_init, IncSFAStat
   bool has_previous = s.has_previous.item<bool>();
   const bool collect = out.defined() && out.numel() > 0;
   const int64_t out_stride = collect ? out.stride(0) : 0;
-  Frame<T> fr(s.frame, s.frame_covariance, s.frame_count, h.rayleigh_ritz);
+  Frame<T> fr(s.frame, s.frame_covariance, s.frame_count, h);
   SlowFeatures<T> sf(s, h, am, base_lr);
 
   at::Tensor work = at::zeros({3, ld}, x.options());  // padding stays zero
@@ -990,20 +1054,19 @@ void incsfa_loop_impl(const at::Tensor& x, const at::Tensor& is_init, IncSFAStat
     T* dptr = learns ? d : nullptr;
     T rr, a;
     prepare_sample(sample, m, h.center, n, am, I, V, prev, u, r, dptr, &rr, &a);
-    T* pj = (collect || fr.framed) ? proj.data() : nullptr;
+    T* pj = collect ? proj.data() : nullptr;
     ccipca_sample(V, ld, cnt, norms.data(), K, ld, u, r, rr, a, am, tol, dptr, dproj.data(),
                   pj);
-    bool reframed = false, has_change = false;
-    if (h.orthonormalize_every > 0 && n % h.orthonormalize_every == 0 &&
-        *std::min_element(cnt, cnt + K) > 0) {
-      orthonormalize_rows(V, K, I, ld, units.data(), coef.data());
-      has_change = fr.reframe(V, ld, norms.data(), change.data());
+    bool reframed = false;
+    if (reframe_due(h, n, *std::min_element(cnt, cnt + K) > 0, fr.framed)) {
+      const bool has_change =
+          fr.anchor(V, ld, norms.data(), change.data(), units.data(), coef.data());
       reframed = true;
-      projections(V, ld, K, I, u, dptr, proj.data(), dproj.data());
+      projections(V, ld, K, I, u, dptr, pj, dproj.data());
       sf.follow(has_change, change.data());
     }
     if (fr.framed) {  // CCIPCA._finish_step: the sample in the frame's coordinates
-      for (int64_t j = 0; j < K; ++j) coords[j] = proj[j] / std::max(norms[j], tiny);
+      fr.coordinates(u, coords.data());
       fr.add(coords.data(), 1, am);
     }
     // CCIPCA.whitening_scale: S u = scale * (V u) without forming S.
@@ -1011,13 +1074,11 @@ void incsfa_loop_impl(const at::Tensor& x, const at::Tensor& is_init, IncSFAStat
       scale[j] = T(1) / (std::max(norms[j], tiny) * std::sqrt(std::max(norms[j], eps)));
     }
     if (learns) {
-      for (int64_t j = 0; j < K; ++j) {
-        dz[j] = scale[j] * dproj[j];
-        dcoords[j] = dproj[j] / std::max(norms[j], tiny);
-      }
+      for (int64_t j = 0; j < K; ++j) dz[j] = scale[j] * dproj[j];
+      if (h.eigen && fr.framed) fr.coordinates(d, dcoords.data());
       sf.learn(dz.data(), dcoords.data(), 1, n, fr.framed, tol);
     }
-    if (reframed) sf.solve_at(n, *fr.count, fr.covariance, norms.data());
+    sf.solve_at(reframed, n, fr, norms.data());
     std::copy(sample, sample + I, prev);
     has_previous = true;
     if (collect) {
@@ -1032,6 +1093,7 @@ void incsfa_loop_impl(const at::Tensor& x, const at::Tensor& is_init, IncSFAStat
   rows.store(s.vectors.data_ptr<T>(), K, I);
   s.n_samples.fill_(n);
   sf.store(s);
+  fr.finish();
   s.has_previous.fill_(has_previous);
 }
 
@@ -1251,7 +1313,7 @@ void incsfa_streams_impl(const at::Tensor& x, const at::Tensor& is_init, IncSFAS
   bool* has_prev = s.has_previous.data_ptr<bool>();
   int64_t n = s.n_samples.item<int64_t>();
   const bool collect = out.defined() && out.numel() > 0;
-  Frame<T> fr(s.frame, s.frame_covariance, s.frame_count, h.rayleigh_ritz);
+  Frame<T> fr(s.frame, s.frame_covariance, s.frame_count, h);
   SlowFeatures<T> sf(s, h, am, base_lr);
 
   // Two (K + B, I) workspaces [V; U], swapped every step: V' of one step is written
@@ -1335,10 +1397,9 @@ void incsfa_streams_impl(const at::Tensor& x, const at::Tensor& is_init, IncSFAS
       ccipca_batch_explicit(Zo, ld, cnt, K, I, r.data(), B, am, tol);
     }
     bool reframed = false;
-    if (h.orthonormalize_every > 0 && n % h.orthonormalize_every == 0 &&
-        *std::min_element(cnt, cnt + K) > 0) {
-      orthonormalize_rows(Zo, K, I, ld, units.data(), coef.data());
-      const bool has_change = fr.reframe(Zo, ld, norms.data(), change.data());
+    if (reframe_due(h, n, *std::min_element(cnt, cnt + K) > 0, fr.framed)) {
+      const bool has_change =
+          fr.anchor(Zo, ld, norms.data(), change.data(), units.data(), coef.data());
       sf.follow(has_change, change.data());
       reframed = true;
       outputs_from_gram = false;
@@ -1353,7 +1414,7 @@ void incsfa_streams_impl(const at::Tensor& x, const at::Tensor& is_init, IncSFAS
       BlasThreads threads(double(mcount) * K * I);
       at::mm_out(dst, wrap(D, mcount, I, ld), wrap(Zo, K, I, ld).t());  // D V'^T
     }
-    if (collect || fr.framed) {
+    if (collect) {
       if (outputs_from_gram) {
         // U V'^T = [P | Q] M^T, no pass over I.
         at::Tensor dst = wrap(proj.data(), B, K);
@@ -1364,23 +1425,17 @@ void incsfa_streams_impl(const at::Tensor& x, const at::Tensor& is_init, IncSFAS
       }
     }
     if (fr.framed) {  // CCIPCA._finish_step: the B samples in the frame's coordinates
-      for (int64_t b = 0; b < B; ++b) {
-        for (int64_t j = 0; j < K; ++j) {
-          coords[b * K + j] = proj[b * K + j] / std::max(norms[j], tiny);
-        }
-      }
+      fr.coordinates(U, B, ld, coords.data());
       fr.add(coords.data(), B, am);
     }
     if (mcount > 0) {
       for (int64_t q = 0; q < mcount; ++q) {
-        for (int64_t j = 0; j < K; ++j) {
-          dz[q * K + j] = scale[j] * dproj[q * K + j];
-          dcoords[q * K + j] = dproj[q * K + j] / std::max(norms[j], tiny);
-        }
+        for (int64_t j = 0; j < K; ++j) dz[q * K + j] = scale[j] * dproj[q * K + j];
       }
+      if (h.eigen && fr.framed) fr.coordinates(D, mcount, ld, dcoords.data());
       sf.learn(dz.data(), dcoords.data(), mcount, n, fr.framed, tol);
     }
-    if (reframed) sf.solve_at(n, *fr.count, fr.covariance, norms.data());
+    sf.solve_at(reframed, n, fr, norms.data());
     if (collect) {
       T* y = out.data_ptr<T>();
       for (int64_t b = 0; b < B; ++b) {
@@ -1398,6 +1453,7 @@ void incsfa_streams_impl(const at::Tensor& x, const at::Tensor& is_init, IncSFAS
   for (int64_t j = 0; j < K; ++j) std::copy(Zc + j * ld, Zc + j * ld + I, V + j * I);
   s.n_samples.fill_(n);
   sf.store(s);
+  fr.finish();
 }
 
 void incsfa_streams_loop(const at::Tensor& x, const at::Tensor& is_init,
