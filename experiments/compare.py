@@ -72,7 +72,7 @@ def ensure_run(root: Path, folder: str, args: list[str], seed: int, run: bool) -
     peak = out / "peak_rss_kb.txt"
     result["peak_memory_mb"] = int(peak.read_text()) / 1024 if peak.exists() else None
     result["rewards"] = {
-        p: torch.load(out / p / "features.pt", weights_only=False)["rewards"].tolist()
+        p: torch.load(out / p / "features.pt", weights_only=True)["rewards"].tolist()
         for p in result["places"]
     }
     return result

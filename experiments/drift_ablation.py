@@ -28,7 +28,7 @@ VARIANTS = ("as-run", "frozen-features", "frozen-cimca", "plain-whitening")
 
 
 def replay(run: Path, place: str, variant: str) -> dict:
-    checkpoint = torch.load(run / "checkpoint.pt", weights_only=False)
+    checkpoint = torch.load(run / "checkpoint.pt", weights_only=True)
     config = Config(**{**checkpoint["config"], "places": (place,)})
     agent = IncSFATD(config, run / f"ablation-{variant}")
     agent.explore_snapshot = checkpoint["explore_snapshot"]

@@ -227,7 +227,7 @@ class IncSFATD:
         tmp.replace(self.out / "checkpoint.pt")  # atomic: a kill never leaves half a file
 
     def restore(self) -> None:
-        state = torch.load(self.out / "checkpoint.pt", weights_only=False)
+        state = torch.load(self.out / "checkpoint.pt", weights_only=True)
         self.stage, self.phase_step = state["stage"], state["phase_step"]
         self.total_steps = state["total_steps"]
         self.explore_snapshot = state["explore_snapshot"]
@@ -621,7 +621,7 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(args.threads)
     out = args.resume if args.resume is not None else args.out
     if args.resume is not None:
-        saved = torch.load(out / "checkpoint.pt", weights_only=False)["config"]
+        saved = torch.load(out / "checkpoint.pt", weights_only=True)["config"]
         saved["places"] = tuple(saved["places"])
         config = Config(**saved)
     agent = IncSFATD(config, out, stop_after=args.stop_after)

@@ -74,9 +74,9 @@ def test_ae_nfq_cli_smoke_writes_every_output(tmp_path: Path, load_place_results
     assert summary["gradient_steps"] == 20 + 2 * (2 + 1) * 5
     load_place_results(out, ae_nfq.PLACES, extra_keys=("fraction_of_optimal",))
     for place in ae_nfq.PLACES:
-        saved = torch.load(out / place / "features.pt", weights_only=False)
+        saved = torch.load(out / place / "features.pt", weights_only=True)
         assert saved["rewards"].shape == (200,)
-    saved = torch.load(out / "features.pt", weights_only=False)
+    saved = torch.load(out / "features.pt", weights_only=True)
     assert saved["features"].shape == (32, 2)
     for name in ("embedding.png", "reward_per_step.png"):
         assert (out / name).stat().st_size > 10_000
@@ -160,13 +160,13 @@ def test_each_feature_source_runs_the_protocol(tmp_path: Path, features: str) ->
     assert summary["config"]["features"] == features
     for place in incsfa_td.PLACES:
         assert 0.0 <= summary["places"][place]["fraction_of_optimal"] <= 1.5
-    saved = torch.load(out / "features.pt", weights_only=False)
-    final = torch.load(out / "inner-room" / "features.pt", weights_only=False)
+    saved = torch.load(out / "features.pt", weights_only=True)
+    final = torch.load(out / "inner-room" / "features.pt", weights_only=True)
     if features in ("batch-sfa", "pvf"):  # fixed after the exploration phase
         torch.testing.assert_close(saved["features"], final["features"])
     if features == "pvf":  # the oracle: exactly the scaled Laplacian eigenvectors
         assert summary["lem_similarity"]["first5"] == [1.0] * 5
-        _, vectors = pvfs(VisualRoom(None), 8)
+        _, vectors = pvfs(VisualRoom(None), incsfa_td.Config.out_features)
         torch.testing.assert_close(saved["features"], (vectors * 32**0.5).float())
     if features == "batch-sfa":  # exact SFA on 2,000 frames already finds the map
         assert min(summary["lem_similarity"]["first3"]) > 0.95

@@ -56,13 +56,14 @@ def test_cli_smoke_writes_every_output(tmp_path: Path, load_place_results) -> No
         assert (out / name).stat().st_size > 10_000
     assert any((out / "tensorboard").iterdir())
 
-    saved = torch.load(out / "features.pt", weights_only=False)
+    saved = torch.load(out / "features.pt", weights_only=True)
     for key in ("cells", "features", "incsfa_state_dict", "incsfa_config", "theta"):
         assert key in saved
     layer = IncSFA(**saved["incsfa_config"])
     layer.load_state_dict(saved["incsfa_state_dict"])
     rebuilt = cell_features(layer.weight, layer.mean, env)
-    torch.testing.assert_close(rebuilt, saved["features"])
+    # The run multiplied on 1 thread, this process may use more: float32 rounding.
+    torch.testing.assert_close(rebuilt, saved["features"], rtol=1e-4, atol=1e-4)
     assert saved["cells"] == env.free_cells
 
 
@@ -85,8 +86,8 @@ def test_resume_gives_the_uninterrupted_results(tmp_path: Path, stop_after: int)
     for place in incsfa_td.PLACES:
         for key in ("reward_per_step_exploit", "theta", "lem_similarity_final"):
             assert a["places"][place][key] == b["places"][place][key], (place, key)
-    fa = torch.load(straight / "features.pt", weights_only=False)
-    fb = torch.load(broken / "features.pt", weights_only=False)
+    fa = torch.load(straight / "features.pt", weights_only=True)
+    fb = torch.load(broken / "features.pt", weights_only=True)
     assert torch.equal(fa["features"], fb["features"])
 
 
