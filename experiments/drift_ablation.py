@@ -6,8 +6,9 @@ with one part of the learner changed at a time (same random numbers as the run):
     python -m experiments.drift_ablation runs/main --place inner-room
 
 Variants: ``as-run``; ``frozen-features`` (IncSFA stops learning, theta adapts);
-``frozen-cimca`` (the slow-feature rotation stops, the whitening still adapts);
-``plain-whitening`` (the whitening's amnesic averages become plain averages).
+``frozen-slow-features`` (the slow-feature step stops: no CIMCA step, or no eigen-solve;
+the whitening still adapts); ``plain-averages`` (every amnesic average of the layer
+becomes a plain average; the default already is one).
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ from torch_incsfa import NO_AMNESIA
 
 from .incsfa_td import Config, IncSFATD
 
-VARIANTS = ("as-run", "frozen-features", "frozen-cimca", "plain-whitening")
+VARIANTS = ("as-run", "frozen-features", "frozen-slow-features", "plain-averages")
 
 
 def replay(run: Path, place: str, variant: str) -> dict:
@@ -41,11 +42,11 @@ def replay(run: Path, place: str, variant: str) -> dict:
         sfa.eval()
         pure_map = sfa.forward
         sfa.forward = lambda x, is_init=None: pure_map(x)  # eval mode: learns nothing
-    elif variant == "frozen-cimca":
-        sfa.lr = 1e-30
-    elif variant == "plain-whitening":
-        sfa.whitening.amnesia = NO_AMNESIA
-        sfa.derivative_pca.amnesia = NO_AMNESIA
+    elif variant == "frozen-slow-features":
+        # Both rules learn their slow features only after mca_start samples.
+        sfa.mca_start = 2**62
+    elif variant == "plain-averages":
+        sfa.amnesia = sfa.whitening.amnesia = sfa.derivative_pca.amnesia = NO_AMNESIA
     agent._run_place(place)
     rewards = agent.history.rewards
     return {

@@ -36,10 +36,10 @@ from pathlib import Path
 import torch
 from torch import Tensor
 
-from torch_incsfa import IncSFA
+from torch_incsfa import IncSFA, reference
 
 from .agents import make_value_learner
-from .analysis import cell_features, pvf_similarity
+from .analysis import cell_features, greedy_policy_rate, pvf_similarity, subspace_change
 from .cli import add_config_flags, given_values
 from .envs import VisualRoom
 from .envs.visual_room import REWARD_PRESETS
@@ -123,8 +123,12 @@ class Config:
 
 LAYER_OVERRIDES = ("rule", "lr", "lr_half_life", "lr_feature_decay", "mca_start", "amnesia")
 """Config fields that override one of IncSFA's defaults when set."""
+CIMCA_ONLY = ("lr", "lr_half_life", "lr_feature_decay")
+"""Overrides that only ``rule='cimca'`` accepts."""
+CONFIGS = ("default", "paper")
 
 PAPER = {
+    "out_features": 8,
     "rule": "cimca",
     "lr": 0.0002,
     "value_learner": "td",
@@ -134,7 +138,7 @@ PAPER = {
 }
 """The paper's protocol: CIMCA at a constant eta, TD(0) at alpha, and
 V = sum_j phi_j theta_j without a constant; what it leaves open (J, the discount) is
-taken from the defaults of the previous round (discount 0.97)."""
+taken from the defaults of the previous round (J = 8, discount 0.97)."""
 
 
 def parse_amnesia(text: str) -> tuple[float, ...] | None:
@@ -154,6 +158,9 @@ class History:
     rewards: list[float] = field(default_factory=list)
     td_errors: list[float] = field(default_factory=list)
     cells: list[int] = field(default_factory=list)
+    policy_rate_after_value: float | None = None
+    """Exact reward rate / optimal of the greedy policy on V at the end of the value
+    phase (:func:`experiments.analysis.greedy_policy_rate`)."""
 
 
 class Interrupted(Exception):
@@ -329,6 +336,7 @@ class IncSFATD:
             self.phase_step = 0
             self.history = History()
             self.previous_features = None
+            self._last_logged = None  # the diagnostics' changes start again from the snapshot
             self._load_core_state(self.explore_snapshot)
             if self.env.agent_index == self.env.goal_index:
                 # The reward appears where the agent stands: it is teleported away.
@@ -340,6 +348,8 @@ class IncSFATD:
         value_end = cfg.value_steps
         end = cfg.value_steps + cfg.exploit_steps
         while self.phase_step < end:
+            if self.phase_step == value_end and self.history.policy_rate_after_value is None:
+                self.history.policy_rate_after_value = self._policy_rate()
             exploiting = self.phase_step >= value_end
             if exploiting and float(torch.rand((), generator=self.rng)) >= cfg.epsilon:
                 action = self._greedy_action()
@@ -357,6 +367,8 @@ class IncSFATD:
             self._tick()
             if self.total_steps % cfg.log_every == 0:
                 self._log_place(place)
+        if self.history.policy_rate_after_value is None:  # no exploitation steps
+            self.history.policy_rate_after_value = self._policy_rate()
         self.results[place] = self._place_results(place)
 
     def _place_results(self, place: str) -> dict:
@@ -377,6 +389,8 @@ class IncSFATD:
                 f"(the first {cfg.burn_in} are burn-in)"
             ),
             "lem_similarity_final": self._pvf_similarity(),
+            "policy_rate_after_value_phase": self.history.policy_rate_after_value,
+            "policy_rate_final": self._policy_rate(),
             "theta": self.learner.theta.tolist(),
             "rewards": self.history.rewards,
             "features": self._cell_features().tolist(),
@@ -386,22 +400,48 @@ class IncSFATD:
     def _pvf_similarity(self) -> dict:
         return pvf_similarity(self._cell_features(), self.env)
 
+    def _policy_rate(self) -> float:
+        """Exact reward rate / optimal of the exploiting agent's policy on the current V."""
+        values = self.learner.value(self._basis(self._cell_features()))
+        return greedy_policy_rate(self.env, values, self.config.discount, self.config.epsilon)
+
     # --- logging -----------------------------------------------------------------------------
     def _log_features(self, tag: str, step: int) -> None:
+        """Convergence diagnostics (docs/experiment.md): how far the whitening subspace and
+        the features moved since the last log, their PVF similarity and slowness."""
         if self.writer is None:
             return
-        weight = self.sfa.weight if self.config.features == "incsfa" else self._cell_features()
-        if getattr(self, "_last_weight", None) is not None:
-            change = (weight - self._last_weight).norm() / weight.norm().clamp_min(1e-12)
-            self.writer.add_scalar(f"{tag}/feature_change", float(change), step)
-        self._last_weight = weight.clone()
-        sim = self._pvf_similarity()
+        features = self._cell_features()  # (n_cells, J)
+        previous = getattr(self, "_last_logged", None)
+        if previous is not None:
+            weight, basis = self._logged_maps()
+            last_weight, last_basis = previous
+            change = (weight - last_weight).norm() / weight.norm().clamp_min(1e-12)
+            self.writer.add_scalar(f"{tag}/features/weight_change", float(change), step)
+            if basis is not None:
+                self.writer.add_scalar(
+                    f"{tag}/whitening/subspace_change", subspace_change(basis, last_basis), step
+                )
+            last_features = self._last_features
+            moved = 1 - float(reference.subspace_similarity(features, last_features).min())
+            self.writer.add_scalar(f"{tag}/features/span_change", moved, step)
+        self._last_logged = self._logged_maps()
+        self._last_features = features
+        sim = pvf_similarity(features, self.env)
         for i, c in enumerate(sim["first3"]):
-            self.writer.add_scalar(f"{tag}/pvf_similarity_first3/cc{i + 1}", c, step)
+            self.writer.add_scalar(f"{tag}/pvf_similarity/first3_cc{i + 1}", c, step)
         if "first5" in sim:
-            self.writer.add_scalar(f"{tag}/pvf_similarity_first5/min", min(sim["first5"]), step)
+            self.writer.add_scalar(f"{tag}/pvf_similarity/first5_min", min(sim["first5"]), step)
         for i, s in enumerate(getattr(self.sfa, "slowness", torch.zeros(0)).tolist()):
-            self.writer.add_scalar(f"{tag}/slowness/feature{i + 1}", s, step)
+            self.writer.add_scalar(f"{tag}/features/slowness/feature{i + 1}", s, step)
+
+    def _logged_maps(self) -> tuple[Tensor, Tensor | None]:
+        """The feature map's weight and (IncSFA only) the whitening's unit vectors."""
+        if self.config.features != "incsfa":
+            return self._cell_features().clone(), None
+        vectors = self.sfa.whitening.vectors
+        units = vectors / vectors.norm(dim=1, keepdim=True).clamp_min(1e-30)
+        return self.sfa.weight.clone(), units.clone()
 
     def _log_place(self, place: str) -> None:
         if self.writer is None:
@@ -413,7 +453,7 @@ class IncSFATD:
         self.writer.add_scalar(
             f"{place}/td_error_abs", sum(abs(e) for e in errors) / len(errors), step
         )
-        self._log_features(f"{place}/features", step)
+        self._log_features(place, step)
 
     def _log_feature_maps(self, tag: str) -> None:
         if self.writer is None:
@@ -524,6 +564,8 @@ class IncSFATD:
                     "reward_per_step_random_walk",
                     "exploit_window",
                     "lem_similarity_final",
+                    "policy_rate_after_value_phase",
+                    "policy_rate_final",
                     "theta",
                 )
             }
@@ -573,9 +615,10 @@ def parse_args(argv: list[str] | None = None) -> tuple[Config, argparse.Namespac
     parser.add_argument("--reward", choices=(*PLACES, "both"), default="both")
     parser.add_argument(
         "--config",
-        choices=("tuned", "paper"),
-        default="tuned",
-        help="'paper': the paper's exact rates (eta=0.0002, alpha=0.0001)",
+        choices=CONFIGS,
+        default="default",
+        help="'default': the library's IncSFA defaults and the defaults below; 'paper': "
+        "the paper's protocol (CIMCA at eta=0.0002, TD(0) at alpha=0.0001, no constant)",
     )
     parser.add_argument("--out", type=Path, default=Path("runs/incsfa_td"))
     parser.add_argument(
@@ -592,8 +635,12 @@ def parse_args(argv: list[str] | None = None) -> tuple[Config, argparse.Namespac
     parser.add_argument("--stop-after", type=int, default=None, help=argparse.SUPPRESS)
     add_config_flags(parser, Config, skip=("places",), choices={"features": FEATURE_SOURCES})
     args = parser.parse_args(argv)
+    given = given_values(args, Config)
     values = dict(PAPER) if args.config == "paper" else {}
-    values |= given_values(args, Config)
+    if given.get("rule") == "eigen":
+        # The paper's protocol with the default rule: its CIMCA rate does not apply.
+        values = {k: v for k, v in values.items() if k not in CIMCA_ONLY}
+    values |= given
     values["places"] = PLACES if args.reward == "both" else (args.reward,)
     return Config(**values), args
 

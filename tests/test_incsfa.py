@@ -119,13 +119,11 @@ def test_slowness_estimate(benchmark, features) -> None:
     assert (slowness > 0).all()
     if rule == "eigen":
         # The generalised eigenvalues of the running statistics: ordered, and the
-        # measured slowness of the final features up to the start-up samples the running
-        # averages still hold (up to 1.44 x for the slowest, 2(1 - cos 0.03) = 0.0009,
-        # on seeds 0-9; within 6% for the others).
+        # measured slowness of the final features (even the slowest, 2(1 - cos 0.03) =
+        # 0.0009, within 3% on seeds 0-9).
         assert (slowness[1:] > slowness[:-1]).all(), f"slowness {slowness.tolist()}"
         ratio = slowness / measured
-        assert ((ratio > 0.95) & (ratio < 1.6)).all(), f"estimate / measured {ratio.tolist()}"
-        assert ((ratio[1:] > 0.95) & (ratio[1:] < 1.1)).all(), f"{ratio.tolist()}"
+        assert ((ratio > 0.95) & (ratio < 1.05)).all(), f"estimate / measured {ratio.tolist()}"
 
 
 def test_features_are_white(benchmark, features) -> None:
@@ -327,10 +325,12 @@ def test_mca_start_delays_the_slow_features(small_stream, rule) -> None:
     assert torch.equal(sfa.mca_weights, start)
     assert sfa.whitening.n_samples == 100 and sfa.n_derivatives == 99
     # cimca steps at every sample, eigen solves at the next re-orthonormalisation (every
-    # 4 whitening_dim = 16 samples: at sample 112).
-    sfa(small_stream[100:111])
+    # 16 whitening_dim = 64 samples: at sample 128).
+    every = sfa.whitening.orthonormalize_every
+    solve = every * (100 // every + 1)
+    sfa(small_stream[100 : solve - 1])
     assert torch.equal(sfa.mca_weights, start) == (rule == "eigen")
-    sfa(small_stream[111:112])
+    sfa(small_stream[solve - 1 : solve])
     assert not torch.equal(sfa.mca_weights, start)
 
 

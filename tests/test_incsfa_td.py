@@ -93,12 +93,29 @@ def test_resume_gives_the_uninterrupted_results(tmp_path: Path, stop_after: int)
 
 def test_paper_config_uses_the_papers_rates() -> None:
     config, _ = incsfa_td.parse_args(["--config", "paper"])
-    assert config.lr == 0.0002 and config.td_lr == 0.0001
+    assert config.rule == "cimca" and config.lr == 0.0002
+    assert config.value_learner == "td" and config.td_lr == 0.0001 and not config.value_bias
     assert config.explore_steps == 40_000 and config.value_steps == 3_000
+    assert config.incsfa_config() == {
+        "in_features": 900,
+        "out_features": config.out_features,
+        "whitening_dim": 40,
+        "rule": "cimca",
+        "lr": 0.0002,
+    }
     config, _ = incsfa_td.parse_args(
         ["--config", "paper", "--lr", "0.01", "--reward", "inner-room"]
     )
     assert config.lr == 0.01 and config.places == ("inner-room",)
+    # One change at a time: the paper's protocol with the default slow-feature rule.
+    config, _ = incsfa_td.parse_args(["--config", "paper", "--rule", "eigen"])
+    assert config.lr is None and config.td_lr == 0.0001
+    assert config.incsfa_config()["rule"] == "eigen"
+
+
+def test_default_config_sets_only_j_k_and_the_stream() -> None:
+    config, _ = incsfa_td.parse_args([])
+    assert config.incsfa_config() == {"in_features": 900, "out_features": 12, "whitening_dim": 40}
 
 
 def test_ctrl_c_then_resume_gives_the_uninterrupted_results(tmp_path: Path) -> None:

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import io
 import re
+from pathlib import Path
 
 import pytest
 import torch
@@ -199,8 +200,11 @@ def test_train_mode_changes_buffers_eval_mode_does_not(trained, small_stream, sn
     changed = {k for k in before if not torch.equal(after[k], before[k])}
     assert any(k.endswith("n_samples") for k in changed)
     assert any(k.endswith("vectors") for k in changed)
-    if isinstance(trained, IncSFA):
+    if isinstance(trained, IncSFA) and trained.rule == "cimca":
         assert {"mca_weights", "running_slowness", "n_derivatives"} <= changed
+    elif isinstance(trained, IncSFA):  # the eigen rule solves only every 16 K samples
+        expected = {"derivative_covariance", "n_derivatives", "whitening.frame_covariance"}
+        assert expected <= changed
 
 
 def test_update_learns_in_eval_mode(make_layer, small_stream, assert_states_close) -> None:
@@ -394,3 +398,45 @@ def test_non_strict_load_skips_missing_keys(trained, make_layer) -> None:
     assert torch.equal(fresh.state_dict()[key], before)
     for name in checkpoint:
         assert torch.equal(fresh.state_dict()[name], checkpoint[name]), name
+
+
+# --- checkpoints of the previous format ----------------------------------------------
+DATA = Path(__file__).parent / "data"
+
+
+@pytest.mark.parametrize("rule", ["eigen", "cimca"])
+def test_version_1_incsfa_checkpoint_loads(rule) -> None:
+    # tests/data/incsfa_v1.pt: IncSFA(6, 2, whitening_dim=4, lr=0.02) of torch-incsfa
+    # 0.1.0 (commit f1248f1) after 300 samples, before the subspace statistics existed.
+    old = torch.load(DATA / "incsfa_v1.pt", weights_only=True)
+    assert old._metadata[""]["version"] == 1 and "derivative_covariance" not in old
+    kwargs = {"rule": "cimca", "lr": 0.02} if rule == "cimca" else {}
+    sfa = IncSFA(6, 2, whitening_dim=4, **kwargs)
+    sfa.load_state_dict(old)
+    for key, value in old.items():
+        assert torch.equal(sfa.state_dict()[key], value), key
+    # The new statistics start empty: no frame yet, nothing averaged.
+    assert int(sfa.whitening.frame_count) == 0 and int(sfa.derivative_count) == 0
+    assert torch.count_nonzero(sfa.whitening.frame) == 0
+    # and the layer goes on learning from there, with finite buffers
+    sfa(torch.randn(200, 6, generator=torch.Generator().manual_seed(0)))
+    assert all(torch.isfinite(b).all() for b in sfa.buffers() if b.is_floating_point())
+    if rule == "eigen":
+        assert int(sfa.derivative_count) > 0
+
+
+def test_version_1_ccipca_checkpoint_loads() -> None:
+    old = torch.load(DATA / "ccipca_v1.pt", weights_only=True)
+    pca = CCIPCA(6, 3)
+    pca.load_state_dict(old)
+    torch.testing.assert_close(pca.vectors, old["vectors"], rtol=0, atol=0)
+    assert int(pca.frame_count) == 0
+
+
+def test_current_checkpoint_missing_a_buffer_is_refused(unchanged) -> None:
+    # Only a checkpoint that says it is of version 1 gets the defaults filled in.
+    sfa = IncSFA(6, 2, whitening_dim=4)
+    checkpoint = sfa.state_dict()
+    del checkpoint["derivative_covariance"]
+    with unchanged(sfa), pytest.raises(RuntimeError, match="missing buffer 'derivative_cov"):
+        sfa.load_state_dict(checkpoint)

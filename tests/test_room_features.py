@@ -13,28 +13,15 @@ from __future__ import annotations
 import pytest
 import torch
 
-from experiments.analysis import cell_features, pvf_similarity
-from experiments.envs import VisualRoom
+from experiments.analysis import cell_features, pvf_similarity, room_stream
 from torch_incsfa import IncSFA
 
 STEPS = 40_000
 
 
-def room_stream(seed: int, steps: int = STEPS) -> tuple[VisualRoom, torch.Tensor]:
-    """A uniform random walk through the room: ``(env, (steps, 900) noisy images)``."""
-    env = VisualRoom(None, seed=seed)
-    g = torch.Generator().manual_seed(seed)
-    table = env.next_index_table.tolist()
-    cell, cells = env.agent_index, []
-    for action in torch.randint(4, (steps,), generator=g).tolist():
-        cell = table[cell][action]
-        cells.append(cell)
-    return env, env.render_index(torch.tensor(cells)).reshape(steps, -1)
-
-
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_defaults_learn_the_first_pvfs(seed) -> None:
-    env, x = room_stream(seed)
+    env, x = room_stream(seed, STEPS)
     torch.manual_seed(seed)
     sfa = IncSFA(900, 8, whitening_dim=40)
     sfa.update(x)

@@ -64,6 +64,28 @@ class StatefulLayer(nn.Module):
             for layer in layers:
                 layer._non_strict_load = False
 
+    _version = 2
+    """Checkpoint format. 2: the subspace statistics (CCIPCA ``frame``,
+    ``frame_covariance``, ``frame_count``; IncSFA ``derivative_covariance``,
+    ``derivative_count``). Version-1 checkpoints load with those at their initial
+    values (no frame yet: the statistics restart from the next samples)."""
+    _added_in_version_2: tuple[str, ...] = ()
+
+    def _upgrade_checkpoint(self, state_dict: dict[str, Any], prefix: str) -> None:
+        """Fill in what older checkpoints of this subtree's layers do not have, from the
+        format versions their metadata records (``state_dict._metadata``)."""
+        metadata = getattr(state_dict, "_metadata", None)
+        if metadata is None:
+            return  # no record of a version: judged as the current format
+        for path, module in self.named_modules():
+            if not isinstance(module, StatefulLayer):
+                continue
+            key = prefix + path if path else prefix[:-1]
+            version = metadata.get(key, {}).get("version", 1)
+            for name in module._added_in_version_2 if version < 2 else ():
+                full = f"{prefix}{path}.{name}" if path else prefix + name
+                state_dict.setdefault(full, torch.zeros_like(module._buffers[name]))
+
     def _load_from_state_dict(
         self,
         state_dict: dict[str, Any],
@@ -74,6 +96,7 @@ class StatefulLayer(nn.Module):
         unexpected_keys: list[str],
         error_msgs: list[str],
     ) -> None:
+        self._upgrade_checkpoint(state_dict, prefix)
         # Children load after their parent: validating the whole subtree here means a
         # bad checkpoint is refused before the first buffer is overwritten.
         self._check_checkpoint(state_dict, prefix, strict and not self._non_strict_load)

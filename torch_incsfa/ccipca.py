@@ -11,7 +11,7 @@ from . import _native, distributed
 from ._layer import StatefulLayer
 from ._validation import check_finite, check_not_vmapped, check_stream_input
 from .amnesic import Amnesia, amnesic_weights, as_amnesia
-from .subspace import accumulate, carry, frame_change, ritz
+from .subspace import accumulate, carry, early_reframe, frame_change, ritz
 
 _TINY = 1e-30
 
@@ -337,6 +337,8 @@ class CCIPCA(StatefulLayer):
         self.register_buffer("frame_covariance", torch.zeros(k, k, **factory_kwargs))
         self.register_buffer("frame_count", torch.zeros((), dtype=torch.long, device=device))
 
+    _added_in_version_2 = ("frame", "frame_covariance", "frame_count")
+
     def _reference_buffer(self) -> Tensor:
         return self.running_mean  # what the generic search would find, without the search
 
@@ -505,10 +507,14 @@ class CCIPCA(StatefulLayer):
             self._all_started = bool(counts.min() > 0)
         reframe = None
         every = self.orthonormalize_every
-        # The first frame comes as soon as every component has started, so the subspace
-        # statistics start early; then every `every` samples.
-        first_frame = self.track_subspace and not self._framed
-        if every is not None and self._all_started and (n % every == 0 or first_frame):
+        # With subspace statistics the first frame comes as soon as every component has
+        # started, the next ones at doubling sample counts (early_reframe), then every
+        # `every` samples.
+        early = self.track_subspace and (
+            not self._framed
+            or early_reframe(int(self.frame_count), self.n_components, every or 0)
+        )
+        if every is not None and self._all_started and (n % every == 0 or early):
             vectors, reframe = self._reframe(vectors)
         self.vectors.copy_(vectors)
         self.counts.copy_(counts)

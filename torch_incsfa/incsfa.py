@@ -18,19 +18,6 @@ from .subspace import accumulate, carry, slow_directions
 RULES = ("eigen", "cimca")
 
 
-def solve_due(reframed: bool, count: int, whitening_dim: int, every: int) -> bool:
-    """Whether the eigen rule solves for its slow features at this sample: at every
-    re-orthonormalisation, and before the first regular one of the frame's life also
-    whenever its sample ``count`` reaches ``K 2^j`` (the first features come after
-    about 2 K samples instead of ``every``)."""
-    if reframed:
-        return True
-    if count >= every or count < whitening_dim or count % whitening_dim:
-        return False
-    multiple = count // whitening_dim
-    return multiple & (multiple - 1) == 0  # a power of two
-
-
 _TINY = 1e-30
 # The paper's rule and its knobs, with the values of the authors' setting.
 _CIMCA_DEFAULTS = {
@@ -232,10 +219,11 @@ class IncSFA(StatefulLayer):
         if mca_start < 0:
             raise ValueError(f"IncSFA: mca_start must be >= 0, got {mca_start}")
         if orthonormalize_every == "auto":
-            # CIMCA needs a nearly orthonormal whitening at every step; the eigen rule
+            # CIMCA needs a nearly orthonormal whitening at every step. The eigen rule
             # only needs the frame to follow the subspace (its statistics hold the
-            # metric), and its solve is O(K^3): every 4 K samples keeps both amortised.
-            orthonormalize_every = 4 * whitening_dim if rule == "eigen" else whitening_dim
+            # metric; early on the frame moves at doubling intervals), and its O(I K^2
+            # + K^3) move-and-solve amortises to a few percent every 16 K samples.
+            orthonormalize_every = 16 * whitening_dim if rule == "eigen" else whitening_dim
         elif isinstance(orthonormalize_every, str):
             raise ValueError(
                 f"IncSFA: orthonormalize_every must be an int, None or 'auto', got "
@@ -296,6 +284,8 @@ class IncSFA(StatefulLayer):
         self.register_buffer("derivative_covariance", torch.zeros(k, k, **factory_kwargs))
         self.register_buffer("derivative_count", torch.zeros((), dtype=torch.long, device=device))
         self.reset_running_stats()
+
+    _added_in_version_2 = ("derivative_covariance", "derivative_count")
 
     def _reference_buffer(self) -> Tensor:
         return self.mca_weights  # what the generic search would find, without the search
@@ -367,6 +357,7 @@ class IncSFA(StatefulLayer):
                 )
 
     def _load_from_state_dict(self, state_dict, prefix, local_metadata, strict, *args) -> None:
+        self._upgrade_checkpoint(state_dict, prefix)
         self._check_checkpoint(state_dict, prefix, strict and not self._non_strict_load)
         previous = state_dict.get(prefix + "previous_input")
         if isinstance(previous, Tensor):
@@ -675,17 +666,15 @@ class IncSFA(StatefulLayer):
         self.mca_weights.copy_(weights)
 
     def _solve_at(self, reframe: Reframe | None, n: int) -> None:
-        """rule='eigen': the slow features become the slow directions of the subspace
-        statistics (:func:`~torch_incsfa.subspace.slow_directions`) at each
-        re-orthonormalisation of the whitening, and while its statistics are young also
-        when they hold K, 2K, 4K, ... samples (:func:`solve_due`)."""
-        if self.rule != "eigen" or n <= self.mca_start:
+        """rule='eigen': at each re-orthonormalisation of the whitening (early ones at
+        doubling intervals included, :func:`~torch_incsfa.subspace.early_reframe`), the
+        slow features become the slow directions of the subspace statistics
+        (:func:`~torch_incsfa.subspace.slow_directions`), once they hold at least K
+        samples and K derivatives."""
+        if self.rule != "eigen" or reframe is None or n <= self.mca_start:
             return
         w, k = self.whitening, self.whitening_dim
-        count, derivatives = int(w.frame_count), int(self.derivative_count)
-        if not solve_due(reframe is not None, count, k, w.orthonormalize_every):
-            return
-        if count < k or derivatives < k:
+        if int(w.frame_count) < k or int(self.derivative_count) < k:
             return
         # z = S u has coordinates F u / sqrt(max(lambda, eps)) (CCIPCA.whitening_scale):
         # the features' coefficients on z are those on F u times that root.

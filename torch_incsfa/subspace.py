@@ -33,6 +33,18 @@ import torch
 from torch import Tensor
 
 
+def early_reframe(count: int, dim: int, every: int) -> bool:
+    """Whether a frame that holds ``count`` samples moves before its regular schedule
+    (every ``every`` samples): at ``count = K 2^j < every``. Early in a stream the
+    subspace still moves quickly, and what of it lies outside the frame is lost to the
+    statistics until the next move; so the frame follows it at doubling intervals first
+    (and the slow features of IncSFA's eigen rule come after about 2 K samples)."""
+    if count < dim or count >= every or count % dim:
+        return False
+    multiple = count // dim
+    return multiple & (multiple - 1) == 0  # a power of two
+
+
 def frame_change(new_frame: Tensor, frame: Tensor) -> Tensor:
     """``(K, K)`` map :math:`T = Q F^\\top` from coordinates in ``frame`` to coordinates in
     ``new_frame`` (both ``(K, I)`` with orthonormal rows): for a vector in the span of

@@ -423,19 +423,21 @@ Hyper parse_hyper(const std::vector<double>& h) {
                static_cast<int64_t>(h[14])};
 }
 
-// CCIPCA._finish_step: whether this sample re-orthonormalises. The first frame of the
-// subspace statistics comes as soon as every component has started.
-inline bool reframe_due(const Hyper& h, int64_t n, bool all_started, bool framed) {
-  return h.orthonormalize_every > 0 && all_started &&
-         (n % h.orthonormalize_every == 0 || (h.track_subspace && !framed));
-}
-
-// incsfa.solve_due.
-inline bool solve_due(bool reframed, int64_t count, int64_t K, int64_t every) {
-  if (reframed) return true;
-  if (count >= every || count < K || count % K != 0) return false;
+// subspace.early_reframe.
+inline bool early_reframe(int64_t count, int64_t K, int64_t every) {
+  if (count < K || count >= every || count % K != 0) return false;
   const int64_t multiple = count / K;
   return (multiple & (multiple - 1)) == 0;
+}
+
+// CCIPCA._finish_step: whether this sample re-orthonormalises. With subspace statistics
+// the first frame comes as soon as every component has started, the next ones at
+// doubling sample counts, then every orthonormalize_every samples.
+inline bool reframe_due(const Hyper& h, int64_t n, bool all_started, bool framed,
+                        int64_t count, int64_t K) {
+  if (h.orthonormalize_every <= 0 || !all_started) return false;
+  if (n % h.orthonormalize_every == 0) return true;
+  return h.track_subspace && (!framed || early_reframe(count, K, h.orthonormalize_every));
 }
 
 // ------------------------------------------------------------------------------------
@@ -446,22 +448,24 @@ inline bool solve_due(bool reframed, int64_t count, int64_t K, int64_t every) {
 // ------------------------------------------------------------------------------------
 
 // subspace.accumulate: S = w_old S + w_new mean_b p_b p_b^T for the B rows of P (B, K),
-// on the upper triangle only (j >= i): the statistic is symmetric, and mirror() writes
-// the lower triangle before anything reads the whole matrix. The upper entries are the
-// reference's (p_i p_j = p_j p_i exactly).
+// on the whole matrix (K ~ 40 rows of whole vectors vectorise better than a triangle).
+// (c p_i) p_j and (c p_j) p_i may round apart: mirror() copies the upper triangle over
+// the lower one before anything reads the matrix and at the end of a call, so the state
+// is symmetric and does not depend on how a stream is cut into calls.
 template <typename T>
 void accumulate_outer(T* __restrict S, int64_t K, const T* __restrict P, int64_t B, T w_old,
                       T w_new) {
   const T c = w_new / T(B);
   for (int64_t i = 0; i < K; ++i) {
     T* __restrict row = S + i * K;
+    const T pi = c * P[i];
 #pragma omp simd
-    for (int64_t j = i; j < K; ++j) row[j] *= w_old;
-    for (int64_t b = 0; b < B; ++b) {
+    for (int64_t j = 0; j < K; ++j) row[j] = w_old * row[j] + pi * P[j];
+    for (int64_t b = 1; b < B; ++b) {
       const T* __restrict p = P + b * K;
-      const T pi = c * p[i];
+      const T qi = c * p[i];
 #pragma omp simd
-      for (int64_t j = i; j < K; ++j) row[j] += pi * p[j];
+      for (int64_t j = 0; j < K; ++j) row[j] += qi * p[j];
     }
   }
 }
@@ -494,20 +498,39 @@ struct Frame {
   bool framed;      // a frame has been set (its rows are non-zero)
   bool rayleigh_ritz, track;
 
+  // The frame's rows again, padded to whole 64-byte lines on an aligned base, for the
+  // per-sample coordinates (as AlignedRows does for the vectors); zero beyond I.
+  at::Tensor padded_storage;
+  T* padded;
+  int64_t pld;
+
   Frame(at::Tensor& frame, at::Tensor& cov, at::Tensor& cnt, const Hyper& h)
       : F(frame.data_ptr<T>()), covariance(cov.data_ptr<T>()), count(cnt.data_ptr<int64_t>()),
         K(frame.size(0)), I(frame.size(1)), rayleigh_ritz(h.rayleigh_ritz),
-        track(h.track_subspace) {
+        track(h.track_subspace), pld((I + 15) / 16 * 16) {
     framed = track && K > 0 && dot(F, F, I) > T(0);
+    padded_storage = at::zeros({track ? K : 1, pld}, frame.options());
+    padded = padded_storage.data_ptr<T>();
+    if (framed) repad();
+  }
+
+  void repad() {
+    for (int64_t j = 0; j < K; ++j) std::copy(F + j * I, F + (j + 1) * I, padded + j * pld);
   }
 
   // The end of a call: the buffer holds the whole symmetric matrix.
   void finish() { mirror(covariance, K); }
 
-  // F x for one (I,) vector: its coordinates in the frame, which stays fixed between
-  // re-orthonormalisations (CCIPCA._finish_step, IncSFA._learn_derivatives).
-  void coordinates(const T* x, T* out) const {
-    for (int64_t j = 0; j < K; ++j) out[j] = dot(F + j * I, x, I);
+  // F u (and F d, if d): the coordinates of padded (ld >= pld, zero beyond I) vectors in
+  // the frame, which stays fixed between re-orthonormalisations (CCIPCA._finish_step,
+  // IncSFA._learn_derivatives); one pass over each row for both.
+  void coordinates(const T* __restrict u, const T* __restrict d, T* __restrict pu,
+                   T* __restrict pd) const {
+    for (int64_t j = 0; j < K; ++j) {
+      const T* __restrict f = padded + j * pld;
+      pu[j] = dot(f, u, pld);
+      if (d != nullptr) pd[j] = dot(f, d, pld);
+    }
   }
 
   // F^T of B rows ld apart, into (B, K): one GEMM (the parallel-stream loop).
@@ -603,6 +626,7 @@ struct Frame {
       std::fill(covariance, covariance + K * K, T(0));
     }
     framed = true;
+    repad();
     return has_change;
   }
 };
@@ -788,7 +812,7 @@ void ccipca_loop_impl(const at::Tensor& x, at::Tensor& mean, at::Tensor& vectors
     T* pj = collect ? proj.data() : nullptr;
     ccipca_sample(V, ld, cnt, norms.data(), K, ld, u, r, rr, a, am, T(h.init_tolerance),
                   static_cast<const T*>(nullptr), static_cast<T*>(nullptr), pj);
-    if (reframe_due(h, n, *std::min_element(cnt, cnt + K) > 0, fr.framed)) {
+    if (reframe_due(h, n, *std::min_element(cnt, cnt + K) > 0, fr.framed, *fr.count, K)) {
       fr.anchor(V, ld, norms.data(), change.data(), units.data(), coef.data());
       if (collect) {
         projections(V, ld, K, I, u, static_cast<const T*>(nullptr), proj.data(),
@@ -796,7 +820,7 @@ void ccipca_loop_impl(const at::Tensor& x, at::Tensor& mean, at::Tensor& vectors
       }
     }
     if (fr.framed) {
-      fr.coordinates(u, coords.data());
+      fr.coordinates(u, static_cast<const T*>(nullptr), coords.data(), static_cast<T*>(nullptr));
       fr.add(coords.data(), 1, am);
     }
     if (collect) {
@@ -939,7 +963,7 @@ struct SlowFeatures {
   void store(IncSFAState& s) const {
     s.d_n_samples.fill_(dn);
     s.n_derivatives.fill_(nder);
-    mirror(dcov, K);  // accumulate_outer wrote the upper triangle
+    mirror(dcov, K);  // see accumulate_outer
   }
 
   // rule 'cimca': the gamma estimator and one CIMCA step (per-sample rule for m = 1,
@@ -1005,8 +1029,7 @@ struct SlowFeatures {
   }
   template <typename Fr>
   void solve_at(bool reframed, int64_t n, Fr& fr, const T* norms) {
-    if (!h.eigen || n <= h.mca_start) return;
-    if (!solve_due(reframed, *fr.count, K, h.orthonormalize_every)) return;
+    if (!h.eigen || !reframed || n <= h.mca_start) return;
     if (*fr.count < K || *dcov_count < K) return;
     fr.finish();
     mirror(dcov, K);
@@ -1058,7 +1081,7 @@ void incsfa_loop_impl(const at::Tensor& x, const at::Tensor& is_init, IncSFAStat
     ccipca_sample(V, ld, cnt, norms.data(), K, ld, u, r, rr, a, am, tol, dptr, dproj.data(),
                   pj);
     bool reframed = false;
-    if (reframe_due(h, n, *std::min_element(cnt, cnt + K) > 0, fr.framed)) {
+    if (reframe_due(h, n, *std::min_element(cnt, cnt + K) > 0, fr.framed, *fr.count, K)) {
       const bool has_change =
           fr.anchor(V, ld, norms.data(), change.data(), units.data(), coef.data());
       reframed = true;
@@ -1066,7 +1089,10 @@ void incsfa_loop_impl(const at::Tensor& x, const at::Tensor& is_init, IncSFAStat
       sf.follow(has_change, change.data());
     }
     if (fr.framed) {  // CCIPCA._finish_step: the sample in the frame's coordinates
-      fr.coordinates(u, coords.data());
+      // (and F d for the eigen rule's derivative statistic, in the same pass)
+      const bool with_d = learns && h.eigen;
+      fr.coordinates(u, with_d ? d : static_cast<const T*>(nullptr), coords.data(),
+                     dcoords.data());
       fr.add(coords.data(), 1, am);
     }
     // CCIPCA.whitening_scale: S u = scale * (V u) without forming S.
@@ -1075,7 +1101,6 @@ void incsfa_loop_impl(const at::Tensor& x, const at::Tensor& is_init, IncSFAStat
     }
     if (learns) {
       for (int64_t j = 0; j < K; ++j) dz[j] = scale[j] * dproj[j];
-      if (h.eigen && fr.framed) fr.coordinates(d, dcoords.data());
       sf.learn(dz.data(), dcoords.data(), 1, n, fr.framed, tol);
     }
     sf.solve_at(reframed, n, fr, norms.data());
@@ -1397,7 +1422,7 @@ void incsfa_streams_impl(const at::Tensor& x, const at::Tensor& is_init, IncSFAS
       ccipca_batch_explicit(Zo, ld, cnt, K, I, r.data(), B, am, tol);
     }
     bool reframed = false;
-    if (reframe_due(h, n, *std::min_element(cnt, cnt + K) > 0, fr.framed)) {
+    if (reframe_due(h, n, *std::min_element(cnt, cnt + K) > 0, fr.framed, *fr.count, K)) {
       const bool has_change =
           fr.anchor(Zo, ld, norms.data(), change.data(), units.data(), coef.data());
       sf.follow(has_change, change.data());

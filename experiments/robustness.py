@@ -1,0 +1,485 @@
+"""Every seed, not the median: IncSFA-TD on the visual room over many seeds; writes
+docs/robustness.md (per-seed tables, minimum and median, distributions, sensitivity).
+
+    python -m experiments.robustness --seeds 0-19
+
+Runs, 2 at a time by default (``--jobs``), each in its own process and folder under
+``--root``; a run whose ``results.json`` exists is gathered, not repeated, so an
+interrupted report resumes where it stopped. What is run:
+
+* ``main``: the experiment on its defaults with three value bases: IncSFA (the
+  library's defaults), the true PVFs (``--features pvf``) and batch SFA;
+* ``paper``: ``--config paper`` (the paper's protocol), and the same protocol with one
+  change at a time (``--sensitivity-seeds``): the TD rate, the value learner, the
+  constant in the value basis, the slow-feature rule;
+* ``control``: the reward against the TD(0) rate and the number of value-learning
+  steps (``--sensitivity-seeds``);
+* ``features``: the PVF similarity of the exploration phase alone against CIMCA's
+  rate, the whitening dimension K and the re-orthonormalisation schedule (all seeds;
+  ``python -m experiments.robustness feature-run`` runs one of them).
+
+The defaults were chosen on other seeds (1000-1019, see docs/robustness.md); the
+report's seeds are not used for tuning.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+from concurrent.futures import as_completed
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+
+from .analysis import cell_features, pvf_similarity, room_stream
+from .incsfa_td import PLACES, Config
+
+ROOT = Path(__file__).resolve().parents[1]
+SOURCES = ("incsfa", "pvf", "batch-sfa")
+FEATURE_BAR, REWARD_BAR, MEDIAN_BAR = 0.95, 0.85, 0.93
+"""The issue's bars: each canonical correlation, each run's reward, the median reward."""
+
+PAPER_CHANGES: dict[str, list[str]] = {
+    "paper": [],
+    "paper, alpha = 0.05": ["--td-lr", "0.05"],
+    "paper, LSTD": ["--value-learner", "lstd"],
+    "paper, constant in the basis": ["--value-bias", "true"],
+    "paper, eigen rule": ["--rule", "eigen"],
+    "paper, J = 12": ["--out-features", "12"],
+}
+"""The paper's protocol and the single changes tried on it (run-name -> extra flags)."""
+TD_RATES = (1e-4, 1e-3, 1e-2, 0.05, 0.2)
+VALUE_STEPS = (300, 1000, 3000, 10000)
+CIMCA_RATES = (2e-4, 1e-3, 2e-3, 1e-2)
+WHITENING_DIMS = (24, 32, 40, 48, 64)
+SCHEDULES: dict[str, dict] = {
+    "eigen, every K = 40": {"orthonormalize_every": 40},
+    "eigen, every 4K = 160 (default)": {},
+    "eigen, every 16K = 640": {"orthonormalize_every": 640},
+    "eigen, amnesic averages": {"amnesia": [20.0, 500.0, 2.0, 10000.0]},
+    "cimca 0.002 / (1 + t/5000), every K (previous default)": {
+        "rule": "cimca",
+        "lr": 0.002,
+        "lr_half_life": 5000.0,
+    },
+}
+"""Whitening / averaging schedules of the features-only runs (label -> IncSFA kwargs)."""
+
+
+@dataclass
+class Run:
+    """One process: a command that writes ``out/results.json``."""
+
+    out: Path
+    args: list[str]
+    group: str
+    meta: dict = field(default_factory=dict)
+
+
+def parse_seeds(text: str) -> list[int]:
+    """``"0-19"``, ``"0,3,7"`` or ``"5"``."""
+    seeds: list[int] = []
+    for part in text.split(","):
+        if "-" in part:
+            lo, hi = part.split("-")
+            seeds += range(int(lo), int(hi) + 1)
+        else:
+            seeds.append(int(part))
+    return seeds
+
+
+def plan(
+    root: Path, seeds: list[int], sensitivity: list[int], extra: list[str], feature_steps: int
+) -> list[Run]:
+    """Every run of the report. ``extra`` goes to every experiment run (after the run's
+    own flags), ``feature_steps`` is the length of the features-only streams."""
+
+    def experiment(out: Path, seed: int, *flags: str) -> list[str]:
+        return ["-m", "experiments.incsfa_td", "--seed", str(seed), "--out", str(out),
+                "--no-progress", "--no-tensorboard", *flags, *extra]  # fmt: skip
+
+    runs = []
+    for source in SOURCES:
+        for s in seeds:
+            out = root / "main" / source / f"seed{s}"
+            runs.append(Run(out, experiment(out, s, "--features", source), "main",
+                            {"source": source, "seed": s}))  # fmt: skip
+    for name, flags in PAPER_CHANGES.items():
+        for s in seeds if name == "paper" else sensitivity:
+            out = root / "paper" / name.replace(" ", "").replace(",", "_") / f"seed{s}"
+            runs.append(Run(out, experiment(out, s, "--config", "paper", *flags), "paper",
+                            {"change": name, "seed": s}))  # fmt: skip
+    for rate in TD_RATES:
+        for s in sensitivity:
+            out = root / "control" / f"td{rate:g}" / f"seed{s}"
+            flags = ("--value-learner", "td", "--td-lr", str(rate))
+            runs.append(Run(out, experiment(out, s, *flags), "control",
+                            {"axis": "td_lr", "value": rate, "seed": s}))  # fmt: skip
+    for steps in VALUE_STEPS:
+        for s in sensitivity:
+            out = root / "control" / f"value{steps}" / f"seed{s}"
+            runs.append(Run(out, experiment(out, s, "--value-steps", str(steps)), "control",
+                            {"axis": "value_steps", "value": steps, "seed": s}))  # fmt: skip
+    layer_variants = [("cimca_lr", r, {"rule": "cimca", "lr": r}) for r in CIMCA_RATES]
+    layer_variants += [("whitening_dim", k, {"whitening_dim": k}) for k in WHITENING_DIMS]
+    layer_variants += [("schedule", label, kw) for label, kw in SCHEDULES.items()]
+    for axis, value, kwargs in layer_variants:
+        for s in seeds:
+            tag = f"{axis}-{value}".replace(" ", "").replace(",", "_").replace("/", "_")
+            out = root / "features" / tag / f"seed{s}"
+            args = ["-m", "experiments.robustness", "feature-run", "--seed", str(s),
+                    "--out", str(out), "--layer", json.dumps(kwargs),
+                    "--steps", str(feature_steps)]  # fmt: skip
+            runs.append(Run(out, args, "features", {"axis": axis, "value": value, "seed": s}))
+    return runs
+
+
+def _launch(args: list[str], out: Path) -> None:
+    """One run in a worker process (the imports are paid once per worker, not per run)."""
+    import contextlib
+
+    from . import incsfa_td
+
+    out.mkdir(parents=True, exist_ok=True)
+    with open(out / "log.txt", "w") as log, contextlib.redirect_stdout(log):
+        if args[1] == "experiments.incsfa_td":
+            code = incsfa_td.main(args[2:])
+        else:
+            code = main(args[2:])
+    if code != 0:
+        raise RuntimeError(f"run {out} exited with {code}; see {out / 'log.txt'}")
+
+
+def execute(runs: list[Run], jobs: int, progress: bool) -> None:
+    """Run what is missing, ``jobs`` at a time (worker processes), with a progress bar."""
+    from concurrent.futures import ProcessPoolExecutor
+
+    todo = [r for r in runs if not (r.out / "results.json").exists()]
+    bar = None
+    if progress and todo:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(todo), unit="run", desc="robustness", dynamic_ncols=True)
+    with ProcessPoolExecutor(jobs) as pool:
+        for future in as_completed([pool.submit(_launch, r.args, r.out) for r in todo]):
+            future.result()
+            if bar is not None:
+                bar.update(1)
+    if bar is not None:
+        bar.close()
+
+
+# --- one features-only run ----------------------------------------------------------------
+def feature_run(seed: int, out: Path, layer: dict, steps: int = 40_000) -> dict:
+    """The exploration phase alone: IncSFA with the experiment's J and K (and ``layer``'s
+    overrides) on a 40,000-step random walk; the PVF similarity of its features."""
+    from torch_incsfa import IncSFA
+
+    torch.set_num_threads(1)
+    env, x = room_stream(seed, steps)
+    torch.manual_seed(seed)
+    config = Config()
+    kwargs = {"out_features": config.out_features, "whitening_dim": config.whitening_dim}
+    sfa = IncSFA(900, **(kwargs | layer))
+    sfa.update(x)
+    result = {
+        "seed": seed,
+        "layer": layer,
+        "lem_similarity": pvf_similarity(cell_features(sfa.weight, sfa.mean, env), env),
+    }
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "results.json").write_text(json.dumps(result, indent=2))
+    return result
+
+
+# --- the report ---------------------------------------------------------------------------
+def _summary(run: Run) -> dict:
+    r = json.loads((run.out / "results.json").read_text())
+    row = dict(run.meta)
+    row["cc"] = r["lem_similarity"]["first3"]
+    if "places" in r:
+        places = r["places"]
+        row["cc_final"] = {p: places[p]["lem_similarity_final"]["first3"] for p in places}
+        row["reward"] = {p: round(places[p]["fraction_of_optimal"], 4) for p in places}
+        row["policy_rate"] = {
+            p: [round(places[p]["policy_rate_after_value_phase"], 4),
+                round(places[p]["policy_rate_final"], 4)]  # fmt: skip
+            for p in places
+        }
+    return row
+
+
+def _stat(values: list[float]) -> str:
+    return f"{min(values):.3f} / {statistics.median(values):.3f}"
+
+
+def _feature_mins(row: dict) -> float:
+    """The smallest canonical correlation at the end of exploration and of each phase."""
+    finals = [min(v) for v in row.get("cc_final", {}).values()]
+    return min([min(row["cc"]), *finals])
+
+
+def report(rows: list[dict], seeds: list[int], sensitivity: list[int], command: str,
+           figures: Path) -> str:  # fmt: skip
+    main = {s: {r["seed"]: r for r in rows if r["group"] == "main" and r["source"] == s}
+            for s in SOURCES}  # fmt: skip
+    lines = [
+        "# Robustness: every seed, not the median",
+        "",
+        "Produced by (from the repository root, after `source .ci/env.sh`; about 45",
+        "minutes on 2 cores, resumable):",
+        "",
+        f"    {command}",
+        "",
+        "Every number here comes from that command; the per-seed summaries behind every",
+        "table and figure are in [`robustness.json`](robustness.json). The defaults were",
+        f"chosen on seeds 1000-1019; the {len(seeds)} seeds reported here were not used",
+        "for tuning. Canonical correlations: the first 3 features against the first 3",
+        "non-constant PVFs over the 32 cells. Reward: exploitation reward per step after",
+        "the burn-in, as a fraction of the optimal rate. *Policy*: the exact reward rate",
+        "(same units) of the greedy policy on the learned values, from the transition",
+        "model (`experiments.analysis.greedy_policy_rate`): free of the sampling noise of",
+        "the 4,000 measured steps (the ceiling with 5% random actions is 0.941 in the",
+        "inner room, 0.947 at the bottom centre).",
+        "",
+        "## Minimum / median over the seeds",
+        "",
+        "| value basis | smallest cc, end of exploration | smallest cc, end of each phase "
+        "| reward, inner room | reward, bottom centre | both places |",
+        "| --- | --- | --- | --- | --- | --- |",
+    ]
+    verdicts = []
+    for source in SOURCES:
+        runs = [main[source][s] for s in seeds if s in main[source]]
+        if not runs:
+            continue
+        explore = [min(r["cc"]) for r in runs]
+        phases = [_feature_mins(r) for r in runs]
+        inner = [r["reward"]["inner-room"] for r in runs]
+        bottom = [r["reward"]["bottom-center"] for r in runs]
+        both = inner + bottom
+        lines.append(
+            f"| {source} | {_stat(explore)} | {_stat(phases)} | {_stat(inner)} | "
+            f"{_stat(bottom)} | {_stat(both)} |"
+        )
+        ok_reward = min(both) >= REWARD_BAR and statistics.median(both) >= MEDIAN_BAR
+        verdicts.append(
+            f"- {source}: reward >= {REWARD_BAR:.0%} on every one of the {len(both)} runs and "
+            f"median >= {MEDIAN_BAR:.0%}: **{'met' if ok_reward else 'not met'}** "
+            f"(min {min(both):.3f}, median {statistics.median(both):.3f})"
+        )
+        if source == "incsfa":
+            ok = min(phases) >= FEATURE_BAR
+            verdicts.insert(0, f"- features: each of the first 3 canonical correlations >= "
+                            f"{FEATURE_BAR} on every seed, at the end of exploration and of "
+                            f"each exploitation phase: **{'met' if ok else 'not met'}** "
+                            f"(min {min(phases):.4f})")  # fmt: skip
+    lines += ["", *verdicts, "", "![Distributions over the seeds](figures/robustness.png)", ""]
+    lines += [
+        "Distributions over the seeds: the smallest canonical correlation (left) and the",
+        "reward of each run (right, both places), one dot a run.",
+        "",
+        "## Per seed",
+        "",
+        "| seed | IncSFA cc1 / cc2 / cc3 | smallest cc at the end of the phases | "
+        "IncSFA reward (inner, bottom) | policy after value phase, final | "
+        "PVF basis reward | batch SFA reward |",
+        "| --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for s in seeds:
+        if s not in main["incsfa"]:
+            continue
+        r = main["incsfa"][s]
+        cells = [
+            f"{s}",
+            " / ".join(f"{c:.4f}" for c in r["cc"]),
+            f"{_feature_mins(r):.4f}",
+            ", ".join(f"{r['reward'][p]:.3f}" for p in PLACES),
+            "; ".join(
+                f"{r['policy_rate'][p][0]:.3f} -> {r['policy_rate'][p][1]:.3f}" for p in PLACES
+            ),
+        ]
+        for source in ("pvf", "batch-sfa"):
+            other = main[source].get(s)
+            cells.append(", ".join(f"{other['reward'][p]:.3f}" for p in PLACES) if other else "")
+        lines.append("| " + " | ".join(cells) + " |")
+    lines += _paper_section(rows, seeds)
+    lines += _sensitivity_section(rows)
+    return "\n".join(lines) + "\n"
+
+
+def _paper_section(rows: list[dict], seeds: list[int]) -> list[str]:
+    paper = [r for r in rows if r["group"] == "paper"]
+    if not paper:
+        return []
+    lines = [
+        "",
+        "## The paper's protocol, and one change at a time",
+        "",
+        "`--config paper`: CIMCA at eta = 0.0002 (constant), TD(0) at alpha = 0.0001, no",
+        "constant in the value basis, J = 8 as before, discount 0.97. Each other row",
+        "changes one thing of it (on the sensitivity seeds).",
+        "",
+        "| protocol | seeds | smallest cc (min / median) | reward, both places (min / median) "
+        "| policy after the value phase (min / median) |",
+        "| --- | --- | --- | --- | --- |",
+    ]
+    for name in PAPER_CHANGES:
+        runs = [r for r in paper if r["change"] == name]
+        if not runs:
+            continue
+        both = [v for r in runs for v in r["reward"].values()]
+        after = [v[0] for r in runs for v in r["policy_rate"].values()]
+        lines.append(
+            f"| {name} | {len(runs)} | {_stat([min(r['cc']) for r in runs])} | {_stat(both)} "
+            f"| {_stat(after)} |"
+        )
+    return lines
+
+
+def _sensitivity_section(rows: list[dict]) -> list[str]:
+    lines = ["", "## Sensitivity", "", "![Sensitivity over seeds](figures/robustness_sensitivity.png)", ""]
+    lines += [
+        "Top: reward of each run against the TD(0) rate (with `--value-learner td`; the",
+        "default learner, LSTD, has no rate) and against the number of value-learning",
+        "random-walk steps (default learner). Bottom: the smallest canonical correlation at",
+        "the end of a 40,000-step exploration against CIMCA's constant rate eta",
+        "(`rule='cimca'`), the whitening dimension K and the re-orthonormalisation /",
+        "averaging schedule (defaults otherwise). Lines: median; shading: min to max over",
+        "the seeds; dots: the runs.",
+        "",
+        "| axis | value | runs | min | median |",
+        "| --- | --- | --- | --- | --- |",
+    ]
+    for group, axis in (("control", "td_lr"), ("control", "value_steps"),
+                        ("features", "cimca_lr"), ("features", "whitening_dim"),
+                        ("features", "schedule")):  # fmt: skip
+        chosen = [r for r in rows if r["group"] == group and r["axis"] == axis]
+        for value in dict.fromkeys(r["value"] for r in chosen):
+            runs = [r for r in chosen if r["value"] == value]
+            if group == "control":
+                values = [v for r in runs for v in r["reward"].values()]
+                what = "reward"
+            else:
+                values = [min(r["cc"]) for r in runs]
+                what = "smallest cc"
+            lines.append(
+                f"| {axis} ({what}) | {value} | {len(values)} | {min(values):.3f} "
+                f"| {statistics.median(values):.3f} |"
+            )
+    return lines
+
+
+def plot(rows: list[dict], figures: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    figures.mkdir(parents=True, exist_ok=True)
+    main = [r for r in rows if r["group"] == "main"]
+    fig, (left, right) = plt.subplots(1, 2, figsize=(10, 3.8))
+    for i, source in enumerate(SOURCES):
+        runs = [r for r in main if r["source"] == source]
+        cc = [_feature_mins(r) for r in runs]
+        rewards = [v for r in runs for v in r["reward"].values()]
+        jitter = torch.linspace(-0.15, 0.15, max(len(cc), 2))[: len(cc)].tolist()
+        left.scatter([i + j for j in jitter], cc, s=14, alpha=0.8)
+        jitter = torch.linspace(-0.2, 0.2, max(len(rewards), 2))[: len(rewards)].tolist()
+        right.scatter([i + j for j in jitter], rewards, s=14, alpha=0.8)
+    for axis, bar, label in ((left, FEATURE_BAR, "smallest canonical correlation"),
+                             (right, REWARD_BAR, "reward / optimal")):  # fmt: skip
+        axis.axhline(bar, color="grey", linestyle="--", linewidth=1, label=f"bar {bar}")
+        axis.set_xticks(range(len(SOURCES)), SOURCES)
+        axis.set_ylabel(label)
+        axis.set_xlabel("value basis")
+        axis.legend(loc="lower left", fontsize=8)
+    left.set_title("features (end of every phase)")
+    right.set_title("control (both places)")
+    fig.tight_layout()
+    fig.savefig(figures / "robustness.png", dpi=120)
+    plt.close(fig)
+
+    fig, axes = plt.subplots(2, 3, figsize=(13, 7))
+    panels = [
+        (axes[0, 0], "control", "td_lr", "TD(0) rate alpha", True, "reward / optimal"),
+        (axes[0, 1], "control", "value_steps", "value-learning steps", True, "reward / optimal"),
+        (axes[1, 0], "features", "cimca_lr", "CIMCA rate eta (rule cimca)", True, "smallest cc"),
+        (axes[1, 1], "features", "whitening_dim", "whitening dimension K", False, "smallest cc"),
+        (axes[1, 2], "features", "schedule", "", False, "smallest cc"),
+    ]
+    for axis, group, name, xlabel, log, ylabel in panels:
+        chosen = [r for r in rows if r["group"] == group and r["axis"] == name]
+        values = list(dict.fromkeys(r["value"] for r in chosen))
+        if not values:
+            continue
+        xs = list(range(len(values))) if name == "schedule" else values
+        lows, mids, highs = [], [], []
+        for x, value in zip(xs, values, strict=True):
+            runs = [r for r in chosen if r["value"] == value]
+            ys = ([v for r in runs for v in r["reward"].values()] if group == "control"
+                  else [min(r["cc"]) for r in runs])  # fmt: skip
+            axis.scatter([x] * len(ys), ys, s=8, alpha=0.5, color="tab:blue")
+            lows.append(min(ys))
+            mids.append(statistics.median(ys))
+            highs.append(max(ys))
+        axis.plot(xs, mids, color="tab:blue", label="median")
+        axis.fill_between(xs, lows, highs, alpha=0.15, color="tab:blue", label="min-max")
+        bar = REWARD_BAR if group == "control" else FEATURE_BAR
+        axis.axhline(bar, color="grey", linestyle="--", linewidth=1, label=f"bar {bar}")
+        if log:
+            axis.set_xscale("log")
+        if name == "schedule":
+            axis.set_xticks(xs, [str(v).split(" (")[0] for v in values], rotation=25,
+                            ha="right", fontsize=7)  # fmt: skip
+        axis.set_xlabel(xlabel or "whitening / averaging schedule")
+        axis.set_ylabel(ylabel)
+        axis.legend(loc="lower right", fontsize=7)
+    axes[0, 2].axis("off")
+    fig.tight_layout()
+    fig.savefig(figures / "robustness_sensitivity.png", dpi=120)
+    plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if argv[:1] == ["feature-run"]:
+        parser = argparse.ArgumentParser(prog="python -m experiments.robustness feature-run")
+        parser.add_argument("--seed", type=int, required=True)
+        parser.add_argument("--out", type=Path, required=True)
+        parser.add_argument("--layer", default="{}", help="IncSFA keyword arguments, JSON")
+        parser.add_argument("--steps", type=int, default=40_000)
+        args = parser.parse_args(argv[1:])
+        feature_run(args.seed, args.out, json.loads(args.layer), args.steps)
+        return 0
+    parser = argparse.ArgumentParser(
+        prog="python -m experiments.robustness", description=__doc__.split("\n\n")[0]
+    )
+    parser.add_argument("--seeds", default="0-19", help="reported seeds, e.g. 0-19")
+    parser.add_argument("--sensitivity-seeds", default="0-9",
+                        help="seeds of the paper-protocol changes and the control sweeps")
+    parser.add_argument("--root", type=Path, default=Path("runs/robustness"))
+    parser.add_argument("--jobs", type=int, default=2, help="runs at a time")
+    parser.add_argument("--out", type=Path, default=ROOT / "docs" / "robustness.md")
+    parser.add_argument("--no-progress", action="store_true")
+    parser.add_argument("--feature-steps", type=int, default=40_000, help=argparse.SUPPRESS)
+    args, extra = parser.parse_known_args(argv)  # the rest goes to every experiment run
+    seeds, sensitivity = parse_seeds(args.seeds), parse_seeds(args.sensitivity_seeds)
+    runs = plan(args.root, seeds, sensitivity, extra, args.feature_steps)
+    execute(runs, args.jobs, not args.no_progress)
+    rows = [_summary(r) | {"group": r.group} for r in runs]
+    command = " ".join(["python -m experiments.robustness", "--seeds", args.seeds,
+                        "--sensitivity-seeds", args.sensitivity_seeds, *extra])  # fmt: skip
+    figures = args.out.parent / "figures"
+    plot(rows, figures)
+    args.out.write_text(report(rows, seeds, sensitivity, command, figures))
+    (args.out.parent / "robustness.json").write_text(json.dumps(rows, separators=(",", ":")))
+    print(f"wrote {args.out}, {args.out.parent / 'robustness.json'} and figures in {figures}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
