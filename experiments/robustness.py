@@ -56,17 +56,17 @@ VALUE_STEPS = (300, 1000, 3000, 10000)
 CIMCA_RATES = (2e-4, 1e-3, 2e-3, 1e-2)
 WHITENING_DIMS = (24, 32, 40, 48, 64)
 SCHEDULES: dict[str, dict] = {
-    "eigen, every K = 40": {"orthonormalize_every": 40},
-    "eigen, every 4K = 160 (default)": {},
-    "eigen, every 16K = 640": {"orthonormalize_every": 640},
-    "eigen, amnesic averages": {"amnesia": [20.0, 500.0, 2.0, 10000.0]},
-    "cimca 0.002 / (1 + t/5000), every K (previous default)": {
-        "rule": "cimca",
-        "lr": 0.002,
-        "lr_half_life": 5000.0,
-    },
+    "eigen, every K": {"orthonormalize_every": 40},
+    "eigen, every 4K": {"orthonormalize_every": 160},
+    "eigen, every 16K (default)": {},
+    "eigen, every 64K": {"orthonormalize_every": 2560},
+    "eigen, amnesic": {"amnesia": [20.0, 500.0, 2.0, 10000.0]},
+    "cimca, previous default": {"rule": "cimca", "lr": 0.002, "lr_half_life": 5000.0},
 }
-"""Whitening / averaging schedules of the features-only runs (label -> IncSFA kwargs)."""
+"""Re-orthonormalisation / averaging schedules of the features-only runs (label -> IncSFA
+keyword arguments; K = 40). ``amnesic``: ``Amnesia()``, CCIPCA's default; ``cimca,
+previous default``: the rule and rate schedule (eta = 0.002 / (1 + t / 5000), every K)
+the experiment used before the eigen rule."""
 
 
 @dataclass
@@ -205,8 +205,10 @@ def _summary(run: Run) -> dict:
         row["cc_final"] = {p: places[p]["lem_similarity_final"]["first3"] for p in places}
         row["reward"] = {p: round(places[p]["fraction_of_optimal"], 4) for p in places}
         row["policy_rate"] = {
-            p: [round(places[p]["policy_rate_after_value_phase"], 4),
-                round(places[p]["policy_rate_final"], 4)]  # fmt: skip
+            p: [
+                round(places[p]["policy_rate_after_value_phase"], 4),
+                round(places[p]["policy_rate_final"], 4),
+            ]
             for p in places
         }
     return row
@@ -341,7 +343,13 @@ def _paper_section(rows: list[dict], seeds: list[int]) -> list[str]:
 
 
 def _sensitivity_section(rows: list[dict]) -> list[str]:
-    lines = ["", "## Sensitivity", "", "![Sensitivity over seeds](figures/robustness_sensitivity.png)", ""]
+    lines = [
+        "",
+        "## Sensitivity",
+        "",
+        "![Sensitivity over seeds](figures/robustness_sensitivity.png)",
+        "",
+    ]
     lines += [
         "Top: reward of each run against the TD(0) rate (with `--value-learner td`; the",
         "default learner, LSTD, has no rate) and against the number of value-learning",
@@ -433,12 +441,22 @@ def plot(rows: list[dict], figures: Path) -> None:
         if log:
             axis.set_xscale("log")
         if name == "schedule":
-            axis.set_xticks(xs, [str(v).split(" (")[0] for v in values], rotation=25,
-                            ha="right", fontsize=7)  # fmt: skip
+            axis.set_xticks(xs, values, rotation=25, ha="right", fontsize=7)
         axis.set_xlabel(xlabel or "whitening / averaging schedule")
         axis.set_ylabel(ylabel)
         axis.legend(loc="lower right", fontsize=7)
-    axes[0, 2].axis("off")
+    paper = [r for r in rows if r["group"] == "paper"]
+    names = [n for n in PAPER_CHANGES if any(r["change"] == n for r in paper)]
+    axis = axes[0, 2]
+    for i, name in enumerate(names):
+        ys = [v for r in paper if r["change"] == name for v in r["reward"].values()]
+        axis.scatter([i] * len(ys), ys, s=8, alpha=0.5, color="tab:orange")
+        axis.plot([i - 0.3, i + 0.3], [statistics.median(ys)] * 2, color="tab:orange")
+    axis.axhline(REWARD_BAR, color="grey", linestyle="--", linewidth=1)
+    axis.set_xticks(range(len(names)), [n.replace("paper, ", "+ ") for n in names],
+                    rotation=25, ha="right", fontsize=7)  # fmt: skip
+    axis.set_ylabel("reward / optimal")
+    axis.set_title("the paper's protocol, one change at a time", fontsize=9)
     fig.tight_layout()
     fig.savefig(figures / "robustness_sensitivity.png", dpi=120)
     plt.close(fig)
@@ -459,8 +477,11 @@ def main(argv: list[str] | None = None) -> int:
         prog="python -m experiments.robustness", description=__doc__.split("\n\n")[0]
     )
     parser.add_argument("--seeds", default="0-19", help="reported seeds, e.g. 0-19")
-    parser.add_argument("--sensitivity-seeds", default="0-9",
-                        help="seeds of the paper-protocol changes and the control sweeps")
+    parser.add_argument(
+        "--sensitivity-seeds",
+        default="0-9",
+        help="seeds of the paper-protocol changes and the control sweeps",
+    )
     parser.add_argument("--root", type=Path, default=Path("runs/robustness"))
     parser.add_argument("--jobs", type=int, default=2, help="runs at a time")
     parser.add_argument("--out", type=Path, default=ROOT / "docs" / "robustness.md")
