@@ -11,20 +11,34 @@ statistics by one merged state, identical on every rank:
   count-weighted average (after aligning their signs with the first rank's), then the
   directions are re-orthonormalised in component order and the norms (eigenvalue
   estimates) set to the count-weighted average of the ranks' norms;
-* **CIMCA weights** have no sufficient statistic: they are averaged (model averaging,
-  as in local SGD) after sign alignment, then each row is normalised, as CIMCA does
-  after every step;
+* **subspace statistics** (the ``K x K`` covariances in an orthonormal frame of the
+  tracked subspace, :mod:`torch_incsfa.subspace`): every rank holds its own in its own
+  frame :math:`F_r`; each carries it into the merged frame :math:`F`, the unit rows of
+  the merged CCIPCA vectors, with :math:`T_r = F F_r^\\top` (what a
+  re-orthonormalisation does locally), and the carried statistics get the
+  count-weighted average (``frame_count``, IncSFA's ``derivative_count``). A rank with
+  no frame yet has count zero and weighs nothing; the merged frame is set on every
+  rank as soon as one rank had one;
+* **slow features**: under IncSFA's ``rule="eigen"`` they are solved again from the
+  merged statistics (the layer's own solve, with the averaged weights as the sign
+  reference, identical on every rank), and the slowness is that solve's; under
+  ``rule="cimca"`` the weights have no sufficient statistic: they are averaged (model
+  averaging, as in local SGD) after sign alignment, then each row is normalised, as
+  CIMCA does after every step;
 * **counters** become the per-rank mean (rounded up), i.e. they keep counting time
   steps of one rank, so amnesic weights and learning-rate schedules see what a single
   stream of the same length would: with equal counts, averaging after equal local
   steps is exactly the amnesic average of the rank-averaged stream, the rule the
   ``(B, T, I)`` parallel-stream mode uses.
 
-Collectives: one broadcast (the first rank's directions, for the signs) and one
-``all_reduce`` per dtype of one flat tensor (the float sums and the int64 counts),
-all on the buffers' device, so gloo (CPU) and NCCL (CUDA) both work. Nothing is
-written until every collective has returned: a failed or timed-out collective leaves
-the rank's local state. See ``docs/distributed.md``.
+Collectives: one broadcast (the first rank's directions, for the signs), one
+``all_reduce`` per dtype of one flat tensor (the float sums and the int64 counts), and,
+once some rank has a frame, a second ``all_reduce`` of the carried ``K x K`` statistics
+(which needs the merged vectors of the first: :math:`T_r` depends on them), all on the
+buffers' device, so gloo (CPU) and NCCL (CUDA) both work. Whether that second round
+takes place depends only on reduced counts, so every rank makes the same choice.
+Nothing is written until every collective has returned: a failed or timed-out
+collective leaves the rank's local state. See ``docs/distributed.md``.
 
 Everything here is a no-op when :mod:`torch.distributed` is unavailable, not
 initialised, or the group has a single rank.
@@ -37,6 +51,8 @@ from typing import Any
 
 import torch
 from torch import Tensor
+
+from .subspace import carry, frame_change
 
 try:  # builds without distributed support have the module but not its functions
     import torch.distributed as dist
@@ -151,11 +167,24 @@ def merge_unit_rows(row_sum: Tensor) -> Tensor:
     return row_sum / row_sum.norm(dim=1, keepdim=True).clamp_min(_TINY)
 
 
+def merged_frame(vectors: Tensor) -> Tensor:
+    """The frame of the merged subspace statistics: the unit rows of the merged CCIPCA
+    vectors, orthonormal since :func:`merge_ccipca_vectors` re-orthonormalised them (the
+    frame a re-orthonormalisation of those vectors would set locally)."""
+    return vectors / vectors.norm(dim=1, keepdim=True).clamp_min(_TINY)
+
+
 # --- layer states --------------------------------------------------------------------
 class _CCIPCAState:
-    """The float and int64 contributions of one CCIPCA layer to a merge."""
+    """One CCIPCA layer's part of a merge: its contributions to the first ``all_reduce``
+    (``floats``, ``ints``), then, once the merged vectors are known (:meth:`merge`), to
+    the second (``carried``: its ``K x K`` statistics carried into the merged frame),
+    and the merged values, written by :meth:`write` once every collective is done."""
 
-    def __init__(self, layer: Any, signs: Tensor) -> None:
+    def __init__(self, layer: Any, signs: Tensor, followers: tuple = ()) -> None:
+        """``followers``: ``(statistic, count)`` buffer pairs of an owning layer that live
+        in this layer's frame (IncSFA's derivative covariance), merged like its own
+        ``(frame_covariance, frame_count)``, which comes first."""
         self.layer = layer
         dtype = layer.vectors.dtype
         n, counts = layer.n_samples, layer.counts
@@ -163,55 +192,113 @@ class _CCIPCAState:
         c = counts.to(dtype)
         self.floats = [layer.running_mean * n.to(dtype), vectors * c[:, None]]
         self.floats.append(layer.vectors.norm(dim=1) * c)
-        self.ints = [n.reshape(1), counts]
+        self.pairs = [(layer.frame_covariance, layer.frame_count), *followers]
+        self.ints = [n.reshape(1), counts, *(count.reshape(1) for _, count in self.pairs)]
+        self.change: Tensor | None = None
+        self.carried: list[Tensor] = []
 
-    def merged(self, floats: list[Tensor], ints: list[Tensor], world: int) -> list[Tensor]:
+    def merge(self, floats: list[Tensor], ints: list[Tensor], world: int) -> None:
+        """The merged values of the first round; prepares :attr:`carried`."""
         mean_sum, vector_sum, norm_sum = floats
-        n_sum, count_sum = ints
-        return [
-            weighted_average(mean_sum, n_sum),
-            merge_ccipca_vectors(vector_sum, norm_sum, count_sum),
-            mean_count(count_sum, world),
-            mean_count(n_sum, world).reshape(()),
-        ]
+        n_sum, count_sum, *self.count_sums = ints
+        self.mean = weighted_average(mean_sum, n_sum)
+        self.vectors = merge_ccipca_vectors(vector_sum, norm_sum, count_sum)
+        self.counts = mean_count(count_sum, world)
+        self.n_samples = mean_count(n_sum, world).reshape(())
+        self.statistic_counts = [mean_count(c, world).reshape(()) for c in self.count_sums]
+        self.frame = torch.zeros_like(self.layer.frame)
+        # Decided on reduced counts, so every rank issues the second round or none does.
+        if int(self.count_sums[0]) > 0:
+            self.frame = merged_frame(self.vectors)
+            # T_r: this rank's frame coordinates -> the merged frame's. A rank without a
+            # frame yet has a zero frame (T_r = 0) and zero counts: it adds nothing.
+            self.change = frame_change(self.frame, self.layer.frame)  # (K, K)
+            self.carried = [
+                carry(statistic, self.change) * count.to(statistic.dtype)
+                for statistic, count in self.pairs
+            ]
 
-    def write(self, values: list[Tensor]) -> None:
-        mean, vectors, counts, n = values
-        self.layer.running_mean.copy_(mean)
-        self.layer.vectors.copy_(vectors)
-        self.layer.counts.copy_(counts)
-        self.layer.n_samples.copy_(n)
+    def finish(self, carried_sums: list[Tensor]) -> None:
+        """The count-weighted averages of the ranks' carried statistics."""
+        if self.change is None:  # no rank has a frame: nothing to average
+            self.statistics = [torch.zeros_like(statistic) for statistic, _ in self.pairs]
+        else:
+            self.statistics = [
+                weighted_average(total, count)
+                for total, count in zip(carried_sums, self.count_sums, strict=True)
+            ]
+
+    def write(self) -> None:
+        layer = self.layer
+        layer.running_mean.copy_(self.mean)
+        layer.vectors.copy_(self.vectors)
+        layer.counts.copy_(self.counts)
+        layer.n_samples.copy_(self.n_samples)
+        layer.frame.copy_(self.frame)
+        merged = zip(self.pairs, self.statistics, self.statistic_counts, strict=True)
+        for (statistic, count), value, merged_count in merged:
+            statistic.copy_(value)
+            count.copy_(merged_count)
+
+
+def _split(sums: list[Tensor], sizes: list[int]) -> list[list[Tensor]]:
+    """``sums`` cut into consecutive lists of the given ``sizes``."""
+    bounds = list(itertools.accumulate(sizes, initial=0))
+    return [sums[a:b] for a, b in itertools.pairwise(bounds)]
+
+
+def _reduce_frames(states: list[_CCIPCAState], group: Any) -> None:
+    """The second round: one ``all_reduce`` of every state's carried statistics (none if
+    no rank of the group has a frame, which every rank knows from the first round)."""
+    carried = [t for state in states for t in state.carried]
+    sums = all_reduce_sum(carried, group) if carried else []
+    for state, part in zip(states, _split(sums, [len(s.carried) for s in states]), strict=True):
+        state.finish(part)
 
 
 @torch.no_grad()
 def sync_ccipca(layer: Any, group: Any = None) -> None:
-    """Merge a :class:`~torch_incsfa.CCIPCA` layer's statistics over ``group``."""
+    """Merge a :class:`~torch_incsfa.CCIPCA` layer's statistics over ``group``.
+
+    The subspace statistics (``frame``, ``frame_covariance``, ``frame_count``) end in the
+    merged frame, the unit rows of the merged vectors. With ``rayleigh_ritz`` the merge
+    does not rotate the vectors to the Ritz vectors of the merged covariance: the next
+    re-orthonormalisation does, as it would after any sample."""
     if not is_active(group):
         return
     (reference,) = broadcast_first([layer.vectors], group)
     state = _CCIPCAState(layer, agreeing_signs(layer.vectors, reference))
     sums = all_reduce_sum([*state.floats, *state.ints], group)
-    floats, ints = sums[: len(state.floats)], sums[len(state.floats) :]
-    state.write(state.merged(floats, ints, dist.get_world_size(group)))
+    floats, ints = _split(sums, [len(state.floats), len(state.ints)])
+    state.merge(floats, ints, dist.get_world_size(group))
+    _reduce_frames([state], group)
+    state.write()  # only now, with every collective done
 
 
 @torch.no_grad()
 def sync_incsfa(layer: Any, group: Any = None) -> None:
     """Merge an :class:`~torch_incsfa.IncSFA` layer's statistics over ``group``: its
-    whitening CCIPCA, the gamma estimator, the CIMCA weights, the slowness estimate
-    and the counters. The previous sample of each stream stays local."""
+    whitening CCIPCA with its subspace statistics, the derivative covariance (carried
+    into the merged frame like the whitening's), the gamma estimator, the slow features,
+    the slowness estimate and the counters. Under ``rule="eigen"`` the slow features and
+    their slowness are then solved from the merged statistics, as at a
+    re-orthonormalisation (``IncSFA._solve_at``; until the statistics allow a solve they
+    are the average of the ranks' weights and slowness); under ``rule="cimca"`` the
+    weights are model-averaged. The previous sample of each stream stays local."""
     if not is_active(group):
         return
     w, d = layer.whitening, layer.derivative_pca
     first = broadcast_first([w.vectors, d.vectors, layer.mca_weights], group)
     # A flipped whitening row flips that whitened coordinate: the derivative PCA and
-    # the CIMCA weights (which live in whitened coordinates) follow it, so every rank's
-    # layer computes the same function before the averaging.
+    # the slow-feature weights (which live in whitened coordinates) follow it, so every
+    # rank's layer computes the same function before the averaging. The frame statistics
+    # need no signs: T_r maps each rank's own frame, whatever its signs.
     w_signs = agreeing_signs(w.vectors, first[0])  # (K,)
     d_signs = agreeing_signs(d.vectors * w_signs, first[1])  # (1,)
     mca = layer.mca_weights * w_signs  # (J, K)
     mca = mca * agreeing_signs(mca, first[2])[:, None]
-    whitening = _CCIPCAState(w, w_signs)
+    derivatives = (layer.derivative_covariance, layer.derivative_count)
+    whitening = _CCIPCAState(w, w_signs, followers=(derivatives,))
     derivative = _CCIPCAState(d, d_signs)
     derivative.floats[1] = derivative.floats[1] * w_signs  # (1, K) coordinates
     n_derivatives = layer.n_derivatives
@@ -219,15 +306,28 @@ def sync_incsfa(layer: Any, group: Any = None) -> None:
     floats = [*whitening.floats, *derivative.floats, mca, slowness]
     ints = [*whitening.ints, *derivative.ints, n_derivatives.reshape(1)]
     sums = all_reduce_sum([*floats, *ints], group)  # one all_reduce per dtype
-    floats, ints = sums[: len(floats)], sums[len(floats) :]
+    f_w, f_d, (mca_sum, slowness_sum), i_w, i_d, (n_sum,) = _split(
+        sums, [3, 3, 2, len(whitening.ints), len(derivative.ints), 1]
+    )
     world = dist.get_world_size(group)
-    merged_w = whitening.merged(floats[:3], ints[:2], world)
-    merged_d = derivative.merged(floats[3:6], ints[2:4], world)
-    merged_mca = merge_unit_rows(floats[6])
-    merged_slowness = weighted_average(floats[7], ints[4])
+    whitening.merge(f_w, i_w, world)
+    derivative.merge(f_d, i_d, world)
+    _reduce_frames([whitening, derivative], group)
+    if layer.rule == "cimca":
+        merged_mca = merge_unit_rows(mca_sum)
+    else:  # the solve's sign reference below (and the weights until a solve is possible)
+        merged_mca = mca_sum / world
+    merged_slowness = weighted_average(slowness_sum, n_sum)
     # Only now, with every collective done, is any buffer written.
-    whitening.write(merged_w)
-    derivative.write(merged_d)
+    whitening.write()
+    derivative.write()
     layer.mca_weights.copy_(merged_mca)
     layer.running_slowness.copy_(merged_slowness)
-    layer.n_derivatives.copy_(mean_count(ints[4], world).reshape(()))
+    layer.n_derivatives.copy_(mean_count(n_sum, world).reshape(()))
+    if layer.rule == "eigen" and whitening.change is not None:
+        from .ccipca import Reframe  # ccipca imports this module
+
+        # The merge moved the whitening's frame as a re-orthonormalisation does (by this
+        # rank's T_r): solve there, as the layer does, from the merged buffers alone, so
+        # every rank gets the same features.
+        layer._solve_at(Reframe(whitening.change), int(w.n_samples))
