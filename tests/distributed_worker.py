@@ -40,10 +40,13 @@ def _backends() -> list[str]:
 
 
 def _make(kind: str, backend: str, **kwargs):
+    """``kind``: ``CCIPCA``, ``IncSFA`` (the default rule) or ``IncSFA-cimca``."""
     torch.manual_seed(0)  # the same initial state on every rank, as DDP would broadcast
     if kind == "CCIPCA":
         return CCIPCA(6, 3, backend=backend, **kwargs)
-    return IncSFA(6, 2, whitening_dim=4, lr=0.02, backend=backend, **kwargs)
+    if kind == "IncSFA-cimca":
+        kwargs |= {"rule": "cimca", "lr": 0.02}
+    return IncSFA(6, 2, whitening_dim=4, backend=backend, **kwargs)
 
 
 def _chunks(n: int, seed: int) -> list[tuple[int, int]]:
@@ -62,7 +65,7 @@ def identical(rank: int, world: int) -> dict:
     starts = torch.zeros(240, dtype=torch.bool)
     starts[[17 + rank, 150]] = True
     out = {}
-    for kind in ("CCIPCA", "IncSFA"):
+    for kind in ("CCIPCA", "IncSFA", "IncSFA-cimca"):
         for backend in _backends():
             chunked = _make(kind, backend, sync_every=40)
             for a, b in _chunks(240, seed=rank):
@@ -77,13 +80,13 @@ def identical(rank: int, world: int) -> dict:
                 whole.update(x, is_init=starts)
             out[f"{kind}-{backend}-chunked"] = _state(chunked)
             out[f"{kind}-{backend}-whole"] = _state(whole)
-        if kind == "IncSFA":
+        if kind != "CCIPCA":
             # 3 parallel streams per rank, time steps counted once per step.
             for backend in _backends():
                 streams = _make(kind, backend, sync_every=40)
                 streams(x.reshape(3, 80, 6)[:, :50])
                 streams(x.reshape(3, 80, 6)[:, 50:])
-                out[f"IncSFA-{backend}-streams"] = _state(streams)
+                out[f"{kind}-{backend}-streams"] = _state(streams)
     return out
 
 
@@ -101,23 +104,74 @@ def pooled_mean(rank: int, world: int) -> dict:
 @scenario
 def quality(rank: int, world: int) -> dict:
     """test_incsfa's separated-frequency benchmark, its 20,000 samples split between
-    the ranks (rank r learns segment r); the rate per time step is ``world`` times
-    larger, as for ``world`` parallel streams (the same drift in fewer steps)."""
+    the ranks (rank r learns segment r), with either rule. Under rule='cimca' the rate
+    per time step is ``world`` times larger, as for ``world`` parallel streams (the same
+    drift in fewer steps); rule='eigen' has no rate."""
     data = make_sinusoid_mixture(20_000, 24, frequencies=SEPARATED)
     n = len(data.x) // world
+    out = {}
+    for rule in ("eigen", "cimca"):
+        torch.manual_seed(0)
+        knobs = {"rule": "cimca", "lr": 0.02 * world} if rule == "cimca" else {}
+        sfa = IncSFA(24, 3, whitening_dim=8, sync_every=100, **knobs)
+        sfa(data.x[rank * n : (rank + 1) * n].float())
+        out[rule] = _state(sfa)
+    return out
+
+
+def rotated_halves(n: int, rank: int) -> torch.Tensor:
+    """``(n, 6)`` float64: half ``rank`` of a stream whose covariance changes halfway:
+    three sinusoid sources of variances 3, 1, 0.3 along orthonormal directions of one
+    3-d subspace, rotated inside it for the second half, plus isotropic noise 0.05 and
+    a common offset. Each rank's own eigenvectors (its frame) then differ from the
+    other's, and the pooled covariance is diagonal in neither frame."""
+    g = torch.Generator().manual_seed(11)
+    basis = torch.linalg.qr(torch.randn(6, 3, generator=g, dtype=torch.float64))[0].T
+    rotation = torch.linalg.qr(torch.randn(3, 3, generator=g, dtype=torch.float64))[0]
+    offset = torch.randn(6, generator=g, dtype=torch.float64)
+    scales = torch.tensor([3.0, 1.0, 0.3], dtype=torch.float64).sqrt()
+    phase = 6.3 * torch.rand(3, generator=g, dtype=torch.float64)
+    t = torch.arange(n * rank, n * (rank + 1), dtype=torch.float64)[:, None]
+    sources = 2**0.5 * torch.sin(t * torch.tensor([0.05, 0.21, 0.53]) + phase) * scales
+    directions = rotation @ basis if rank == 1 else basis  # (3, 6)
+    noise = torch.Generator().manual_seed(100 + rank)
+    jitter = 0.05**0.5 * torch.randn(n, 6, generator=noise, dtype=torch.float64)
+    return sources @ directions + jitter + offset
+
+
+@scenario
+def pooled_frames(rank: int, world: int) -> dict:
+    """Plain averages, rank r learns half r of :func:`rotated_halves`, then one merge:
+    the states before and after it, for the merged frame statistics."""
+    x = rotated_halves(3000, rank)
+    out = {"x": x}
+    pca = CCIPCA(6, 3, amnesia=None, dtype=torch.float64)
+    pca(x)
+    out["CCIPCA-before"] = _state(pca)
+    out["CCIPCA-after"] = _state(pca.sync_())
     torch.manual_seed(0)
-    sfa = IncSFA(24, 3, whitening_dim=8, lr=0.02 * world, sync_every=100)
-    sfa(data.x[rank * n : (rank + 1) * n].float())
-    return {"state": _state(sfa)}
+    sfa = IncSFA(6, 2, whitening_dim=3, dtype=torch.float64)  # plain averages by default
+    sfa(x)
+    out["IncSFA-before"] = _state(sfa)
+    out["IncSFA-after"] = _state(sfa.sync_())
+    # Rank 1 with two samples only: no frame yet (its statistics weigh nothing).
+    young = CCIPCA(6, 3, amnesia=None, dtype=torch.float64)
+    young(x if rank == 0 else x[:2])
+    out["young-before"] = _state(young)
+    out["young-after"] = _state(young.sync_())
+    return out
 
 
 @scenario
 def every_step(rank: int, world: int) -> dict:
     """sync_every=1: every rank's step from the same state, averaged."""
     x = make_sinusoid_mixture(400, 6, noise=0.1, seed=rank).x
-    sfa = _make("IncSFA", "auto", sync_every=1, dtype=torch.float64)
-    sfa(x)
-    return {"x": x, "state": _state(sfa)}
+    out = {"x": x}
+    for kind in ("IncSFA", "IncSFA-cimca"):
+        sfa = _make(kind, "auto", sync_every=1, dtype=torch.float64)
+        sfa(x)
+        out[kind] = _state(sfa)
+    return out
 
 
 @scenario
@@ -179,7 +233,7 @@ def no_sync(rank: int, world: int) -> dict:
     """sync_every=None never merges (and world size 1 merges are no-ops)."""
     x = make_sinusoid_mixture(200, 6, noise=0.1, seed=rank).x.float()
     out = {}
-    for kind in ("CCIPCA", "IncSFA"):
+    for kind in ("CCIPCA", "IncSFA", "IncSFA-cimca"):
         for sync_every in (None, 7):
             layer = _make(kind, "auto", sync_every=sync_every)
             layer(x[:93])
@@ -196,19 +250,29 @@ def no_sync(rank: int, world: int) -> dict:
 @scenario
 def flipped(rank: int, world: int) -> dict:
     """The same trained layer on both ranks, rank 1's with flipped signs (the same
-    function): a merge must give back that layer, not average opposite vectors."""
+    function, and the same subspace statistics in a frame with flipped rows): a merge
+    must give back that layer, not average opposite vectors away."""
     x = make_sinusoid_mixture(300, 6, noise=0.1, seed=5).x
-    sfa = _make("IncSFA", "torch", dtype=torch.float64)
-    sfa(x)
-    before = _state(sfa)
-    weight = sfa.weight.clone()
-    if rank == 1:
-        signs = torch.tensor([1.0, -1.0, 1.0, -1.0], dtype=torch.float64)
-        sfa.whitening.vectors.mul_(signs[:, None])
-        sfa.derivative_pca.vectors.mul_(-signs)
-        sfa.mca_weights.mul_(signs).mul_(torch.tensor([[-1.0], [1.0]], dtype=torch.float64))
-    sfa.sync_()
-    return {"before": before, "after": _state(sfa), "weight": weight, "merged": sfa.weight}
+    out = {}
+    for kind in ("IncSFA", "IncSFA-cimca"):
+        sfa = _make(kind, "torch", dtype=torch.float64)
+        sfa(x)
+        before = _state(sfa)
+        weight = sfa.weight.clone()
+        if rank == 1:
+            signs = torch.tensor([1.0, -1.0, 1.0, -1.0], dtype=torch.float64)
+            w = sfa.whitening
+            w.vectors.mul_(signs[:, None])
+            w.frame.mul_(signs[:, None])
+            flip = signs[:, None] * signs  # S -> D S D in the flipped frame
+            w.frame_covariance.mul_(flip)
+            sfa.derivative_covariance.mul_(flip)
+            sfa.derivative_pca.vectors.mul_(-signs)
+            sfa.mca_weights.mul_(signs).mul_(torch.tensor([[-1.0], [1.0]], dtype=torch.float64))
+        sfa.sync_()
+        out[kind] = {"before": before, "after": _state(sfa), "weight": weight}
+        out[kind]["merged"] = sfa.weight.clone()
+    return out
 
 
 def main() -> None:

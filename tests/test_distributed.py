@@ -9,6 +9,7 @@ import sys
 import tempfile
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 from torch import Tensor
@@ -51,7 +52,7 @@ def run_ranks(scenario: str, world: int = 2, timeout: float = 180) -> list[dict]
                     p.wait()
         for rank, (p, (_, err)) in enumerate(zip(procs, outputs, strict=True)):
             assert p.returncode == 0, f"rank {rank} of {scenario!r} failed:\n{err[-3000:]}"
-        return [torch.load(Path(tmp) / f"rank{r}.pt", weights_only=False) for r in range(world)]
+        return [torch.load(Path(tmp) / f"rank{r}.pt", weights_only=True) for r in range(world)]
 
 
 def _merged_keys(state: dict) -> list[str]:
@@ -84,6 +85,20 @@ def test_buffers_bit_identical_across_ranks_after_sync() -> None:
             if key.endswith("-chunked"):
                 # Merges happen after every 40 samples, however the stream was cut.
                 _assert_equal_states(rank[key], rank[key.replace("chunked", "whole")])
+    for key, state in rank0.items():
+        # Right after a merge the frame of the subspace statistics is the unit rows of
+        # the merged (orthonormal) vectors, and the statistics are set.
+        prefix = "" if key.startswith("CCIPCA") else "whitening."
+        vectors, frame = state[prefix + "vectors"], state[prefix + "frame"]
+        unit = vectors / vectors.norm(dim=1, keepdim=True)
+        torch.testing.assert_close(frame, unit, rtol=0, atol=1e-6)
+        torch.testing.assert_close(frame @ frame.T, torch.eye(len(frame)), rtol=0, atol=1e-5)
+        steps = 80 if key.endswith("streams") else 240
+        assert steps - 10 < int(state[prefix + "frame_count"]) < steps
+        if key.startswith("IncSFA-cimca"):
+            assert int(state["derivative_count"]) == 0  # CIMCA keeps no such statistic
+        elif key.startswith("IncSFA"):
+            assert steps - 10 < int(state["derivative_count"]) < steps
 
 
 @needs_gloo
@@ -106,23 +121,162 @@ def test_merged_plain_mean_is_the_mean_of_all_ranks_data(cosines) -> None:
         assert (error < 0.05).all() and (cos > 0.97).all(), f"{name}: {error} {cos}"
 
 
+def _carried(change: Tensor, statistic: Tensor) -> Tensor:
+    return change @ statistic @ change.T
+
+
+def _covariance(x: Tensor) -> Tensor:
+    centred = x - x.mean(0)
+    return centred.T @ centred / len(x)
+
+
+@pytest.fixture(scope="module")
+def pooled_frames() -> tuple[dict, dict]:
+    return tuple(run_ranks("pooled_frames"))
+
+
+@needs_gloo
+@pytest.mark.parametrize("kind", ["CCIPCA", "IncSFA"])
+def test_merged_frame_statistics_are_the_pooled_ones(pooled_frames, kind) -> None:
+    # Rank r learns half r of a stream whose covariance rotates inside one 3-d subspace
+    # halfway (plain averages): the two ranks' frames differ, and the pooled covariance
+    # is diagonal in neither.
+    rank0, rank1 = pooled_frames
+    prefix = "" if kind == "CCIPCA" else "whitening."
+    after = rank0[f"{kind}-after"]
+    _assert_equal_states(after, rank1[f"{kind}-after"], _merged_keys(after))
+    before = [rank[f"{kind}-before"] for rank in (rank0, rank1)]
+    frame = after[prefix + "frame"]  # (3, 6)
+    vectors = after[prefix + "vectors"]
+    torch.testing.assert_close(frame, vectors / vectors.norm(dim=1, keepdim=True))
+    torch.testing.assert_close(frame @ frame.T, torch.eye(3, dtype=torch.float64))
+    names = [(prefix + "frame_covariance", prefix + "frame_count")]
+    if kind == "IncSFA":  # in the whitening's frame too
+        names.append(("derivative_covariance", "derivative_count"))
+    for statistic, count in names:
+        counts = [int(b[count]) for b in before]
+        assert int(after[count]) == (sum(counts) + 1) // 2  # per-rank mean, rounded up
+        # The definition: each rank's statistic carried into the merged frame by
+        # T_r = F F_r^T, averaged with weights frame_count / derivative_count.
+        carried = [_carried(frame @ b[prefix + "frame"].T, b[statistic]) for b in before]
+        definition = sum(c * s for c, s in zip(counts, carried, strict=True)) / sum(counts)
+        torch.testing.assert_close(after[statistic], definition, rtol=1e-10, atol=1e-12)
+    # Independent of the layers: the pooled covariances of all 6,000 samples (of the
+    # temporal differences inside each half), in the merged frame.
+    x = [rank0["x"], rank1["x"]]
+    pooled = frame @ _covariance(torch.cat(x)) @ frame.T
+    error = (after[prefix + "frame_covariance"] - pooled).norm() / pooled.norm()
+    # The control: the ranks' statistics averaged without carrying them. Measured:
+    # merged error 0.0010 (CCIPCA), 0.0014 (IncSFA), about what each rank's own
+    # statistic has against its own half (0.0014 - 0.0020: the first samples, centred
+    # by a young mean and projected on a young frame); without carrying 0.49, 0.50.
+    naive = sum(b[prefix + "frame_covariance"] for b in before) / 2
+    naive_error = (naive - pooled).norm() / pooled.norm()
+    assert error < 0.005 and naive_error > 0.3, (error, naive_error)
+    if kind == "IncSFA":
+        differences = torch.cat([part.diff(dim=0) for part in x])
+        pooled_d = frame @ (differences.T @ differences / len(differences)) @ frame.T
+        error_d = (after["derivative_covariance"] - pooled_d).norm() / pooled_d.norm()
+        naive_d = sum(b["derivative_covariance"] for b in before) / 2
+        naive_error_d = (naive_d - pooled_d).norm() / pooled_d.norm()
+        # measured: 0.0019, without carrying 0.12
+        assert error_d < 0.005 and naive_error_d > 0.05, (error_d, naive_error_d)
+
+
+@needs_gloo
+def test_a_rank_without_a_frame_adds_nothing_to_the_frame_statistics(pooled_frames) -> None:
+    rank0, rank1 = pooled_frames
+    old, young = rank0["young-before"], rank1["young-before"]
+    assert int(young["frame_count"]) == 0 and not young["frame"].any()
+    after = rank0["young-after"]
+    _assert_equal_states(after, rank1["young-after"])
+    frame = after["frame"]
+    torch.testing.assert_close(frame @ frame.T, torch.eye(3, dtype=torch.float64))
+    # Rank 0's statistic alone, in the merged frame; the count the per-rank mean.
+    expected = _carried(frame @ old["frame"].T, old["frame_covariance"])
+    torch.testing.assert_close(after["frame_covariance"], expected, rtol=1e-12, atol=1e-12)
+    assert int(after["frame_count"]) == (int(old["frame_count"]) + 1) // 2
+
+
+@needs_gloo
+def test_merged_eigen_features_solve_the_merged_statistics(pooled_frames) -> None:
+    # rule='eigen': after the merge the slow features are the generalised eigenvectors
+    # of the merged statistics (solved here independently, by numpy, without Cholesky)
+    # and the slowness is their eigenvalues, on every rank alike.
+    rank0, rank1 = pooled_frames
+    after = rank0["IncSFA-after"]
+    assert torch.equal(after["mca_weights"], rank1["IncSFA-after"]["mca_weights"])
+    c = after["whitening.frame_covariance"].numpy()
+    d = after["derivative_covariance"].numpy()
+    values, vectors = np.linalg.eigh(c)
+    root_inv = vectors @ np.diag(values**-0.5) @ vectors.T  # C^-1/2
+    expected = np.linalg.eigvalsh(root_inv @ d @ root_inv)[:2]
+    slowness = after["running_slowness"].numpy()
+    np.testing.assert_allclose(slowness, expected, rtol=1e-6)
+    # The features' coefficients on the frame coordinates F u: g = w / sqrt(lambda).
+    root = after["whitening.vectors"].norm(dim=1).sqrt().numpy()
+    g = (after["mca_weights"].numpy() / root).T  # (3, 2)
+    np.testing.assert_allclose(g.T @ c @ g, np.eye(2), atol=1e-6)  # unit variance
+    np.testing.assert_allclose(g.T @ d @ g, np.diag(expected), atol=1e-6)
+    # And they are batch SFA of the pooled data inside the merged frame, which neither
+    # half alone gives (measured: slowness 0.0570 / 0.0821 against 0.0570 / 0.0821, the
+    # ranks' own 0.034 / 0.139 and 0.036 / 0.136; cosines >= 0.999996).
+    x = torch.cat([rank0["x"], rank1["x"]])
+    frame = after["whitening.frame"]
+    differences = torch.cat([rank0["x"].diff(dim=0), rank1["x"].diff(dim=0)])
+    c_pooled = (frame @ _covariance(x) @ frame.T).numpy()
+    d_pooled = (frame @ (differences.T @ differences / len(differences)) @ frame.T).numpy()
+    values, vectors = np.linalg.eigh(c_pooled)
+    root_inv = vectors @ np.diag(values**-0.5) @ vectors.T
+    pooled_values, pooled_vectors = np.linalg.eigh(root_inv @ d_pooled @ root_inv)
+    np.testing.assert_allclose(slowness, pooled_values[:2], rtol=0.01)
+    reference_g = root_inv @ pooled_vectors[:, :2]
+    cos = np.abs((g * reference_g).sum(0)) / np.linalg.norm(g, axis=0)
+    cos = cos / np.linalg.norm(reference_g, axis=0)
+    assert (cos > 0.9999).all(), cos
+    for rank in (rank0, rank1):
+        own = rank["IncSFA-before"]["running_slowness"].numpy()
+        assert (np.abs(own / pooled_values[:2] - 1) > 0.3).all(), own
+
+
 @needs_gloo
 def test_sync_every_step_is_close_to_parallel_streams(cosines) -> None:
     # Per-rank counters make the merged mean exactly the (B, T, I) rule's mean of the
-    # rank-averaged stream; CCIPCA and CIMCA differ from it by second-order terms only.
+    # rank-averaged stream; CCIPCA, CIMCA and the frame statistics differ from it by
+    # second-order terms only (each rank steps from the shared state with its own
+    # sample; the frames differ by O(1/n) between re-orthonormalisations).
     rank0, rank1 = run_ranks("every_step")
-    torch.manual_seed(0)
-    streams = IncSFA(6, 2, whitening_dim=4, lr=0.02, dtype=torch.float64)
-    streams(torch.stack([rank0["x"], rank1["x"]]))  # (2, 400, 6): B = 2 in one process
-    merged = IncSFA(6, 2, whitening_dim=4, lr=0.02, dtype=torch.float64)
-    merged.load_state_dict(rank0["state"])
-    mean, expected = merged.whitening.running_mean, streams.whitening.running_mean
-    torch.testing.assert_close(mean, expected, rtol=0, atol=1e-12)
-    assert merged.whitening.n_samples == streams.whitening.n_samples == 400
-    assert merged.n_derivatives == streams.n_derivatives == 399
-    # measured: whitening directions >= 0.98, slow-feature maps >= 0.995
-    assert (cosines(merged.whitening.vectors, streams.whitening.vectors) >= 0.97).all()
-    assert (cosines(merged.weight, streams.weight) >= 0.99).all()
+    for kind, knobs in (("IncSFA", {}), ("IncSFA-cimca", {"rule": "cimca", "lr": 0.02})):
+        torch.manual_seed(0)
+        streams = IncSFA(6, 2, whitening_dim=4, dtype=torch.float64, **knobs)
+        streams(torch.stack([rank0["x"], rank1["x"]]))  # (2, 400, 6): B = 2 in one process
+        merged = IncSFA(6, 2, whitening_dim=4, dtype=torch.float64, **knobs)
+        merged.load_state_dict(rank0[kind])
+        mean, expected = merged.whitening.running_mean, streams.whitening.running_mean
+        torch.testing.assert_close(mean, expected, rtol=0, atol=1e-12)
+        assert merged.whitening.n_samples == streams.whitening.n_samples == 400
+        assert merged.n_derivatives == streams.n_derivatives == 399
+        # Measured: whitening directions >= 0.968 (the least for the pair of close
+        # eigenvalues, 9.0 and 8.8, whose directions are ill-determined; both rules share
+        # the whitening), maps >= 0.994 (cimca), >= 0.99999 (eigen).
+        whitening = cosines(merged.whitening.vectors, streams.whitening.vectors)
+        assert (whitening >= 0.96).all(), f"{kind}: {whitening}"
+        maps = cosines(merged.weight, streams.weight)
+        assert (maps >= (0.9999 if kind == "IncSFA" else 0.99)).all(), f"{kind}: {maps}"
+        if kind == "IncSFA":
+            # The statistics themselves, compared in one frame (each carried to it).
+            # Measured: relative errors 0.011 and 0.0056, mostly the first steps (each
+            # rank centres with its own updated mean, weighted 1/n); slowness within 2.4%.
+            frame = merged.whitening.frame
+            for name, tolerance in (
+                ("whitening.frame_covariance", 0.02),
+                ("derivative_covariance", 0.01),
+            ):
+                change = frame @ streams.whitening.frame.T
+                theirs = change @ streams.state_dict()[name] @ change.T
+                error = (merged.state_dict()[name] - theirs).norm() / theirs.norm()
+                assert error < tolerance, f"{name}: {error}"
+            torch.testing.assert_close(merged.slowness, streams.slowness, rtol=0.04, atol=0)
 
 
 # --- (b) two ranks, different streams, the quality of one process on all the data -----
@@ -140,26 +294,41 @@ def _quality(sfa: IncSFA, data) -> tuple[Tensor, Tensor]:
     return corr, (a * b).sum(1).abs()
 
 
+@pytest.fixture(scope="module")
+def quality_runs() -> tuple[dict, dict]:
+    return tuple(run_ranks("quality"))
+
+
 @needs_gloo
-def test_two_ranks_reach_single_process_quality(make_mixture) -> None:
+@pytest.mark.parametrize("rule", ["eigen", "cimca"])
+def test_two_ranks_reach_single_process_quality(make_mixture, quality_runs, rule, cosines) -> None:
     # The separated benchmark of test_incsfa: on the close one (w = 0.03, 0.07) the
-    # slowest pair converges by less than 2 e-folds and the outcome depends on the
-    # initial weights for one process too (docs/distributed.md).
+    # slowest pair converges by less than 2 e-folds under rule='cimca' and the outcome
+    # depends on the initial weights for one process too (docs/distributed.md).
     frequencies = (0.05, 0.15, 0.3, 0.9, 1.3, 1.7, 2.1, 2.6)
     sinusoid_mixture = make_mixture(20_000, 24, frequencies=frequencies)
-    rank0, rank1 = run_ranks("quality")
-    _assert_equal_states(rank0["state"], rank1["state"], _merged_keys(rank0["state"]))
-    sfa = IncSFA(24, 3, whitening_dim=8, lr=0.02)
-    sfa.load_state_dict(rank0["state"])
+    rank0, rank1 = (run[rule] for run in quality_runs)
+    _assert_equal_states(rank0, rank1, _merged_keys(rank0))
+    knobs = {"rule": "cimca", "lr": 0.02} if rule == "cimca" else {}
+    sfa = IncSFA(24, 3, whitening_dim=8, **knobs)
+    sfa.load_state_dict(rank0)
     corr, cos = _quality(sfa, sinusoid_mixture)
     torch.manual_seed(0)
-    single = IncSFA(24, 3, whitening_dim=8, lr=0.02)
+    single = IncSFA(24, 3, whitening_dim=8, **knobs)
     single(sinusoid_mixture.x.float())  # one process, the same 20,000 samples
     single_corr, single_cos = _quality(single, sinusoid_mixture)
     assert (single_corr >= 0.98).all() and (single_cos >= 0.98).all()
     assert (corr >= 0.98).all(), f"|corr| 2 ranks {corr.tolist()}, 1 rank {single_corr.tolist()}"
     assert (cos >= 0.98).all(), f"cosines 2 ranks {cos.tolist()}, 1 rank {single_cos.tolist()}"
-    assert int(rank0["state"]["whitening.n_samples"]) == 10_000  # time steps per rank
+    assert int(rank0["whitening.n_samples"]) == 10_000  # time steps per rank
+    if rule == "eigen":
+        # The merged statistics solve to the single process's features and slowness.
+        # Measured: cosines >= 0.9999993; slowness 2.0% / 0.33% / 0.07% above one
+        # process's (each rank's start-up, when its frame is still young, weighs twice as
+        # much in plain averages over 10,000 steps as one start-up over 20,000).
+        same = cosines(sfa.weight.double(), single.weight.double())
+        assert (same >= 0.99999).all(), same
+        torch.testing.assert_close(sfa.slowness, single.slowness, rtol=0.03, atol=0)
 
 
 # --- (c) bad input on one rank --------------------------------------------------------
@@ -193,7 +362,7 @@ def test_merge_timeout_leaves_the_local_state() -> None:
 @pytest.mark.parametrize("world", [1, 2])
 def test_no_merge_is_bit_identical_to_no_sync(world: int) -> None:
     for rank in run_ranks("no_sync", world=world):
-        for kind in ("CCIPCA", "IncSFA"):
+        for kind in ("CCIPCA", "IncSFA", "IncSFA-cimca"):
             _assert_equal_states(rank[f"{kind}-None"], rank[f"{kind}-plain"])
             if world == 1:
                 _assert_equal_states(rank[f"{kind}-7"], rank[f"{kind}-plain"])
@@ -202,14 +371,15 @@ def test_no_merge_is_bit_identical_to_no_sync(world: int) -> None:
                 assert not torch.equal(rank[f"{kind}-7"][mean], rank[f"{kind}-plain"][mean])
 
 
-def test_without_process_group_sync_is_a_no_op(small_stream) -> None:
+@pytest.mark.parametrize("knobs", [{}, {"rule": "cimca", "lr": 0.02}], ids=["eigen", "cimca"])
+def test_without_process_group_sync_is_a_no_op(small_stream, knobs) -> None:
     assert not distributed.is_active()
     for sync_every in (None, 1, 5):
         torch.manual_seed(0)
-        sfa = IncSFA(6, 2, whitening_dim=4, lr=0.02, sync_every=sync_every)
+        sfa = IncSFA(6, 2, whitening_dim=4, sync_every=sync_every, **knobs)
         sfa(small_stream)
         torch.manual_seed(0)
-        plain = IncSFA(6, 2, whitening_dim=4, lr=0.02)
+        plain = IncSFA(6, 2, whitening_dim=4, **knobs)
         plain(small_stream)
         before = sfa.state_dict()
         assert sfa.sync_() is sfa
@@ -219,11 +389,13 @@ def test_without_process_group_sync_is_a_no_op(small_stream) -> None:
 
 # --- signs, state_dict, arguments -----------------------------------------------------
 @needs_gloo
-def test_merge_aligns_signs_before_averaging() -> None:
-    rank0, rank1 = run_ranks("flipped")
+@pytest.mark.parametrize("kind", ["IncSFA", "IncSFA-cimca"])
+def test_merge_aligns_signs_before_averaging(kind) -> None:
+    rank0, rank1 = (rank[kind] for rank in run_ranks("flipped"))
     for rank in (rank0, rank1):
-        # Rank 1 held the same function with flipped whitening rows and features: the
-        # merge must return that function, not average opposite vectors away.
+        # Rank 1 held the same function with flipped whitening rows and features (and,
+        # for rule='eigen', the same statistics in a frame with flipped rows): the merge
+        # must return that function, not average opposite vectors away.
         torch.testing.assert_close(rank["merged"], rank0["weight"], rtol=1e-9, atol=1e-9)
         torch.testing.assert_close(
             rank["after"]["whitening.vectors"].norm(dim=1),
@@ -233,16 +405,28 @@ def test_merge_aligns_signs_before_averaging() -> None:
         )
         gamma = rank["after"]["derivative_pca.vectors"].norm()
         torch.testing.assert_close(gamma, rank0["before"]["derivative_pca.vectors"].norm())
+        for name in ("whitening.frame_covariance", "derivative_covariance"):
+            # One frame's flipped rows are the other's: carried, the statistics agree.
+            before = rank0["before"][name]
+            torch.testing.assert_close(rank["after"][name], before, rtol=0, atol=1e-12)
+        torch.testing.assert_close(
+            rank["after"]["running_slowness"],
+            rank0["before"]["running_slowness"],
+            rtol=1e-9,
+            atol=1e-12,
+        )
     torch.testing.assert_close(rank1["merged"], rank0["merged"], rtol=0, atol=0)
 
 
-@pytest.mark.parametrize("kind", ["CCIPCA", "IncSFA"])
+@pytest.mark.parametrize("kind", ["CCIPCA", "IncSFA", "IncSFA-cimca"])
 def test_sync_every_is_a_hyperparameter_not_state(kind, small_stream) -> None:
     def make(**kwargs):
         torch.manual_seed(0)
         if kind == "CCIPCA":
             return CCIPCA(6, 3, **kwargs)
-        return IncSFA(6, 2, whitening_dim=4, lr=0.02, **kwargs)
+        if kind == "IncSFA-cimca":
+            kwargs |= {"rule": "cimca", "lr": 0.02}
+        return IncSFA(6, 2, whitening_dim=4, **kwargs)
 
     synced, plain = make(sync_every=10), make()
     synced(small_stream)
