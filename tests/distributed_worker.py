@@ -20,7 +20,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from conftest import make_sinusoid_mixture  # noqa: E402
 
-from torch_incsfa import CCIPCA, IncSFA, _native  # noqa: E402
+from torch_incsfa import CCIPCA, Amnesia, IncSFA, _native  # noqa: E402
 
 SCENARIOS = {}
 SEPARATED = (0.05, 0.15, 0.3, 0.9, 1.3, 1.7, 2.1, 2.6)  # test_incsfa's second benchmark
@@ -103,19 +103,23 @@ def pooled_mean(rank: int, world: int) -> dict:
 
 @scenario
 def quality(rank: int, world: int) -> dict:
-    """test_incsfa's separated-frequency benchmark, its 20,000 samples split between
-    the ranks (rank r learns segment r), with either rule. Under rule='cimca' the rate
-    per time step is ``world`` times larger, as for ``world`` parallel streams (the same
-    drift in fewer steps); rule='eigen' has no rate."""
-    data = make_sinusoid_mixture(20_000, 24, frequencies=SEPARATED)
-    n = len(data.x) // world
+    """test_incsfa's benchmarks, their 20,000 samples split between the ranks (rank r
+    learns segment r): the separated frequencies with either rule, the close ones with
+    the default rule (CIMCA does not separate them on one process either). Under
+    rule='cimca' the rate per time step is ``world`` times larger, as for ``world``
+    parallel streams (the same drift in fewer steps); rule='eigen' has no rate."""
     out = {}
-    for rule in ("eigen", "cimca"):
+    for run in ("eigen", "cimca", "eigen-close"):
+        close = run.endswith("close")  # test_incsfa's first benchmark (w = 0.03, 0.07, 0.13)
+        data = make_sinusoid_mixture(20_000, 24, **({} if close else {"frequencies": SEPARATED}))
+        n = len(data.x) // world
         torch.manual_seed(0)
-        knobs = {"rule": "cimca", "lr": 0.02 * world} if rule == "cimca" else {}
+        knobs = {}
+        if run == "cimca":  # test_incsfa's setting of the paper's rule
+            knobs = {"rule": "cimca", "lr": 0.02 * world, "amnesia": Amnesia()}
         sfa = IncSFA(24, 3, whitening_dim=8, sync_every=100, **knobs)
         sfa(data.x[rank * n : (rank + 1) * n].float())
-        out[rule] = _state(sfa)
+        out[run] = _state(sfa)
     return out
 
 

@@ -14,7 +14,7 @@ import pytest
 import torch
 from torch import Tensor
 
-from torch_incsfa import CCIPCA, IncSFA, _native, distributed, reference
+from torch_incsfa import CCIPCA, Amnesia, IncSFA, _native, distributed, reference
 
 try:
     import torch.distributed as dist
@@ -109,16 +109,21 @@ def test_merged_plain_mean_is_the_mean_of_all_ranks_data(cosines) -> None:
         state = rank["state"]
         assert int(state["n_samples"]) == 1000
         torch.testing.assert_close(state["running_mean"], pooled.mean(0), rtol=0, atol=1e-12)
-    # The merged estimates follow the pooled covariance as closely as one process on
-    # all the data does.
+    # The merged estimates follow the pooled covariance, less closely than one process
+    # on all the data with its Rayleigh-Ritz steps. Measured: eigenvalues within 1.9%
+    # (2 ranks) and 0.64% (1 process), cosines >= 0.9979 and >= 0.9997. About 1% is
+    # each rank's own (one merge at the end: 1.1%, like one process on either half), the
+    # rest the merges' (every 100 samples: 1.9%): carried into the merged frame, each
+    # rank's statistic loses what lies outside the merged subspace, and the ranks'
+    # frames differ by more than one layer's successive frames do.
     components, values, _ = reference.pca(pooled, 3)
     single = CCIPCA(6, 3, amnesia=None, dtype=torch.float64)
     single(pooled)
     for name, state in (("2 ranks", rank0["state"]), ("1 process", single.state_dict())):
         norms, order = torch.sort(state["vectors"].norm(dim=1), descending=True)
-        error = (norms / values - 1).abs()  # measured: 2 ranks <= 0.033, 1 process <= 0.030
-        cos = cosines(state["vectors"][order], components)  # 2 ranks >= 0.993, 1: >= 0.977
-        assert (error < 0.05).all() and (cos > 0.97).all(), f"{name}: {error} {cos}"
+        error = (norms / values - 1).abs()
+        cos = cosines(state["vectors"][order], components)
+        assert (error < 0.03).all() and (cos > 0.995).all(), f"{name}: {error} {cos}"
 
 
 def _carried(change: Tensor, statistic: Tensor) -> Tensor:
@@ -258,7 +263,7 @@ def test_sync_every_step_is_close_to_parallel_streams(cosines) -> None:
         assert merged.n_derivatives == streams.n_derivatives == 399
         # Measured: whitening directions >= 0.968 (the least for the pair of close
         # eigenvalues, 9.0 and 8.8, whose directions are ill-determined; both rules share
-        # the whitening), maps >= 0.994 (cimca), >= 0.99999 (eigen).
+        # the whitening), maps >= 0.994 (cimca), >= 0.99998 (eigen).
         whitening = cosines(merged.whitening.vectors, streams.whitening.vectors)
         assert (whitening >= 0.96).all(), f"{kind}: {whitening}"
         maps = cosines(merged.weight, streams.weight)
@@ -299,36 +304,42 @@ def quality_runs() -> tuple[dict, dict]:
     return tuple(run_ranks("quality"))
 
 
+SEPARATED = (0.05, 0.15, 0.3, 0.9, 1.3, 1.7, 2.1, 2.6)
+
+
 @needs_gloo
-@pytest.mark.parametrize("rule", ["eigen", "cimca"])
-def test_two_ranks_reach_single_process_quality(make_mixture, quality_runs, rule, cosines) -> None:
-    # The separated benchmark of test_incsfa: on the close one (w = 0.03, 0.07) the
-    # slowest pair converges by less than 2 e-folds under rule='cimca' and the outcome
+@pytest.mark.parametrize("run", ["eigen", "cimca", "eigen-close"])
+def test_two_ranks_reach_single_process_quality(make_mixture, quality_runs, run, cosines) -> None:
+    # test_incsfa's benchmarks. CIMCA only on the separated one: on the close one
+    # (w = 0.03, 0.07) its slowest pair converges by less than 2 e-folds and the outcome
     # depends on the initial weights for one process too (docs/distributed.md).
-    frequencies = (0.05, 0.15, 0.3, 0.9, 1.3, 1.7, 2.1, 2.6)
-    sinusoid_mixture = make_mixture(20_000, 24, frequencies=frequencies)
-    rank0, rank1 = (run[rule] for run in quality_runs)
+    close = run.endswith("close")
+    data = make_mixture(20_000, 24, **({} if close else {"frequencies": SEPARATED}))
+    rank0, rank1 = (ranks[run] for ranks in quality_runs)
     _assert_equal_states(rank0, rank1, _merged_keys(rank0))
-    knobs = {"rule": "cimca", "lr": 0.02} if rule == "cimca" else {}
+    knobs = {"rule": "cimca", "lr": 0.02, "amnesia": Amnesia()} if run == "cimca" else {}
     sfa = IncSFA(24, 3, whitening_dim=8, **knobs)
     sfa.load_state_dict(rank0)
-    corr, cos = _quality(sfa, sinusoid_mixture)
+    corr, cos = _quality(sfa, data)
     torch.manual_seed(0)
     single = IncSFA(24, 3, whitening_dim=8, **knobs)
-    single(sinusoid_mixture.x.float())  # one process, the same 20,000 samples
-    single_corr, single_cos = _quality(single, sinusoid_mixture)
+    single(data.x.float())  # one process, the same 20,000 samples
+    single_corr, single_cos = _quality(single, data)
     assert (single_corr >= 0.98).all() and (single_cos >= 0.98).all()
     assert (corr >= 0.98).all(), f"|corr| 2 ranks {corr.tolist()}, 1 rank {single_corr.tolist()}"
     assert (cos >= 0.98).all(), f"cosines 2 ranks {cos.tolist()}, 1 rank {single_cos.tolist()}"
     assert int(rank0["whitening.n_samples"]) == 10_000  # time steps per rank
-    if rule == "eigen":
+    if run != "cimca":
         # The merged statistics solve to the single process's features and slowness.
-        # Measured: cosines >= 0.9999993; slowness 2.0% / 0.33% / 0.07% above one
-        # process's (each rank's start-up, when its frame is still young, weighs twice as
-        # much in plain averages over 10,000 steps as one start-up over 20,000).
+        # Measured (separated / close): cosines >= 0.9999994 / 0.999990; slowness above
+        # one process's by 5.7e-5 / 6.1e-5 for the slowest feature (2.0% / 5.9%), less
+        # for the others. Both sit above batch SFA of the pooled data (slowest 0.00257 /
+        # 0.00097; one process 0.00282 / 0.00103, two ranks 0.00287 / 0.00110): plain
+        # averages keep the samples seen while the frame was young, and two ranks have
+        # two such start-ups.
         same = cosines(sfa.weight.double(), single.weight.double())
-        assert (same >= 0.99999).all(), same
-        torch.testing.assert_close(sfa.slowness, single.slowness, rtol=0.03, atol=0)
+        assert (same >= 0.9999).all(), same
+        torch.testing.assert_close(sfa.slowness, single.slowness, rtol=0.005, atol=1.5e-4)
 
 
 # --- (c) bad input on one rank --------------------------------------------------------
