@@ -3,13 +3,15 @@ one set of slow features is learned from all of them.
 
 Each rank walks the room at random with its own seed (its own start cell, actions and
 pixel noise) and feeds its images to its copy of ``IncSFA(900, 8, whitening_dim=40,
-sync_every=...)``; every ``sync_every`` steps the copies are merged over
-``torch.distributed`` (:mod:`torch_incsfa.distributed`). ``total_steps`` is split
-between the ranks, so R ranks take ``total_steps / R`` sequential steps each; as for R
-parallel streams, the rate is R times larger and the half-life R times shorter (the
-same integrated rate in R times fewer steps). Rank 0 reports the PVF similarity of the
-merged features (canonical correlations with the Laplacian eigenmap of the room) and,
-with ``--compare``, that of one process on one walk of ``total_steps`` steps.
+sync_every=...)`` (the library's defaults otherwise: ``rule="eigen"``, plain averages);
+every ``sync_every`` steps the copies are merged over ``torch.distributed``
+(:mod:`torch_incsfa.distributed`). ``total_steps`` is split between the ranks, so R
+ranks take ``total_steps / R`` sequential steps each. With ``--rule cimca`` the rate and
+half-life given are those of one stream: as for R parallel streams, R ranks use an R
+times larger rate and an R times shorter half-life (the same integrated rate in R times
+fewer steps). Rank 0 reports the PVF similarity of the merged features (canonical
+correlations with the Laplacian eigenmap of the room) and, with ``--compare``, that of
+one process on one walk of ``total_steps`` steps.
 
 Run::
 
@@ -56,16 +58,21 @@ class Config:
     """Slow features J."""
     whitening_dim: int = 40
     """Whitening dimension K."""
-    lr: float = 0.002
-    """Rate of one stream (the tuned single-process value); R ranks use R lr."""
-    lr_half_life: float = 5_000.0
-    """Half-life of one stream, in steps; R ranks use half_life / R."""
+    rule: str | None = None
+    """IncSFA's slow-feature rule, ``eigen`` or ``cimca`` (the paper's); unset: the
+    library's default (``eigen``)."""
+    lr: float | None = None
+    """rule cimca: the rate of one stream (unset: the library's); R ranks use R lr. The
+    earlier tuned single-process setting was 0.002 with a half-life of 5000."""
+    lr_half_life: float | None = None
+    """rule cimca: the half-life of one stream, in steps (unset: none); R ranks use
+    half_life / R."""
     chunk: int = 500
     """Images rendered and learned per call."""
     compare: bool = True
     """Rank 0 also runs one process on one walk of total_steps steps."""
     baselines: bool = False
-    """Rank 0 also learns, with the R-rank rates, its own walk alone and all R ranks'
+    """Rank 0 also learns, with the R-rank layer, its own walk alone and all R ranks'
     walks as R parallel streams of one layer (the averaged rule the merges approximate)."""
     out: str = "runs/distributed_room"
     """Output directory of results.json."""
@@ -81,17 +88,23 @@ def walk(env: VisualRoom, rng: torch.Generator, steps: int) -> torch.Tensor:
 
 
 def make_layer(config: Config, seed: int, world: int, sync_every: int | None = None) -> IncSFA:
-    """The layer of an R-rank run (R = world): the single-stream rates scaled to R, plain
-    averages; seeded, so that every rank starts from the same weights."""
+    """The layer of an R-rank run (R = world): the library's defaults but for J, K and
+    the settings the run gives (rule cimca's single-stream rates scaled to R); seeded,
+    so that every rank starts from the same weights."""
+    knobs: dict = {}
+    if config.rule is not None:
+        knobs["rule"] = config.rule
+    if config.lr is not None:
+        knobs["lr"] = config.lr * world
+    if config.lr_half_life is not None:
+        knobs["lr_half_life"] = config.lr_half_life / world
     torch.manual_seed(seed)
     return IncSFA(
         900,
         config.out_features,
         whitening_dim=config.whitening_dim,
-        lr=config.lr * world,
-        lr_half_life=config.lr_half_life / world,
-        amnesia=None,
         sync_every=sync_every,
+        **knobs,
     )
 
 
@@ -152,7 +165,7 @@ def run_seed(config: Config, seed: int, rank: int, world: int) -> dict:
 
 
 def same_walk_baselines(config: Config, seed: int, world: int, steps: int, env: VisualRoom) -> dict:
-    """The R-rank run's walks and rates without merges: rank 0's walk alone, and all
+    """The R-rank run's walks and layer without merges: rank 0's walk alone, and all
     R walks as ``(R, steps, 900)`` parallel streams of one layer (rank 0 only)."""
     alone, _ = explore(config, seed, 0, world, steps, sync=False)
     streams = make_layer(config, seed, world)
@@ -175,7 +188,7 @@ def same_walk_baselines(config: Config, seed: int, world: int, steps: int, env: 
 
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    add_config_flags(parser, Config)
+    add_config_flags(parser, Config, choices={"rule": ("eigen", "cimca")})
     config = Config(**given_values(parser.parse_args(argv), Config))
     torch.set_num_threads(1)
 

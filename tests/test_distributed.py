@@ -491,8 +491,14 @@ def _room(tmp_path: Path, launcher: list[str], extra: tuple[str, ...] = ()) -> d
     return json.loads((tmp_path / "results.json").read_text())
 
 
-def test_distributed_room_runs_without_torchrun(tmp_path) -> None:
-    result = _room(tmp_path, [sys.executable])
+@pytest.mark.parametrize(
+    "extra",
+    [(), ("--rule", "cimca", "--lr", "0.002", "--lr-half-life", "5000")],
+    ids=["eigen", "cimca"],
+)
+def test_distributed_room_runs_without_torchrun(tmp_path, extra) -> None:
+    result = _room(tmp_path, [sys.executable], extra)
+    assert result["config"]["rule"] == (extra[1] if extra else None)  # None: the default
     assert result["world_size"] == 1 and result["merges_per_rank"] == 0
     assert result["steps_per_rank"] == 1200
     assert len(result["runs"][0]["pvf_similarity"]["first3"]) == 3
