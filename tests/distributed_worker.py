@@ -98,7 +98,9 @@ def pooled_mean(rank: int, world: int) -> dict:
     pca = CCIPCA(6, 3, amnesia=None, sync_every=100, dtype=torch.float64)
     pca(x[:370])
     pca(x[370:])
-    return {"x": x, "state": _state(pca)}
+    once = CCIPCA(6, 3, amnesia=None, dtype=torch.float64)  # one merge, at the end
+    once(x)
+    return {"x": x, "state": _state(pca), "once": _state(once.sync_())}
 
 
 @scenario

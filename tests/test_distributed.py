@@ -111,19 +111,20 @@ def test_merged_plain_mean_is_the_mean_of_all_ranks_data(cosines) -> None:
         torch.testing.assert_close(state["running_mean"], pooled.mean(0), rtol=0, atol=1e-12)
     # The merged estimates follow the pooled covariance, less closely than one process
     # on all the data with its Rayleigh-Ritz steps. Measured: eigenvalues within 1.9%
-    # (2 ranks) and 0.64% (1 process), cosines >= 0.9979 and >= 0.9997. About 1% is
-    # each rank's own (one merge at the end: 1.1%, like one process on either half), the
-    # rest the merges' (every 100 samples: 1.9%): carried into the merged frame, each
-    # rank's statistic loses what lies outside the merged subspace, and the ranks'
-    # frames differ by more than one layer's successive frames do.
+    # (2 ranks, a merge every 100), 1.0% (one merge at the end, like one process on
+    # either half alone) and 0.64% (1 process), cosines >= 0.9979, >= 0.998 and
+    # >= 0.9997. The difference between the first two is the merges': carried into the
+    # merged frame, each rank's statistic loses what lies outside the merged subspace,
+    # and the ranks' frames differ by more than one layer's successive frames do.
     components, values, _ = reference.pca(pooled, 3)
     single = CCIPCA(6, 3, amnesia=None, dtype=torch.float64)
     single(pooled)
-    for name, state in (("2 ranks", rank0["state"]), ("1 process", single.state_dict())):
+    runs = [("2 ranks", rank0["state"], 0.03), ("1 merge", rank0["once"], 0.015)]
+    for name, state, tolerance in [*runs, ("1 process", single.state_dict(), 0.01)]:
         norms, order = torch.sort(state["vectors"].norm(dim=1), descending=True)
         error = (norms / values - 1).abs()
         cos = cosines(state["vectors"][order], components)
-        assert (error < 0.03).all() and (cos > 0.995).all(), f"{name}: {error} {cos}"
+        assert (error < tolerance).all() and (cos > 0.995).all(), f"{name}: {error} {cos}"
 
 
 def _carried(change: Tensor, statistic: Tensor) -> Tensor:
