@@ -261,7 +261,9 @@ def flipped(rank: int, world: int) -> dict:
     x = make_sinusoid_mixture(300, 6, noise=0.1, seed=5).x
     out = {}
     for kind in ("IncSFA", "IncSFA-cimca"):
-        sfa = _make(kind, "torch", dtype=torch.float64)
+        # A re-orthonormalisation (and, under rule='eigen', a solve) at the last of the
+        # 300 samples: the features are those of the statistics the merge starts from.
+        sfa = _make(kind, "torch", dtype=torch.float64, orthonormalize_every=4)
         sfa(x)
         before = _state(sfa)
         weight = sfa.weight.clone()

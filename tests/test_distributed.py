@@ -87,8 +87,12 @@ def test_buffers_bit_identical_across_ranks_after_sync() -> None:
                 _assert_equal_states(rank[key], rank[key.replace("chunked", "whole")])
     for key, state in rank0.items():
         # Right after a merge the frame of the subspace statistics is the unit rows of
-        # the merged (orthonormal) vectors, and the statistics are set.
+        # the merged (orthonormal) vectors, and the statistics are set. CIMCA's whitening
+        # has no use for them: where it keeps none, the merge leaves none either.
         prefix = "" if key.startswith("CCIPCA") else "whitening."
+        if key.startswith("IncSFA-cimca") and int(state[prefix + "frame_count"]) == 0:
+            assert not state[prefix + "frame"].any() and not state["derivative_count"]
+            continue
         vectors, frame = state[prefix + "vectors"], state[prefix + "frame"]
         unit = vectors / vectors.norm(dim=1, keepdim=True)
         torch.testing.assert_close(frame, unit, rtol=0, atol=1e-6)
