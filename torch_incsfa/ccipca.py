@@ -240,8 +240,10 @@ class CCIPCA(StatefulLayer):
     ``counts[j]``-weighted average of the ranks' (sign-aligned) vectors, re-orthonormalised
     in component order with the average of the ranks' norms as eigenvalue estimate (a
     running average of :math:`(u^\\top \\hat v_j)\\, u` merges like the mean, up to the
-    ranks' small differences in :math:`\\hat v_j`), and the counters the per-rank mean,
-    rounded up: they count samples per rank, so the amnesic weights after a merge are
+    ranks' small differences in :math:`\\hat v_j`), the subspace statistics each
+    rank's carried into the merged frame (the merged unit vectors) and
+    ``frame_count``-weighted, and the counters the per-rank mean, rounded up: they
+    count samples per rank, so the amnesic weights after a merge are
     those of one stream of that length (with equal counts the merged mean is then the
     amnesic mean of the rank-averaged stream). Every rank must call the same number of
     merges: give every rank the same number of samples between merges, or a rank
@@ -511,8 +513,7 @@ class CCIPCA(StatefulLayer):
         # started, the next ones at doubling sample counts (early_reframe), then every
         # `every` samples.
         early = self.track_subspace and (
-            not self._framed
-            or early_reframe(int(self.frame_count), self.n_components, every or 0)
+            not self._framed or early_reframe(int(self.frame_count), self.n_components, every or 0)
         )
         if every is not None and self._all_started and (n % every == 0 or early):
             vectors, reframe = self._reframe(vectors)

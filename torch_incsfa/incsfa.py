@@ -34,16 +34,37 @@ class IncSFA(StatefulLayer):
 
     1. running mean :math:`\\bar x` and CCIPCA on :math:`x_t - \\bar x`, giving the
        whitening matrix :math:`S = \\Lambda^{-1/2} \\hat V` (``whitening_dim`` rows);
-    2. the whitened temporal difference :math:`\\dot z_t = S (x_t - x_{t-1})`, never
-       across an episode start (``is_init``) or :meth:`reset_stream`. Differencing the
-       raw inputs and whitening with the current :math:`S` keeps the drift of the
-       whitening stage out of the derivative;
-    3. :math:`\\gamma` from a one-component CCIPCA on :math:`\\dot z` (its eigenvalue
+    2. the temporal difference :math:`\\dot x_t = x_t - x_{t-1}`, never across an
+       episode start (``is_init``) or :meth:`reset_stream`, whitened with the current
+       :math:`S` (differencing the raw inputs keeps the drift of the whitening stage
+       out of the derivative);
+    3. the slow features: the minor components of the whitened derivative covariance,
+       by one of two rules.
+
+    ``rule="eigen"`` (default): the layer keeps the ``K x K`` covariances of the centred
+    input and of its temporal differences in an orthonormal frame of the whitening's
+    subspace, carried along when the frame moves
+    (:mod:`~torch_incsfa.subspace`), and at each re-orthonormalisation (every
+    ``16 whitening_dim`` samples, at doubling intervals before that) solves the
+    generalised eigenproblem :math:`\\dot C g = \\lambda C g` of those running
+    statistics exactly (:func:`~torch_incsfa.subspace.slow_directions`): batch SFA on
+    everything seen, restricted to the tracked subspace, with no learning rate. Each new
+    solution keeps the signs of the previous one. ``O(I K)`` per sample and ``O(I K^2 +
+    K^3)`` per solve, amortised.
+
+    ``rule="cimca"``: the paper's covariance-free rule, one CIMCA step per derivative:
+
+    a. :math:`\\gamma` from a one-component CCIPCA on :math:`\\dot z` (its eigenvalue
        times ``gamma_margin``), unless ``gamma`` is given;
-    4. CIMCA with sequential addition (:func:`~torch_incsfa.cimca.cimca_update`) on
+    b. CIMCA with sequential addition (:func:`~torch_incsfa.cimca.cimca_update`) on
        :math:`\\dot z`, learning rates :math:`\\eta_i = \\eta / (1 + c_\\eta i)`, capped at
        :math:`1 / (1 + \\lVert \\dot z \\rVert^2 + \\gamma)` so that no step can diverge
        while the whitening is still young (the cap is inactive in steady state).
+
+    CIMCA converges at about :math:`\\eta` times the eigengap per step, which on close
+    slow eigenvalues takes far longer than a stream lasts; the eigen rule has no such
+    limit (measured seed by seed in :doc:`robustness`, the reasons in
+    :doc:`algorithms`).
 
     The output is the affine map :math:`y = W_{mca} S (x - \\bar x)`, exposed as
     ``(x - mean) @ weight.T``: slow features, slowest first, about unit variance.
@@ -54,8 +75,9 @@ class IncSFA(StatefulLayer):
     taken from the same state: the running mean moves towards the batch mean, each
     CCIPCA component towards the mean of the ``B`` increments (every sample is then
     deflated by the updated component, :func:`~torch_incsfa.ccipca.ccipca_batch_update`),
-    CIMCA steps with the batch mean :math:`\\dot C_t = \\frac1m \\sum_b \\dot z_b
-    \\dot z_b^\\top` of the ``m <= B`` derivatives of the step
+    the subspace statistics average the step's ``B`` samples and ``m <= B``
+    derivatives, CIMCA steps with the batch mean :math:`\\dot C_t = \\frac1m \\sum_b
+    \\dot z_b \\dot z_b^\\top` of those derivatives
     (:func:`~torch_incsfa.cimca.cimca_batch_update`; its rate cap uses
     :math:`\\lVert \\dot C_t \\rVert_F`, which is :math:`\\lVert \\dot z \\rVert^2`
     for one derivative), and the slowness estimate averages the ``m`` squared
@@ -76,25 +98,34 @@ class IncSFA(StatefulLayer):
         out_features: number of slow features :math:`J \\le` ``whitening_dim``.
         whitening_dim: number of principal components kept by the whitening stage,
             :math:`K \\ll I` (noise directions get amplified otherwise).
-        lr: slow-feature learning rate :math:`\\eta` (the paper uses 0.0002).
-        gamma: fixed lateral-inhibition strength :math:`\\gamma`; ``None`` estimates
-            it online. It must exceed the largest eigenvalue of the derivative
-            covariance; for white input that eigenvalue is at most 4.
-        gamma_margin: factor applied to the online estimate of that eigenvalue.
-        lr_feature_decay: :math:`c_\\eta`, slower rates for higher features
-            (the authors' code uses 1.2); 0 gives every feature the rate ``lr``.
-        lr_half_life: if set, the rates decay as :math:`\\eta_i(t) = \\eta_i / (1 +
-            t / \\tau)` with :math:`t` the number of derivative updates so far and
-            :math:`\\tau` this value (fast early convergence, then small steady-state
-            noise and slow drift); ``None`` keeps them constant.
+        rule: ``"eigen"`` (default) or ``"cimca"`` (the paper's), see above.
+        lr: rule ``cimca``: slow-feature learning rate :math:`\\eta` (default 0.0002,
+            the paper's).
+        gamma: rule ``cimca``: fixed lateral-inhibition strength :math:`\\gamma`;
+            ``None`` estimates it online. It must exceed the largest eigenvalue of the
+            derivative covariance; for white input that eigenvalue is at most 4.
+        gamma_margin: rule ``cimca``: factor applied to the online estimate of that
+            eigenvalue (default 1.2).
+        lr_feature_decay: rule ``cimca``: :math:`c_\\eta`, slower rates for higher
+            features (the authors' code uses 1.2); 0 (default) gives every feature the
+            rate ``lr``.
+        lr_half_life: rule ``cimca``: if set, the rates decay as :math:`\\eta_i(t) =
+            \\eta_i / (1 + t / \\tau)` with :math:`t` the number of derivative updates so
+            far and :math:`\\tau` this value; ``None`` keeps them constant.
+            (These five apply to ``cimca`` only: given with ``rule="eigen"`` they raise.)
         mca_start: number of samples the whitening stage sees before the slow
-            features start learning (a warm-up: CIMCA chases a moving target while
-            the whitening basis is still converging).
-        amnesia: amnesic averaging parameters of the whitening stage, the running
-            mean, the :math:`\\gamma` estimator and the slowness estimate.
-        orthonormalize_every: re-orthonormalise the whitening basis every this many
-            samples (``"auto"``: every ``whitening_dim`` samples, amortised
-            ``O(I K)``); ``None`` never.
+            features start learning (a warm-up: no CIMCA step, or no solve, before).
+        amnesia: amnesic averaging parameters of every running statistic (the mean,
+            the whitening, the subspace statistics, the :math:`\\gamma` estimator and
+            the slowness estimate); ``None`` (default) for plain running averages: the
+            features are then those of everything seen, and a change of the input's
+            statistics late in a stream (an agent exploiting instead of exploring)
+            moves them only by its share of the data.
+        orthonormalize_every: re-orthonormalise the whitening basis (and move the
+            frame of the subspace statistics, and solve under ``eigen``) every this
+            many samples; ``"auto"``: every ``16 whitening_dim`` samples under
+            ``eigen``, every ``whitening_dim`` under ``cimca`` (whose whitening must
+            stay orthonormal at every step); ``None`` never (``cimca`` only).
         eps: floor on the whitening eigenvalues.
         backend: ``"auto"`` (the compiled CPU loop when available, see
             :doc:`performance`), ``"native"`` or ``"torch"`` (the per-sample reference
@@ -114,10 +145,13 @@ class IncSFA(StatefulLayer):
     rank from the same state: the same seed or checkpoint); a merge gives every rank
     the same statistics. The whitening CCIPCA and the :math:`\\gamma` estimator merge
     as :class:`~torch_incsfa.CCIPCA` does (count-weighted averages of the mean and of
-    the sign-aligned vectors, re-orthonormalised, averaged norms), the slowness estimate
-    is the ``n_derivatives``-weighted average, and the CIMCA weights, which are no
-    average of anything, are averaged with equal weights and normalised (model
-    averaging, as local SGD does). Signs are aligned with the first rank's before
+    the sign-aligned vectors, re-orthonormalised, averaged norms; each rank's subspace
+    statistics, the derivative covariance with them, are carried into the merged frame
+    and count-weighted). Under ``rule="eigen"`` the slow features are then solved again
+    from the merged statistics (identical on every rank). Under ``rule="cimca"`` the
+    slowness estimate is the ``n_derivatives``-weighted average, and the CIMCA weights,
+    which are no average of anything, are averaged with equal weights and normalised
+    (model averaging, as local SGD does). Signs are aligned with the first rank's before
     averaging, flipping the whitened coordinates consistently, so that every rank's
     layer computes the same function first. Counters become the per-rank mean, rounded
     up: ``lr``, ``lr_half_life``, ``mca_start`` and the amnesic weights keep counting
@@ -140,7 +174,7 @@ class IncSFA(StatefulLayer):
 
     Examples::
 
-        >>> sfa = IncSFA(20, 3, whitening_dim=8, lr=0.01)
+        >>> sfa = IncSFA(20, 3, whitening_dim=8)
         >>> t = torch.arange(2000.0)
         >>> sources = torch.stack([torch.sin(0.01 * k * t) for k in range(1, 9)], 1)
         >>> y = sfa(sources @ torch.randn(8, 20))  # learn from the stream
