@@ -14,9 +14,11 @@ interrupted report resumes where it stopped. What is run:
   constant in the value basis, the slow-feature rule;
 * ``control``: the reward against the TD(0) rate and the number of value-learning
   steps (``--sensitivity-seeds``);
+* ``tuning`` (a subcommand, ``--seeds 1000-1019``): the control settings compared
+  when choosing the defaults, on the tuning seeds (docs/tuning.md);
 * ``features``: the PVF similarity of the exploration phase alone against CIMCA's
-  rate, the whitening dimension K and the re-orthonormalisation schedule (all seeds;
-  ``python -m experiments.robustness feature-run`` runs one of them).
+  rate, the whitening dimension K and the re-orthonormalisation schedule
+  (``--feature-seeds``; ``python -m experiments.robustness feature-run`` runs one).
 
 The defaults were chosen on other seeds (1000-1019, see docs/robustness.md); the
 report's seeds are not used for tuning.
@@ -69,6 +71,19 @@ previous default``: the rule and rate schedule (eta = 0.002 / (1 + t / 5000), ev
 the experiment used before the eigen rule."""
 
 
+TUNING: dict[str, list[str]] = {
+    "TD(0) alpha 0.05, discount 0.97, J = 8 (previous default)": [
+        "--value-learner", "td", "--discount", "0.97", "--out-features", "8"],
+    "LSTD, discount 0.97, J = 8": ["--discount", "0.97", "--out-features", "8"],
+    "LSTD, discount 0.99, J = 8": ["--out-features", "8"],
+    "TD(0) alpha 0.05, discount 0.99, J = 12": ["--value-learner", "td"],
+    "LSTD, discount 0.99, J = 12 (default)": [],
+    "LSTD, discount 0.99, J = 16": ["--out-features", "16"],
+}  # fmt: skip
+"""The control settings compared on the tuning seeds (``tuning``), with the true PVFs
+as the basis (the control stage alone); the chosen one also with IncSFA and batch SFA."""
+
+
 @dataclass
 class Run:
     """One process: a command that writes ``out/results.json``."""
@@ -92,7 +107,12 @@ def parse_seeds(text: str) -> list[int]:
 
 
 def plan(
-    root: Path, seeds: list[int], sensitivity: list[int], extra: list[str], feature_steps: int
+    root: Path,
+    seeds: list[int],
+    sensitivity: list[int],
+    feature_seeds: list[int],
+    extra: list[str],
+    feature_steps: int,
 ) -> list[Run]:
     """Every run of the report. ``extra`` goes to every experiment run (after the run's
     own flags), ``feature_steps`` is the length of the features-only streams."""
@@ -127,7 +147,7 @@ def plan(
     layer_variants += [("whitening_dim", k, {"whitening_dim": k}) for k in WHITENING_DIMS]
     layer_variants += [("schedule", label, kw) for label, kw in SCHEDULES.items()]
     for axis, value, kwargs in layer_variants:
-        for s in seeds:
+        for s in feature_seeds:
             tag = f"{axis}-{value}".replace(" ", "").replace(",", "_").replace("/", "_")
             out = root / "features" / tag / f"seed{s}"
             args = ["-m", "experiments.robustness", "feature-run", "--seed", str(s),
@@ -135,6 +155,61 @@ def plan(
                     "--steps", str(feature_steps)]  # fmt: skip
             runs.append(Run(out, args, "features", {"axis": axis, "value": value, "seed": s}))
     return runs
+
+
+def tuning_plan(root: Path, seeds: list[int]) -> list[Run]:
+    """The runs behind the choice of the control defaults (docs/tuning.md)."""
+    runs = []
+    for name, flags in TUNING.items():
+        sources = SOURCES if name.endswith("(default)") else ("pvf",)
+        for source in sources:
+            for s in seeds:
+                tag = name.split(" (")[0].replace(" ", "").replace(",", "_").replace(".", "")
+                out = root / "tuning" / f"{tag}-{source}" / f"seed{s}"
+                args = ["-m", "experiments.incsfa_td", "--seed", str(s), "--out", str(out),
+                        "--no-progress", "--no-tensorboard", "--features", source,
+                        *flags]  # fmt: skip
+                runs.append(
+                    Run(out, args, "tuning", {"setting": name, "source": source, "seed": s})
+                )
+    return runs
+
+
+def tuning_report(rows: list[dict], seeds: list[int], command: str) -> str:
+    lines = [
+        "# How the control defaults were chosen",
+        "",
+        "Produced by (from the repository root, after `source .ci/env.sh`):",
+        "",
+        f"    {command}",
+        "",
+        f"On the tuning seeds {seeds[0]}-{seeds[-1]}, which no reported table uses (the",
+        "reported seeds are 0-19, [robustness](robustness.md)). The control stage alone,",
+        "on a perfect basis (the true PVFs), for each candidate; then the chosen setting",
+        "with the learned features. Reward: measured over exploitation steps 1,001-5,000.",
+        "Policy: the exact reward rate of the greedy policy on the learned values (see",
+        "[robustness](robustness.md)), after the value phase and at the end; both as a",
+        "fraction of the optimum (ceiling with 5% random actions: 0.941 / 0.947). Per-seed",
+        "values: [`tuning.json`](tuning.json).",
+        "",
+        "| setting | basis | runs | reward min / median | runs < 85% | policy after value "
+        "phase, min / median | policy at the end, min / median |",
+        "| --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for name in TUNING:
+        for source in SOURCES:
+            chosen = [r for r in rows if r["setting"] == name and r["source"] == source]
+            if not chosen:
+                continue
+            rewards = [v for r in chosen for v in r["reward"].values()]
+            after = [v[0] for r in chosen for v in r["policy_rate"].values()]
+            final = [v[1] for r in chosen for v in r["policy_rate"].values()]
+            low = sum(v < REWARD_BAR for v in rewards)
+            lines.append(
+                f"| {name} | {source} | {len(rewards)} | {_stat(rewards)} | {low} | "
+                f"{_stat(after)} | {_stat(final)} |"
+            )
+    return "\n".join(lines) + "\n"
 
 
 def _launch(args: list[str], out: Path) -> None:
@@ -464,6 +539,23 @@ def plot(rows: list[dict], figures: Path) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
+    if argv[:1] == ["tuning"]:
+        parser = argparse.ArgumentParser(prog="python -m experiments.robustness tuning")
+        parser.add_argument("--seeds", default="1000-1019")
+        parser.add_argument("--root", type=Path, default=Path("runs/robustness"))
+        parser.add_argument("--jobs", type=int, default=2)
+        parser.add_argument("--out", type=Path, default=ROOT / "docs" / "tuning.md")
+        parser.add_argument("--no-progress", action="store_true")
+        args = parser.parse_args(argv[1:])
+        seeds = parse_seeds(args.seeds)
+        runs = tuning_plan(args.root, seeds)
+        execute(runs, args.jobs, not args.no_progress)
+        rows = [_summary(r) for r in runs]
+        command = f"python -m experiments.robustness tuning --seeds {args.seeds}"
+        args.out.write_text(tuning_report(rows, seeds, command))
+        (args.out.parent / "tuning.json").write_text(json.dumps(rows, separators=(",", ":")))
+        print(f"wrote {args.out}")
+        return 0
     if argv[:1] == ["feature-run"]:
         parser = argparse.ArgumentParser(prog="python -m experiments.robustness feature-run")
         parser.add_argument("--seed", type=int, required=True)
@@ -479,8 +571,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seeds", default="0-19", help="reported seeds, e.g. 0-19")
     parser.add_argument(
         "--sensitivity-seeds",
-        default="0-9",
+        default="0-4",
         help="seeds of the paper-protocol changes and the control sweeps",
+    )
+    parser.add_argument(
+        "--feature-seeds",
+        default="0-9",
+        help="seeds of the features-only sweeps (K, eta, schedules)",
     )
     parser.add_argument("--root", type=Path, default=Path("runs/robustness"))
     parser.add_argument("--jobs", type=int, default=2, help="runs at a time")
@@ -489,11 +586,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--feature-steps", type=int, default=40_000, help=argparse.SUPPRESS)
     args, extra = parser.parse_known_args(argv)  # the rest goes to every experiment run
     seeds, sensitivity = parse_seeds(args.seeds), parse_seeds(args.sensitivity_seeds)
-    runs = plan(args.root, seeds, sensitivity, extra, args.feature_steps)
+    feature_seeds = parse_seeds(args.feature_seeds)
+    runs = plan(args.root, seeds, sensitivity, feature_seeds, extra, args.feature_steps)
     execute(runs, args.jobs, not args.no_progress)
     rows = [_summary(r) | {"group": r.group} for r in runs]
     command = " ".join(["python -m experiments.robustness", "--seeds", args.seeds,
-                        "--sensitivity-seeds", args.sensitivity_seeds, *extra])  # fmt: skip
+                        "--sensitivity-seeds", args.sensitivity_seeds,
+                        "--feature-seeds", args.feature_seeds, *extra])  # fmt: skip
     figures = args.out.parent / "figures"
     plot(rows, figures)
     args.out.write_text(report(rows, seeds, sensitivity, command, figures))
