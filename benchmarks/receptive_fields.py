@@ -36,7 +36,7 @@ from .streams import SyntheticStream
 
 
 def _cases(image: int, field: int, stride: int, steps: int, backend: str, chunk: Tensor):
-    kwargs = {"out_features": 4, "whitening_dim": 6, "lr": 0.002, "backend": backend}
+    kwargs = {"out_features": 4, "whitening_dim": 6, "backend": backend}
     geometry = {"image_size": image, "field_size": field, "stride": stride}
     independent = ReceptiveFields(IncSFA, **geometry, **kwargs)
     shared = ReceptiveFields(IncSFA, **geometry, share_weights=True, **kwargs)

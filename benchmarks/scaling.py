@@ -52,7 +52,7 @@ def worker_incsfa(in_features: int, steps: int, backend: str) -> dict:
     warm, x = stream.chunk(0, 60), stream.chunk(60, steps)
     base = rss_mb()
     _reset_peak()
-    sfa = IncSFA(in_features, 8, whitening_dim=40, lr=0.002, backend=backend)
+    sfa = IncSFA(in_features, 8, whitening_dim=40, backend=backend)
     sfa.update(warm)  # starts every component, builds the kernels' workspaces
     wall, cpu = time.perf_counter(), time.process_time()
     sfa.update(x)

@@ -19,11 +19,14 @@ import torch
 from torch_incsfa import IncSFA, reference
 
 CONFIGS = {
-    # the experiment's tuned configuration: plain averages, decaying rate
-    "tuned": {"lr": 0.002, "lr_half_life": 5000.0, "amnesia": None},
-    # the layer's defaults, constant rate: keeps adapting for ever
-    "amnesic-constant-rate": {"lr": 0.002},
-}
+    # the library's defaults (rule 'eigen', plain averages), as the experiment uses them
+    "default": {},
+    # the previous release's experiment: CIMCA, plain averages, decaying rate
+    "cimca-decaying-rate": {"rule": "cimca", "lr": 0.002, "lr_half_life": 5000.0},
+    # CIMCA, amnesic averages, constant rate: keeps adapting for ever
+    "cimca-amnesic-constant-rate": {
+        "rule": "cimca", "lr": 0.002, "amnesia": (20.0, 500.0, 2.0, 10_000.0)},
+}  # fmt: skip
 
 
 def run(steps: int, every: int, config: str, seed: int = 0) -> dict:

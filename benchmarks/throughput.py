@@ -38,11 +38,13 @@ from .streams import room_walk
 
 ROOT = Path(__file__).resolve().parent.parent
 SECTIONS = ("single", "paper", "breakdown", "streams", "room16", "scaling", "stability")
-PAPER = {"lr": 0.002, "lr_half_life": 5000.0, "amnesia": None}  # the tuned experiment
-# 16 streams: 16x the rate, 1/16 the half-life (the same integrated rate in 1/16 of the
-# steps), and amnesic whitening: CCIPCA's start-up bias decays with the number of
-# steps, not of samples, and the averaged step is 16x less noisy (docs/performance.md).
-STREAMS16 = {"lr": 0.032, "lr_half_life": 312.5, "amnesia": Amnesia(20.0, 200.0, 2.0, 1000.0)}
+DEFAULT: dict = {}  # the library's defaults, as the experiment uses them (rule 'eigen')
+PREVIOUS = {"rule": "cimca", "lr": 0.002, "lr_half_life": 5000.0}
+"""The previous release's experiment: the paper's CIMCA rule, decaying rate."""
+# 16 streams, previous release: 16x the rate, 1/16 the half-life (the same integrated
+# rate in 1/16 of the steps), and amnesic whitening (docs/performance.md).
+STREAMS16 = {**PREVIOUS, "lr": 0.032, "lr_half_life": 312.5,
+             "amnesia": Amnesia(20.0, 200.0, 2.0, 1000.0)}  # fmt: skip
 
 
 def _layer(backend: str = "native", **kwargs) -> IncSFA:
@@ -61,29 +63,34 @@ def bench_single(stream: torch.Tensor, mdp_python: str | None) -> dict:
     layers = {}
 
     def fresh():
-        layers["native"], layers["torch"] = _layer("native", **PAPER), _layer("torch", **PAPER)
-        layers["native"].update(warm)
-        layers["torch"].update(warm)
+        layers["native"], layers["torch"] = _layer("native"), _layer("torch")
+        layers["cimca"] = _layer("native", **PREVIOUS)
+        for layer in layers.values():
+            layer.update(warm)
 
     timings = time_alternately(
         {
             "native": lambda: layers["native"].update(native_x),
+            "cimca": lambda: layers["cimca"].update(native_x),
             "torch": lambda: layers["torch"].update(torch_x),
         },
         setup=fresh,
     )
     native = timings["native"].rate(len(native_x))
+    cimca = timings["cimca"].rate(len(native_x))
     reference_rate = timings["torch"].rate(len(torch_x))
     forward = time_alternately({"forward": lambda: layers["native"](native_x)}, setup=fresh)
     forward_rate = forward["forward"].rate(len(native_x))
     rows = [
-        {"what": "IncSFA native, update()", **native},
+        {"what": "IncSFA native, update() (defaults: rule eigen)", **native},
         {"what": "IncSFA native, forward() (outputs too)", **forward_rate},
-        {"what": "IncSFA torch reference path", **reference_rate},
+        {"what": "IncSFA native, rule cimca (the previous release's setting)", **cimca},
+        {"what": "IncSFA torch reference path (defaults)", **reference_rate},
     ]
     result = {
         "native_updates_per_s": native,
         "native_forward_per_s": forward_rate,
+        "native_cimca_updates_per_s": cimca,
         "torch_updates_per_s": reference_rate,
         "speedup_vs_torch_path": native["wall"] / reference_rate["wall"],
     }
@@ -105,7 +112,7 @@ def bench_paper(stream: torch.Tensor, env) -> dict:
     out = {}
 
     def incsfa():
-        sfa = _layer("native", **PAPER)
+        sfa = _layer("native")
         sfa.update(stream)
         out["incsfa"] = (sfa.weight, sfa.mean)
 
@@ -149,11 +156,13 @@ def bench_breakdown(stream: torch.Tensor) -> dict:
     re-orthonormalisation or the CIMCA stage switched off, side by side; and the rate
     of one core on the products of the 64-stream step (U Z^T, M Z, V V^T)."""
     variants = {
-        "full": {},
-        "no re-orthonormalisation": {"orthonormalize_every": None},
-        "no CIMCA stage": {"mca_start": len(stream) + 1},
+        "defaults (rule eigen)": {},
+        "defaults, no solve": {"mca_start": len(stream) + 1},
+        "rule cimca, previous setting": PREVIOUS,
+        "rule cimca, no re-orthonormalisation": {**PREVIOUS, "orthonormalize_every": None},
+        "rule cimca, no CIMCA stage": {**PREVIOUS, "mca_start": len(stream) + 1},
     }
-    cases = {name: (lambda kw=kw: _layer("native", **PAPER, **kw).update(stream))
+    cases = {name: (lambda kw=kw: _layer("native", **kw).update(stream))
              for name, kw in variants.items()}  # fmt: skip
     timings = time_alternately(cases, repeats=3)
     seconds = {name: timings[name].wall for name in variants}
@@ -181,8 +190,11 @@ def bench_breakdown(stream: torch.Tensor) -> dict:
     print(table(rows, ["product", "GMAC_per_s"]), "(one thread)\n")
     return {
         "seconds": seconds,
-        "reorthonormalisation_seconds": seconds["full"] - seconds["no re-orthonormalisation"],
-        "cimca_seconds": seconds["full"] - seconds["no CIMCA stage"],
+        "solve_seconds": seconds["defaults (rule eigen)"] - seconds["defaults, no solve"],
+        "reorthonormalisation_seconds": seconds["rule cimca, previous setting"]
+        - seconds["rule cimca, no re-orthonormalisation"],
+        "cimca_seconds": seconds["rule cimca, previous setting"]
+        - seconds["rule cimca, no CIMCA stage"],
         "gemm_gmac_per_s_one_thread": gemm,
     }
 
@@ -217,7 +229,7 @@ def bench_streams(stream: torch.Tensor) -> dict:
 
 def bench_room16(single: torch.Tensor, env) -> dict:
     walks = torch.stack([room_walk(2500, seed=100 + b)[0] for b in range(16)])  # (16, 2500, I)
-    one = _layer("native", **PAPER)
+    one = _layer("native")
     tick = time.perf_counter()
     one.update(single)
     one_s = time.perf_counter() - tick
@@ -225,8 +237,8 @@ def bench_room16(single: torch.Tensor, env) -> dict:
     result["one_stream"]["pvf_first3"] = _pvf(one.weight, one.mean, env)
     rows.append({"what": "1 stream x 40,000 steps", **result["one_stream"]})
     for name, config in {
-        "16 streams x 2,500 steps": STREAMS16,
-        "16 x 2,500, plain averages (amnesia=None)": {**STREAMS16, "amnesia": None},
+        "16 streams x 2,500 steps (defaults)": DEFAULT,
+        "16 x 2,500, rule cimca (previous release's setting)": STREAMS16,
     }.items():
         sfa = _layer("native", **config)
         tick = time.perf_counter()

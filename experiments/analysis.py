@@ -56,13 +56,16 @@ def subspace_change(rows: Tensor, previous: Tensor) -> float:
     return 1 - float((q.T @ p).square().sum()) / q.shape[1]
 
 
-def greedy_policy_rate(env: VisualRoom, values: Tensor, discount: float, epsilon: float) -> float:
+def greedy_policy_rate(
+    env: VisualRoom, values: Tensor, discount: float, epsilon: float, skip_no_ops: bool = False
+) -> float:
     """Long-run reward per step of the experiment's exploiting agent, as a fraction of the
     optimal rate, computed exactly from the transition model (no sampling noise).
 
     The agent takes, with probability ``1 - epsilon``, the action whose next cell scores
     highest (``1`` for the goal, ``discount * values[next]`` otherwise, the first maximum
-    on ties, as ``IncSFATD._greedy_action``), else a uniformly random action; entering the
+    on ties, moves into a wall left out if ``skip_no_ops``, as
+    ``IncSFATD._greedy_action``), else a uniformly random action; entering the
     goal pays 1 and teleports it to a uniform non-goal cell. This is the stationary
     reward rate of that Markov chain: a measure of the policy a value function implies,
     free of the few-thousand-step sample that ``fraction_of_optimal`` averages over.
@@ -75,6 +78,8 @@ def greedy_policy_rate(env: VisualRoom, values: Tensor, discount: float, epsilon
     nxt = env.next_index_table  # (n, 4) next cell per action
     values = values.to(torch.float64)
     scores = torch.where(nxt == goal, 1.0, discount * values[nxt])  # (n, 4)
+    if skip_no_ops:  # moves into a wall are not candidates (IncSFATD's skip_no_ops)
+        scores = scores.masked_fill(nxt == torch.arange(n)[:, None], -torch.inf)
     probs = torch.full((n, 4), epsilon / 4, dtype=torch.float64)
     probs[torch.arange(n), scores.argmax(1)] += 1 - epsilon
     moves = torch.zeros(n, n, dtype=torch.float64)

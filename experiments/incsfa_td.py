@@ -101,6 +101,10 @@ class Config:
     """Append the constant function (the first, constant PVF) to the value basis."""
     epsilon: float = 0.05
     """Probability of a random action in the exploitation phase."""
+    skip_no_ops: bool = True
+    """The look-ahead leaves out moves into a wall: the model says they keep the agent
+    where it is, which is never optimal with a discount below 1. The paper's agent scores
+    them too (``--skip-no-ops false``, and ``--config paper``)."""
     log_every: int = 500
     """Steps between TensorBoard scalars."""
     checkpoint_every: int = 5_000
@@ -129,6 +133,7 @@ CONFIGS = ("default", "paper")
 
 PAPER = {
     "out_features": 8,
+    "skip_no_ops": False,
     "rule": "cimca",
     "lr": 0.0002,
     "value_learner": "td",
@@ -299,6 +304,8 @@ class IncSFATD:
             torch.ones(4, dtype=torch.float64),
             self.config.discount * self.learner.value(self._basis(features)),
         )
+        if self.config.skip_no_ops:
+            scores = scores.masked_fill(nxt == self.env.agent_index, -torch.inf)
         return int(torch.argmax(scores))
 
     # --- phases --------------------------------------------------------------------------
@@ -391,6 +398,7 @@ class IncSFATD:
             "lem_similarity_final": self._pvf_similarity(),
             "policy_rate_after_value_phase": self.history.policy_rate_after_value,
             "policy_rate_final": self._policy_rate(),
+            "exploit_most_visited": self._most_visited(),
             "theta": self.learner.theta.tolist(),
             "rewards": self.history.rewards,
             "features": self._cell_features().tolist(),
@@ -400,10 +408,21 @@ class IncSFATD:
     def _pvf_similarity(self) -> dict:
         return pvf_similarity(self._cell_features(), self.env)
 
+    def _most_visited(self) -> dict:
+        """The cell the exploiting agent spent most steps in, and that share of the steps
+        after the burn-in: a stuck agent shows as one cell with most of the steps."""
+        cells = self.history.cells[self.config.value_steps + self.config.burn_in :]
+        if not cells:
+            return {"cell": None, "share": 0.0}
+        counts = torch.bincount(torch.tensor(cells), minlength=self.env.n_cells)
+        cell = int(counts.argmax())
+        return {"cell": list(self.env.free_cells[cell]), "share": float(counts[cell]) / len(cells)}
+
     def _policy_rate(self) -> float:
         """Exact reward rate / optimal of the exploiting agent's policy on the current V."""
+        cfg = self.config
         values = self.learner.value(self._basis(self._cell_features()))
-        return greedy_policy_rate(self.env, values, self.config.discount, self.config.epsilon)
+        return greedy_policy_rate(self.env, values, cfg.discount, cfg.epsilon, cfg.skip_no_ops)
 
     # --- logging -----------------------------------------------------------------------------
     def _log_features(self, tag: str, step: int) -> None:
@@ -566,6 +585,7 @@ class IncSFATD:
                     "lem_similarity_final",
                     "policy_rate_after_value_phase",
                     "policy_rate_final",
+                    "exploit_most_visited",
                     "theta",
                 )
             }

@@ -51,7 +51,12 @@ PAPER_CHANGES: dict[str, list[str]] = {
     "paper, constant in the basis": ["--value-bias", "true"],
     "paper, eigen rule": ["--rule", "eigen"],
     "paper, J = 12": ["--out-features", "12"],
-}
+    "paper, eigen rule + alpha = 0.05": ["--rule", "eigen", "--td-lr", "0.05"],
+    "paper, eigen rule + LSTD": ["--rule", "eigen", "--value-learner", "lstd"],
+    "paper, alpha = 0.05 + constant": ["--td-lr", "0.05", "--value-bias", "true"],
+    "paper, eigen rule + alpha = 0.05 + constant": [
+        "--rule", "eigen", "--td-lr", "0.05", "--value-bias", "true"],
+}  # fmt: skip
 """The paper's protocol and the single changes tried on it (run-name -> extra flags)."""
 TD_RATES = (1e-4, 1e-3, 1e-2, 0.05, 0.2)
 VALUE_STEPS = (300, 1000, 3000, 10000)
@@ -74,11 +79,14 @@ the experiment used before the eigen rule."""
 TUNING: dict[str, list[str]] = {
     "TD(0) alpha 0.05, discount 0.97, J = 8 (previous default)": [
         "--value-learner", "td", "--discount", "0.97", "--out-features", "8"],
+    "TD(0) alpha 0.01, discount 0.97, J = 8": [
+        "--value-learner", "td", "--td-lr", "0.01", "--discount", "0.97", "--out-features", "8"],
     "LSTD, discount 0.97, J = 8": ["--discount", "0.97", "--out-features", "8"],
     "LSTD, discount 0.99, J = 8": ["--out-features", "8"],
     "TD(0) alpha 0.05, discount 0.99, J = 12": ["--value-learner", "td"],
     "LSTD, discount 0.99, J = 12 (default)": [],
     "LSTD, discount 0.99, J = 16": ["--out-features", "16"],
+    "LSTD, discount 0.999, J = 12": ["--discount", "0.999"],
 }  # fmt: skip
 """The control settings compared on the tuning seeds (``tuning``), with the true PVFs
 as the basis (the control stage alone); the chosen one also with IncSFA and batch SFA."""
@@ -183,13 +191,25 @@ def tuning_report(rows: list[dict], seeds: list[int], command: str) -> str:
         "",
         f"    {command}",
         "",
+        "## Can the basis express a good value function?",
+        "",
+        "Exact, from the transition model (no learning): the random walk's value V^pi, its",
+        "least-squares fit on the first 8 PVFs and a constant, and the exact reward rate of",
+        "the greedy policy on each. The fit steers as well as the true value from",
+        "discount 0.97 on: the failures below are failures of estimating V, not of the",
+        "basis.",
+        "",
+        value_fit_table(),
+        "",
+        "## The candidates on the tuning seeds",
+        "",
         f"On the tuning seeds {seeds[0]}-{seeds[-1]}, which no reported table uses (the",
         "reported seeds are 0-19, [robustness](robustness.md)). The control stage alone,",
         "on a perfect basis (the true PVFs), for each candidate; then the chosen setting",
         "with the learned features. Reward: measured over exploitation steps 1,001-5,000.",
         "Policy: the exact reward rate of the greedy policy on the learned values (see",
         "[robustness](robustness.md)), after the value phase and at the end; both as a",
-        "fraction of the optimum (ceiling with 5% random actions: 0.941 / 0.947). Per-seed",
+        "fraction of the optimum (with 5% random actions at most about 0.94 / 0.95). Per-seed",
         "values: [`tuning.json`](tuning.json).",
         "",
         "| setting | basis | runs | reward min / median | runs < 85% | policy after value "
@@ -210,6 +230,45 @@ def tuning_report(rows: list[dict], seeds: list[int], command: str) -> str:
                 f"{_stat(after)} | {_stat(final)} |"
             )
     return "\n".join(lines) + "\n"
+
+
+def value_fit_table(discounts: tuple[float, ...] = (0.9, 0.97, 0.99, 0.999), j: int = 8) -> str:
+    """Can the basis express a good value function? For each place and discount: the
+    random walk's exact value V^pi (from the transition model), its least-squares fit on
+    the first ``j`` PVFs and a constant, the fit's largest error, and the exact reward
+    rate (fraction of optimal, 5% random actions) of the greedy policy on V^pi and on
+    its fit; the smallest V^pi of a cell shows how little signal reaches the far side."""
+    from .analysis import greedy_policy_rate, pvfs
+    from .envs import VisualRoom
+
+    lines = [
+        f"| place | discount | smallest V^pi | fit error (max) | policy on V^pi | "
+        f"policy on its fit ({j} PVFs + 1) |",
+        "| --- | --- | --- | --- | --- | --- |",
+    ]
+    for place in PLACES:
+        env = VisualRoom(place)
+        n, goal = env.n_cells, env.goal_index
+        walk = torch.zeros(n, n, dtype=torch.float64)
+        walk.index_put_(
+            (torch.arange(n)[:, None].expand(n, 4), env.next_index_table),
+            torch.full((n, 4), 0.25, dtype=torch.float64),
+            accumulate=True,
+        )
+        enters = walk[:, goal].clone()  # the reward of the step that enters the goal
+        walk[:, goal] = 0.0  # the episode ends there (teleport)
+        _, vectors = pvfs(env, j)
+        basis = torch.cat([vectors, torch.ones(n, 1, dtype=torch.float64)], 1)
+        for discount in discounts:
+            value = torch.linalg.solve(torch.eye(n, dtype=torch.float64) - discount * walk, enters)
+            fit = basis @ torch.linalg.lstsq(basis, value[:, None]).solution.squeeze(1)
+            error = float((fit - value).abs().max())
+            rates = [greedy_policy_rate(env, v, discount, 0.05) for v in (value, fit)]
+            lines.append(
+                f"| {place} | {discount} | {float(value.min()):.4f} | {error:.4f} | "
+                f"{rates[0]:.3f} | {rates[1]:.3f} |"
+            )
+    return "\n".join(lines)
 
 
 def _launch(args: list[str], out: Path) -> None:
@@ -279,6 +338,9 @@ def _summary(run: Run) -> dict:
         places = r["places"]
         row["cc_final"] = {p: places[p]["lem_similarity_final"]["first3"] for p in places}
         row["reward"] = {p: round(places[p]["fraction_of_optimal"], 4) for p in places}
+        row["theta_norm"] = {p: round(float(torch.tensor(places[p]["theta"]).norm()), 6)
+                             for p in places}  # fmt: skip
+        row["stuck"] = {p: places[p].get("exploit_most_visited") for p in places}
         row["policy_rate"] = {
             p: [
                 round(places[p]["policy_rate_after_value_phase"], 4),
@@ -319,8 +381,8 @@ def report(rows: list[dict], seeds: list[int], sensitivity: list[int], command: 
         "the burn-in, as a fraction of the optimal rate. *Policy*: the exact reward rate",
         "(same units) of the greedy policy on the learned values, from the transition",
         "model (`experiments.analysis.greedy_policy_rate`): free of the sampling noise of",
-        "the 4,000 measured steps (the ceiling with 5% random actions is 0.941 in the",
-        "inner room, 0.947 at the bottom centre).",
+        "the 4,000 measured steps (with 5% random actions no policy gets much above 0.94",
+        "in the inner room and 0.95 at the bottom centre).",
         "",
         "## Minimum / median over the seeds",
         "",
@@ -401,8 +463,9 @@ def _paper_section(rows: list[dict], seeds: list[int]) -> list[str]:
         "changes one thing of it (on the sensitivity seeds).",
         "",
         "| protocol | seeds | smallest cc (min / median) | reward, both places (min / median) "
-        "| policy after the value phase (min / median) |",
-        "| --- | --- | --- | --- | --- |",
+        "| policy after the value phase (min / median) | policy at the end (min / median) | "
+        "&#124;θ&#124; (median) | steps in the most visited cell (median) |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for name in PAPER_CHANGES:
         runs = [r for r in paper if r["change"] == name]
@@ -410,9 +473,13 @@ def _paper_section(rows: list[dict], seeds: list[int]) -> list[str]:
             continue
         both = [v for r in runs for v in r["reward"].values()]
         after = [v[0] for r in runs for v in r["policy_rate"].values()]
+        final = [v[1] for r in runs for v in r["policy_rate"].values()]
+        theta = [v for r in runs for v in r["theta_norm"].values()]
+        stuck = [v["share"] for r in runs for v in r["stuck"].values() if v]
         lines.append(
             f"| {name} | {len(runs)} | {_stat([min(r['cc']) for r in runs])} | {_stat(both)} "
-            f"| {_stat(after)} |"
+            f"| {_stat(after)} | {_stat(final)} | {statistics.median(theta):.2g} | "
+            f"{statistics.median(stuck) if stuck else float('nan'):.0%} |"
         )
     return lines
 
@@ -519,7 +586,7 @@ def plot(rows: list[dict], figures: Path) -> None:
             axis.set_xticks(xs, values, rotation=25, ha="right", fontsize=7)
         axis.set_xlabel(xlabel or "whitening / averaging schedule")
         axis.set_ylabel(ylabel)
-        axis.legend(loc="lower right", fontsize=7)
+        axis.legend(loc="best", fontsize=7)
     paper = [r for r in rows if r["group"] == "paper"]
     names = [n for n in PAPER_CHANGES if any(r["change"] == n for r in paper)]
     axis = axes[0, 2]

@@ -1,10 +1,12 @@
 """Run (or gather) IncSFA-TD over several seeds and configurations; write docs/results.md.
 
-    python -m experiments.summarize --seeds 0 1 2 3 4 --configs tuned paper --jobs 2
+    python -m experiments.summarize --seeds 0-19 --configs default paper --jobs 2
 
-Each run goes to ``<root>/<config>/seed<k>/``; a run whose ``results.json`` exists is
-gathered, not repeated. The figures of the first seed of the first configuration are
-copied into ``docs/figures/``.
+Each run goes to the folder ``experiments.robustness`` uses for it
+(``<root>/main/incsfa/seed<k>/`` for the defaults, ``<root>/paper/paper/seed<k>/`` for
+``--config paper``), so the two reports share their runs; a run whose ``results.json``
+exists is gathered, not repeated. The figures of the first seed of the first
+configuration are copied into ``docs/figures/``.
 """
 
 from __future__ import annotations
@@ -18,14 +20,19 @@ import sys
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-from .incsfa_td import PLACES
+from .incsfa_td import CONFIGS, PLACES
+from .robustness import FEATURE_BAR, MEDIAN_BAR, REWARD_BAR, parse_seeds
 
 ROOT = Path(__file__).resolve().parents[1]
 FIGURES = ("features.png", "embedding.png", "reward_per_step.png")
 
 
+FOLDERS = {"default": "main/incsfa", "paper": "paper/paper"}
+"""The runs' folders under the root, those of ``experiments.robustness``."""
+
+
 def run_dir(root: Path, config: str, seed: int) -> Path:
-    return root / config / f"seed{seed}"
+    return root / FOLDERS[config] / f"seed{seed}"
 
 
 def ensure_run(root: Path, config: str, seed: int, extra: list[str]) -> dict:
@@ -103,20 +110,26 @@ def table(config: str, runs: list[dict], jobs: int = 2) -> list[str]:
 
 
 def targets(runs: list[dict]) -> list[str]:
+    """The bars of the robustness issue: minimum over the seeds (and the median reward)."""
     lines = []
-    cc3 = [min(r["lem_similarity"]["first3"]) for r in runs]
-    ok = statistics.median(cc3) >= 0.90
+    smallest = [
+        min([*r["lem_similarity"]["first3"]]
+            + [c for p in PLACES for c in r["places"][p]["lem_similarity_final"]["first3"]])
+        for r in runs
+    ]  # fmt: skip
+    ok = min(smallest) >= FEATURE_BAR
     lines.append(
-        f"- PVF similarity target (all three canonical correlations of the first 3 "
-        f"features >= 0.90, median): median of the smallest = "
-        f"{statistics.median(cc3):.3f} -> **{'met' if ok else 'not met'}**"
+        f"- features: every canonical correlation of the first 3 features >= {FEATURE_BAR} "
+        f"on every seed, at the end of exploration and of each phase: smallest "
+        f"{min(smallest):.4f} -> **{'met' if ok else 'not met'}**"
     )
-    for place in PLACES:
-        f = statistics.median(r["places"][place]["fraction_of_optimal"] for r in runs)
-        lines.append(
-            f"- reward target ({place}, >= 90% of optimal, median): {100 * f:.1f}% "
-            f"-> **{'met' if f >= 0.9 else 'not met'}**"
-        )
+    rewards = [r["places"][p]["fraction_of_optimal"] for r in runs for p in PLACES]
+    ok = min(rewards) >= REWARD_BAR and statistics.median(rewards) >= MEDIAN_BAR
+    lines.append(
+        f"- reward: >= {REWARD_BAR:.0%} of optimal on every run, median >= {MEDIAN_BAR:.0%}: "
+        f"min {min(rewards):.3f}, median {statistics.median(rewards):.3f} -> "
+        f"**{'met' if ok else 'not met'}**"
+    )
     return lines
 
 
@@ -124,16 +137,15 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog="python -m experiments.summarize", description=__doc__.split("\n\n")[0]
     )
-    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
-    parser.add_argument(
-        "--configs", nargs="+", default=["tuned", "paper"], choices=["tuned", "paper"]
-    )
-    parser.add_argument("--root", type=Path, default=Path("runs/summary"))
+    parser.add_argument("--seeds", default="0-19", help="e.g. 0-19 or 0,3,5")
+    parser.add_argument("--configs", nargs="+", default=list(CONFIGS), choices=CONFIGS)
+    parser.add_argument("--root", type=Path, default=Path("runs/robustness"))
     parser.add_argument("--jobs", type=int, default=2, help="runs in parallel")
     parser.add_argument("--out", type=Path, default=ROOT / "docs" / "results.md")
     args, extra = parser.parse_known_args(argv)
 
-    jobs = [(c, s) for c in args.configs for s in args.seeds]
+    seeds = parse_seeds(args.seeds)
+    jobs = [(c, s) for c in args.configs for s in seeds]
     with ThreadPoolExecutor(args.jobs) as pool:
         done = list(pool.map(lambda job: ensure_run(args.root, *job, extra), jobs))
     by_config = {
@@ -143,7 +155,7 @@ def main(argv: list[str] | None = None) -> int:
     command = "python -m experiments.summarize " + " ".join(
         [
             "--seeds",
-            *map(str, args.seeds),
+            args.seeds,
             "--configs",
             *args.configs,
             "--jobs",
@@ -169,19 +181,22 @@ def main(argv: list[str] | None = None) -> int:
     ]
     for config, runs in by_config.items():
         lines += [*table(config, runs, args.jobs), "", *targets(runs), ""]
-        tuned = runs[0]["config"]
+        used = runs[0]["config"]
+        learner = used["value_learner"]
+        if learner == "td":
+            learner += f" with alpha={used['td_lr']}"
+        layer = ", ".join(f"{k}={v}" for k, v in runs[0]["incsfa_config"].items())
         lines.append(
-            f"Settings: eta={tuned['lr']}, J={tuned['out_features']}, "
-            f"K={tuned['whitening_dim']}, value learner {tuned['value_learner']} with "
-            f"alpha={tuned['td_lr']}, discount={tuned['discount']}, constant in the value "
-            f"basis: {tuned['value_bias']}, epsilon={tuned['epsilon']}, burn-in "
-            f"{tuned['burn_in']} of {tuned['exploit_steps']} exploitation steps."
+            f"Settings: `IncSFA({layer})`, value learner {learner}, "
+            f"discount={used['discount']}, constant in the value basis: "
+            f"{used['value_bias']}, epsilon={used['epsilon']}, burn-in "
+            f"{used['burn_in']} of {used['exploit_steps']} exploitation steps."
         )
         lines.append("")
-    first = run_dir(args.root, args.configs[0], args.seeds[0])
+    first = run_dir(args.root, args.configs[0], seeds[0])
     figures = ROOT / "docs" / "figures"
     figures.mkdir(parents=True, exist_ok=True)
-    lines += [f"## Figures (`--config {args.configs[0]}`, seed {args.seeds[0]})", ""]
+    lines += [f"## Figures (`--config {args.configs[0]}`, seed {seeds[0]})", ""]
     captions = {
         "features.png": "Feature responses over the positions: IncSFA (top, signs aligned) "
         "and the first LEM eigenvectors (bottom).",
