@@ -38,10 +38,11 @@ import torch
 from torch import Tensor, nn
 
 from torch_incsfa import IncSFA, QuadraticExpansion, ReceptiveFields
+from torch_incsfa.incsfa import RULES
 
 from .cli import add_config_flags, given_values
 from .envs import VisualRoom
-from .incsfa_td import PLACES, Config, IncSFATD, parse_amnesia
+from .incsfa_td import LAYER_OVERRIDES, PLACES, Config, IncSFATD
 
 MODELS = ("hierarchy", "flat")
 
@@ -78,17 +79,16 @@ class HierConfig(Config):
         return 30 * self.scale
 
     def incsfa_config(self) -> dict:
-        """The flat IncSFA (the top layer uses the same rates)."""
+        """The flat IncSFA: J, K and the library settings the run overrides (the top
+        layer and the fields take the same overrides, with their own sizes)."""
         return super().incsfa_config() | {"in_features": self.image_size**2}
 
     def field_config(self) -> dict:
-        return {
-            "out_features": self.field_features,
-            "whitening_dim": self.field_whitening,
-            "lr": self.lr,
-            "lr_half_life": self.lr_half_life or None,
-            "amnesia": parse_amnesia(self.amnesia),
-        }
+        """Each field's IncSFA, without ``in_features`` (``ReceptiveFields`` sets it
+        from the field size)."""
+        config = self.incsfa_config()
+        del config["in_features"]
+        return config | {"out_features": self.field_features, "whitening_dim": self.field_whitening}
 
 
 def build_hierarchy(config: HierConfig) -> nn.Sequential:
@@ -330,9 +330,10 @@ def parse_args(argv: list[str] | None = None) -> tuple[HierConfig, argparse.Name
         "burn_in",
         "out_features",
         "whitening_dim",
-        "lr",
-        "lr_half_life",
-        "amnesia",
+        *LAYER_OVERRIDES,
+        "value_learner",
+        "td_lr",
+        "discount",
         "field_size",
         "stride",
         "field_features",
@@ -343,7 +344,8 @@ def parse_args(argv: list[str] | None = None) -> tuple[HierConfig, argparse.Name
         "greedy_fraction",
         "explore_chunk",
     )
-    add_config_flags(parser, HierConfig, only=flags, choices={"training": ("online", "greedy")})
+    choices = {"training": ("online", "greedy"), "rule": RULES, "value_learner": ("lstd", "td")}
+    add_config_flags(parser, HierConfig, only=flags, choices=choices)
     args = parser.parse_args(argv)
     models = tuple(m for m in args.models.split(",") if m)
     unknown = set(models) - set(MODELS)

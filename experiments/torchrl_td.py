@@ -52,12 +52,13 @@ from torchrl.objectives.value import TD0Estimator
 
 from torch_incsfa import IncSFA
 from torch_incsfa.contrib.torchrl import update_features
+from torch_incsfa.incsfa import RULES
 
+from . import incsfa_td
 from .analysis import cell_features, pvf_similarity
 from .cli import add_config_flags, given_values
 from .envs import VisualRoom
 from .envs.visual_room import REWARD_PRESETS
-from .incsfa_td import parse_amnesia
 
 PLACES = tuple(REWARD_PRESETS)
 
@@ -89,12 +90,21 @@ class Config:
     """Slow features J."""
     whitening_dim: int = 40
     """IncSFA's whitening dimension K."""
-    lr: float = 0.002
-    """IncSFA learning rate eta at t = 0."""
-    lr_half_life: float = 5_000.0
-    """IncSFA rate schedule eta / (1 + t / half_life); 0 keeps eta constant."""
-    amnesia: str = "none"
-    """IncSFA's averaging: ``none`` (plain averages) or ``n1,n2,c,r``."""
+    rule: str | None = None
+    """IncSFA's slow-feature rule, ``eigen`` or ``cimca`` (the paper's); unset: the
+    library's default (``eigen``). The flags below, unset too, leave the library's
+    defaults in place, as in :mod:`experiments.incsfa_td`."""
+    lr: float | None = None
+    """rule cimca: the slow-feature learning rate eta."""
+    lr_half_life: float | None = None
+    """rule cimca: rate schedule eta_t = eta / (1 + t / half_life)."""
+    lr_feature_decay: float | None = None
+    """rule cimca: per-feature rate decay eta_i = eta / (1 + c i)."""
+    mca_start: int | None = None
+    """Samples the whitening sees before the slow features start to learn."""
+    amnesia: str | None = None
+    """Amnesic averaging of IncSFA's statistics, ``n1,n2,c,r`` or ``none`` (plain
+    averages, the library's default for IncSFA)."""
     zero_init: bool = True
     """Start the value head at zero, as the paper's TD(0) does (else nn.Linear's init)."""
     learn_features: bool = True
@@ -122,14 +132,10 @@ class Config:
     makes it the greedy choice until TD lowers that value."""
 
     def incsfa(self) -> IncSFA:
-        return IncSFA(
-            900,
-            self.out_features,
-            whitening_dim=self.whitening_dim,
-            lr=self.lr,
-            lr_half_life=self.lr_half_life or None,
-            amnesia=parse_amnesia(self.amnesia),
-        )
+        """The feature layer: J, K and whatever library setting the run overrides."""
+        # experiments.incsfa_td builds its layer from the same fields: one place says
+        # how they become IncSFA's arguments (it reads only fields this class has too).
+        return IncSFA(**incsfa_td.Config.incsfa_config(self))
 
 
 def make_env(place: str | None, config: Config) -> TransformedEnv:
@@ -403,7 +409,7 @@ def parse_args(argv: list[str] | None = None) -> tuple[Config, argparse.Namespac
     parser.add_argument("--threads", type=int, default=1, help="torch CPU threads")
     parser.add_argument("--no-progress", action="store_true")
     parser.add_argument("--no-tensorboard", action="store_true")
-    add_config_flags(parser, Config, choices={"optimizer": ("sgd", "adam")})
+    add_config_flags(parser, Config, choices={"optimizer": ("sgd", "adam"), "rule": RULES})
     args = parser.parse_args(argv)
     config = Config(**given_values(args, Config))
     return config, args
