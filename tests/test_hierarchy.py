@@ -3,6 +3,7 @@ independent reference (explicit loops, slicing, separate layers, closed-form sig
 
 from __future__ import annotations
 
+import copy
 import itertools
 import json
 import math
@@ -112,7 +113,10 @@ def test_bad_geometry_is_refused(kwargs, error, pattern) -> None:
 
 # --- shared weights == one layer on the stack of fields ----------------------------------
 IMAGE, FIELD, STRIDE = (6, 8), (4, 4), (2, 2)  # 2 x 3 = 6 overlapping fields of 16 pixels
-SFA = {"out_features": 2, "whitening_dim": 4, "lr": 0.02}
+SFA = {"out_features": 2, "whitening_dim": 4}  # the library's default rule, 'eigen'
+# Each rule's own knobs: the equivalences below must hold for the two slow-feature
+# updates, which the compiled loops implement separately.
+RULES = {"eigen": {}, "cimca": {"rule": "cimca", "lr": 0.02}}
 
 
 def _image_stream(n: int, seed: int = 0) -> Tensor:
@@ -140,18 +144,20 @@ def _assert_same_buffers(a: nn.Module, b: nn.Module, **tolerance) -> None:
             assert torch.equal(sa[key], sb[key]), key
 
 
+@pytest.mark.parametrize("rule", RULES)
 @pytest.mark.parametrize("backend", ["auto", "torch"])
-def test_shared_weights_is_one_layer_on_the_stack_of_fields(backend) -> None:
+def test_shared_weights_is_one_layer_on_the_stack_of_fields(backend, rule) -> None:
     images = _image_stream(220)
     is_init = torch.zeros(len(images), dtype=torch.bool)
     is_init[100] = True
+    kwargs = SFA | RULES[rule]
     torch.manual_seed(0)
     rf = ReceptiveFields(
         IncSFA, image_size=IMAGE, field_size=FIELD, stride=STRIDE, share_weights=True,
-        backend=backend, **SFA,
+        backend=backend, **kwargs,
     )  # fmt: skip
     torch.manual_seed(0)
-    single = IncSFA(16, backend=backend, **SFA)
+    single = IncSFA(16, backend=backend, **kwargs)
     stack = _fields_by_slicing(images, FIELD, STRIDE).transpose(0, 1)  # (F, T, 16)
     for part in _chunks(len(images)):
         y = rf(images[part], is_init=is_init[part])  # (t, F J)
@@ -196,9 +202,13 @@ def test_shared_ccipca_sees_the_fields_of_a_step_in_turn() -> None:
 
 
 # --- independent weights == F separate layers --------------------------------------------
-@pytest.mark.parametrize("layer", ["IncSFA", "CCIPCA", "IncSFA-streams"])
+@pytest.mark.parametrize(
+    "layer", ["IncSFA", "IncSFA-cimca", "CCIPCA", "IncSFA-streams", "IncSFA-cimca-streams"]
+)
 def test_independent_fields_are_separate_layers(layer) -> None:
-    kwargs = SFA if layer.startswith("IncSFA") else {"n_components": 3, "whiten": True}
+    kwargs = SFA | RULES["cimca" if "cimca" in layer else "eigen"]
+    if layer == "CCIPCA":
+        kwargs = {"n_components": 3, "whiten": True}
     cls = IncSFA if layer.startswith("IncSFA") else CCIPCA
     images = _image_stream(220)
     is_init = torch.zeros(len(images), dtype=torch.bool)
@@ -271,8 +281,9 @@ def test_bad_input_leaves_buffers_unchanged(share_weights, case, unchanged) -> N
 
 
 # --- a hierarchy on a closed-form signal -------------------------------------------------
+@pytest.mark.parametrize("rule", RULES)
 @pytest.mark.parametrize("training", ["online", "greedy"])
-def test_stack_finds_a_slow_signal_no_single_field_sees(training, snapshot) -> None:
+def test_stack_finds_a_slow_signal_no_single_field_sees(training, rule, snapshot) -> None:
     """The left field sees a phasor ``(sin a, cos a)``, the right one ``(sin b, cos b)``,
     with fast ``a = w t``, ``b = w' t``. The slowest signals of the input are
     ``cos(b - a) = cos a cos b + sin a sin b`` and ``sin(b - a)``: quadratic across the
@@ -287,16 +298,22 @@ def test_stack_finds_a_slow_signal_no_single_field_sees(training, snapshot) -> N
     image = torch.cat([left.reshape(n, 2, 4), right.reshape(n, 2, 4)], dim=2)  # (T, 2, 8)
     image = (image + 0.01 * torch.randn(image.shape, generator=g, dtype=torch.float64)).float()
     slow = torch.stack([(b - a).cos(), (b - a).sin()], 1)  # (T, 2), slowness 2 (1 - cos 0.03)
+    fields_rule, top_rule = {}, {}
+    if rule == "cimca":
+        # Rates for this short stream (the default is the paper's 2e-4); the top layer's
+        # decay towards a small steady-state rate.
+        fields_rule = {"rule": "cimca", "lr": 0.01}
+        top_rule = fields_rule | {"lr_half_life": 2000.0}
     torch.manual_seed(0)
     fields = ReceptiveFields(
         IncSFA, image_size=(2, 8), field_size=(2, 4), stride=(2, 4),
-        out_features=2, whitening_dim=2, lr=0.01,
+        out_features=2, whitening_dim=2, **fields_rule,
     )  # fmt: skip
     n_top = QuadraticExpansion.out_features_for(fields.out_features)
     stack = nn.Sequential(
         fields,
         QuadraticExpansion(fields.out_features),
-        IncSFA(n_top, 2, whitening_dim=n_top, lr=0.01, lr_half_life=2000.0),
+        IncSFA(n_top, 2, whitening_dim=n_top, **top_rule),
     )
     chunks = image.split(500)
     if training == "online":  # all layers learn at once, each from the previous one's output
@@ -314,24 +331,64 @@ def test_stack_finds_a_slow_signal_no_single_field_sees(training, snapshot) -> N
     stack.eval()
     probe = slice(n - 2000, n)
     y = stack(image[probe]).double()
+    # Measured: >= 0.9995 (slowest) and >= 0.992 (both) for every case, 0.99996 greedy.
     slowest = reference.subspace_similarity(y[:, :1], slow[probe])  # multiple correlation
-    assert float(slowest[0]) >= 0.9
-    assert float(reference.subspace_similarity(y, slow[probe]).min()) >= 0.9
-    # A flat linear IncSFA on the same pixels finds nothing of it.
+    assert float(slowest[0]) >= 0.99
+    assert float(reference.subspace_similarity(y, slow[probe]).min()) >= 0.98
+    if training == "greedy":
+        assert float(reference.subspace_similarity(y, slow[probe]).min()) >= 0.999
+    if rule == "eigen" and training == "greedy":
+        # The solve's generalised eigenvalues are the features' slowness on the frozen
+        # fields' code: near the closed form 2 (1 - cos 0.03) = 9.0e-4 (measured 1.1e-3
+        # and 1.3e-3, the pixel noise adding to the derivative).
+        closed_form = 2 * (1 - math.cos(w_right - w_left))
+        assert closed_form < float(stack[2].slowness[0]) < 2 * closed_form
+        assert float(stack[2].slowness[1]) < 2 * closed_form
+    # A flat linear IncSFA on the same pixels finds nothing of it (measured: 0.001).
     torch.manual_seed(0)
-    flat = IncSFA(16, 2, whitening_dim=4, lr=0.01, lr_half_life=2000.0)
+    flat = IncSFA(16, 2, whitening_dim=4, **top_rule)
     flat(image.reshape(n, 16))
     flat.eval()
     linear = flat(image[probe].reshape(-1, 16)).double()
-    assert float(reference.subspace_similarity(linear[:, :1], slow[probe])[0]) < 0.3
+    assert float(reference.subspace_similarity(linear[:, :1], slow[probe])[0]) < 0.05
 
 
 # --- the experiment's command line -----------------------------------------------------
+ROOM_1X = ["--scale", "1", "--field-size", "10", "--stride", "5"]  # 25 fields of 10 x 10
+
+
+def test_hierarchical_room_layers_use_the_library_defaults() -> None:
+    from experiments.hierarchical_room import build_hierarchy, parse_args
+
+    config, _ = parse_args(ROOM_1X)
+    stack = build_hierarchy(config)
+    flat = IncSFA(**config.incsfa_config())
+    layers = [*stack[0].layers, stack[2], flat]
+    assert [(m.in_features, m.out_features, m.whitening_dim) for m in layers] == [
+        *[(100, 4, 6)] * 25,
+        (QuadraticExpansion.out_features_for(100), 12, 40),
+        (900, 12, 40),
+    ]
+    for layer in layers:  # nothing but the sizes set: the library's defaults
+        library = IncSFA(layer.in_features, layer.out_features, whitening_dim=layer.whitening_dim)
+        assert layer.extra_repr() == library.extra_repr()
+    # Overrides reach every IncSFA of both models.
+    flags = ["--rule", "cimca", "--lr", "0.002", "--lr-half-life", "5000", "--mca-start", "7"]
+    config, _ = parse_args([*ROOM_1X, *flags])
+    stack = build_hierarchy(config)
+    for layer in [*stack[0].layers, stack[2], IncSFA(**config.incsfa_config())]:
+        assert (layer.rule, layer.lr, layer.lr_half_life, layer.mca_start) == (
+            "cimca", 0.002, 5000.0, 7,
+        )  # fmt: skip
+    config, _ = parse_args([*ROOM_1X, "--lr", "0.002"])
+    with pytest.raises(ValueError, match="lr only applies to rule='cimca'"):
+        build_hierarchy(config)
+
+
 def test_hierarchical_room_cli_smoke(tmp_path) -> None:
     out = tmp_path / "run"
     command = [
-        sys.executable, "-m", "experiments.hierarchical_room", "--scale", "1",
-        "--field-size", "10", "--stride", "5", "--whitening-dim", "12",
+        sys.executable, "-m", "experiments.hierarchical_room", *ROOM_1X, "--whitening-dim", "12",
         "--explore-steps", "300", "--value-steps", "60", "--exploit-steps", "60",
         "--burn-in", "10", "--reward", "inner-room", "--no-progress", "--out", str(out),
     ]  # fmt: skip
@@ -348,8 +405,9 @@ def test_hierarchical_room_cli_smoke(tmp_path) -> None:
     assert "hierarchy" in done.stdout and "flat" in done.stdout
 
 
+@pytest.mark.parametrize("rule", RULES)
 @pytest.mark.parametrize("threads", [1, 2])
-def test_independent_fields_native_call_is_bit_identical(threads: int) -> None:
+def test_independent_fields_native_call_is_bit_identical(threads: int, rule: str) -> None:
     # All fields in one compiled call (fields over threads) == one compiled call per layer.
     from torch_incsfa import _native
 
@@ -357,22 +415,41 @@ def test_independent_fields_native_call_is_bit_identical(threads: int) -> None:
         pytest.skip("native kernels not available")
     previous = torch.get_num_threads()
     torch.set_num_threads(threads)
+    kwargs = {"out_features": 2, "whitening_dim": 4} | RULES[rule]
     try:
         torch.manual_seed(0)
-        rf = ReceptiveFields(
-            IncSFA, image_size=12, field_size=6, stride=3, out_features=2, whitening_dim=4, lr=0.01
-        )
+        rf = ReceptiveFields(IncSFA, image_size=12, field_size=6, stride=3, **kwargs)
         torch.manual_seed(0)
-        separate = [IncSFA(36, 2, whitening_dim=4, lr=0.01) for _ in range(rf.n_fields)]
+        separate = [IncSFA(36, **kwargs) for _ in range(rf.n_fields)]
         x = torch.randn(300, 144, generator=torch.Generator().manual_seed(3))
         is_init = torch.zeros(300, dtype=torch.bool)
         is_init[100] = True
-        y = rf(x, is_init=is_init)
         fields = rf.fields(x)  # (T, F, 36)
+        assert rf._fields_loop(fields, collect=True) is not None  # the one-call path
+        y = rf(x, is_init=is_init)
         expected = [layer(fields[:, f], is_init=is_init) for f, layer in enumerate(separate)]
         assert torch.equal(y, torch.stack(expected, 1).reshape(300, -1))
         for mine, theirs in zip(rf.layers, separate, strict=True):
             for (name, a), b in zip(mine.named_buffers(), theirs.buffers(), strict=True):
                 assert torch.equal(a, b), name
+        if rule == "eigen":  # the solves ran: 300 samples, one every whitening_dim = 4
+            assert all(bool(layer.slowness.gt(0).all()) for layer in rf.layers)
     finally:
         torch.set_num_threads(previous)
+
+
+def test_fields_of_different_rules_learn_through_their_own_calls() -> None:
+    # The one-call path runs every field with the first layer's hyperparameters: a field
+    # whose layer differs (here: the other rule) must take the per-layer path instead.
+    kwargs = {"out_features": 2, "whitening_dim": 4}
+    torch.manual_seed(0)
+    rf = ReceptiveFields(IncSFA, image_size=12, field_size=6, stride=3, **kwargs)
+    rf.layers[4] = IncSFA(36, **kwargs, **RULES["cimca"])
+    separate = copy.deepcopy(list(rf.layers))
+    x = torch.randn(200, 144, generator=torch.Generator().manual_seed(4))
+    fields = rf.fields(x)
+    assert rf._fields_loop(fields, collect=True) is None
+    y = rf(x)
+    expected = [layer(fields[:, f]) for f, layer in enumerate(separate)]
+    assert torch.equal(y, torch.stack(expected, 1).reshape(200, -1))
+    assert rf.layers[4].rule == "cimca" and int(rf.layers[4].n_derivatives) == 199

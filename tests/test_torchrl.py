@@ -29,7 +29,7 @@ GAMMA, LAMBDA = 0.9, 0.8
 
 def _layer(kind: str, stream: Tensor) -> nn.Module:
     torch.manual_seed(0)
-    layer = IncSFA(IN, 2, whitening_dim=4, lr=0.02) if kind == "IncSFA" else CCIPCA(IN, 3)
+    layer = IncSFA(IN, 2, whitening_dim=4) if kind == "IncSFA" else CCIPCA(IN, 3)
     layer(stream[:200])
     return layer.eval()
 
@@ -161,16 +161,22 @@ def _starts_from_done(batches: list[TensorDict]) -> list[Tensor]:
     return starts
 
 
-def _fresh_sfa() -> IncSFA:
+# Each rule's own knobs: the two rules learn through separate code (per-sample and
+# parallel-stream loops), and update_features must hand both the same calls.
+RULES = {"eigen": {}, "cimca": {"rule": "cimca", "lr": 0.01}}
+
+
+def _fresh_sfa(rule: str = "eigen") -> IncSFA:
     torch.manual_seed(0)
-    return IncSFA(900, 3, whitening_dim=6, lr=0.01)
+    return IncSFA(900, 3, whitening_dim=6, **RULES[rule])
 
 
-def test_update_features_equals_update_with_episode_starts() -> None:
+@pytest.mark.parametrize("rule", RULES)
+def test_update_features_equals_update_with_episode_starts(rule: str) -> None:
     batches = _batches(_room(0), 3, 40)  # [40] batches of (30, 30) images
     starts = _starts_from_done(batches)
     assert int(sum(s[1:].sum() for s in starts)) >= 6  # resets inside batches, not only at 0
-    helper, direct = _fresh_sfa(), _fresh_sfa()
+    helper, direct = _fresh_sfa(rule), _fresh_sfa(rule)
     module = TensorDictModule(helper, in_keys=["observation"], out_keys=["features"])
     for batch, start in zip(batches, starts, strict=True):
         update_features(module, batch)
@@ -180,13 +186,14 @@ def test_update_features_equals_update_with_episode_starts() -> None:
     assert int(helper.n_derivatives) == 120 - int(sum(s.sum() for s in starts))
 
 
-def test_update_features_maps_batched_envs_to_parallel_streams() -> None:
+@pytest.mark.parametrize("rule", RULES)
+def test_update_features_maps_batched_envs_to_parallel_streams(rule: str) -> None:
     env = SerialEnv(2, lambda: _room(1))
     env.set_seed(1)
     batches = _batches(env, 2, 30)
     assert batches[0].batch_size == (2, 15)  # [B, T]: two environments, time last
     starts = _starts_from_done(batches)
-    helper, direct = _fresh_sfa(), _fresh_sfa()
+    helper, direct = _fresh_sfa(rule), _fresh_sfa(rule)
     for batch, start in zip(batches, starts, strict=True):
         update_features(helper, batch)
         direct.update(batch["observation"].reshape(2, 15, -1), is_init=start)  # (B, T, I)
@@ -216,6 +223,30 @@ def test_core_library_does_not_import_torchrl() -> None:
 
 
 # --- the experiment --------------------------------------------------------------------
+def test_torchrl_td_layer_uses_the_library_defaults() -> None:
+    import dataclasses
+
+    from experiments import incsfa_td, torchrl_td
+
+    # incsfa() builds the layer with incsfa_td's code, which reads these fields.
+    fields = {f.name for f in dataclasses.fields(torchrl_td.Config)}
+    assert set(incsfa_td.LAYER_OVERRIDES) <= fields
+    config = torchrl_td.Config()
+    layer = config.incsfa()
+    library = IncSFA(900, config.out_features, whitening_dim=config.whitening_dim)
+    assert layer.extra_repr() == library.extra_repr()
+    assert (layer.rule, layer.out_features, layer.whitening_dim) == ("eigen", 8, 40)
+    config, _ = torchrl_td.parse_args(
+        ["--rule", "cimca", "--lr", "0.002", "--lr-half-life", "5000", "--amnesia", "20,500,2,1e4"]
+    )
+    cimca = config.incsfa()
+    assert (cimca.rule, cimca.lr, cimca.lr_half_life) == ("cimca", 0.002, 5000.0)
+    assert tuple(cimca.amnesia) == (20.0, 500.0, 2.0, 10_000.0)
+    assert cimca.lr_feature_decay == 0.0 and cimca.mca_start == 0  # library defaults
+    with pytest.raises(ValueError, match="lr only applies to rule='cimca'"):
+        torchrl_td.Config(lr=0.002).incsfa()
+
+
 def test_torchrl_td_smoke(tmp_path: Path) -> None:
     from experiments import torchrl_td
     from experiments.envs import VisualRoom
@@ -234,6 +265,6 @@ def test_torchrl_td_smoke(tmp_path: Path) -> None:
         assert r["fraction_of_optimal"] == pytest.approx(
             r["reward_per_step_exploit"] / r["optimal_reward_per_step"]
         )
-        assert len(r["value_head"]["weight"]) == 8
+        assert len(r["value_head"]["weight"]) == torchrl_td.Config.out_features
     assert (out / "reward_per_step.png").stat().st_size > 0
     assert any((out / "tensorboard").iterdir())

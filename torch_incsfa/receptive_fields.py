@@ -104,7 +104,7 @@ class ReceptiveFields(StatefulLayer):
     Examples::
 
         >>> rf = ReceptiveFields(IncSFA, image_size=12, field_size=6, stride=3,
-        ...                      out_features=2, whitening_dim=4, lr=0.01)
+        ...                      out_features=2, whitening_dim=4)
         >>> rf.n_fields, rf.out_features
         (9, 18)
         >>> rf(torch.randn(50, 12, 12)).shape  # learns from 50 images
@@ -303,11 +303,18 @@ class ReceptiveFields(StatefulLayer):
             return None
 
         def config_of(layer: IncSFA) -> tuple:
-            return (layer._hyper(), layer.lr, layer.lr_feature_decay, layer.training,
-                    layer._stats_dtype, layer.backend)  # fmt: skip
+            # _hyper() holds the rule and its settings; lr and lr_feature_decay are what
+            # _learning_rates() reads (None under rule='eigen', whose rates are zeros):
+            # plain attributes, cheaper than building every field's rate tensor per call.
+            # The sizes too: the loop takes the first layer's rates and output width.
+            return (layer._hyper(), layer.lr, layer.lr_feature_decay, layer.out_features,
+                    layer.whitening_dim, layer.training, layer._stats_dtype,
+                    layer.backend)  # fmt: skip
 
         config = config_of(first)
         for layer in self.layers:
+            if not isinstance(layer, IncSFA):
+                return None
             if collect and not layer.training:  # a frozen layer only maps
                 return None
             if layer.sync_every is not None or not layer._native_compatible():
