@@ -34,9 +34,14 @@ from torch_incsfa import IncSFA, ReceptiveFields
 from .common import machine, time_alternately
 from .streams import SyntheticStream
 
+# The slow-feature rules' settings: the library's default, or CIMCA at the rate the
+# hierarchy experiment used with it (the rate does not change the cost of a step).
+RULES = {"eigen": {}, "cimca": {"rule": "cimca", "lr": 0.002}}
 
-def _cases(image: int, field: int, stride: int, steps: int, backend: str, chunk: Tensor):
-    kwargs = {"out_features": 4, "whitening_dim": 6, "lr": 0.002, "backend": backend}
+
+def _cases(image: int, field: int, stride: int, steps: int, backend: str, chunk: Tensor, rule: str):
+    # The fields of experiments.hierarchical_room: 4 slow features, whitening dimension 6.
+    kwargs = {"out_features": 4, "whitening_dim": 6, "backend": backend, **RULES[rule]}
     geometry = {"image_size": image, "field_size": field, "stride": stride}
     independent = ReceptiveFields(IncSFA, **geometry, **kwargs)
     shared = ReceptiveFields(IncSFA, **geometry, share_weights=True, **kwargs)
@@ -61,11 +66,13 @@ def _cases(image: int, field: int, stride: int, steps: int, backend: str, chunk:
     return cases, independent.n_fields
 
 
-def measure(image: int, field: int, stride: int, steps: int, backend: str) -> list[dict]:
+def measure(
+    image: int, field: int, stride: int, steps: int, backend: str, rule: str = "eigen"
+) -> list[dict]:
     stream = SyntheticStream(image * image, seed=0)
     chunk = stream.chunk(0, steps).reshape(steps, image, image)  # (T, H, W)
     torch.manual_seed(0)
-    cases, n_fields = _cases(image, field, stride, steps, backend, chunk)
+    cases, n_fields = _cases(image, field, stride, steps, backend, chunk, rule)
     for run in cases.values():  # warm-up: first calls (and the native build)
         run()
     timings = time_alternately(cases, repeats=3)
@@ -74,6 +81,7 @@ def measure(image: int, field: int, stride: int, steps: int, backend: str) -> li
         {
             "case": name,
             "backend": backend,
+            "rule": rule,
             "image": image,
             "field": field,
             "stride": stride,
@@ -93,6 +101,9 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--json", type=Path, default=None, help="also write the rows here")
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument(
+        "--rule", choices=tuple(RULES), default="eigen", help="IncSFA's slow-feature rule"
+    )
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     # (image, field, stride, chunk, backend): the experiment's 120x120 room geometry
@@ -106,7 +117,7 @@ def main(argv: list[str] | None = None) -> int:
     ]
     rows = []
     for image, field, stride, steps, backend in settings:
-        rows += measure(image, field, stride, steps, backend)
+        rows += measure(image, field, stride, steps, backend, args.rule)
     header = f"{'image':>6} {'fields':>11} {'chunk':>5} {'backend':>7} {'case':>12}"
     print(header + f" {'images/s':>10} {'field upd/s':>12} {'vs loop':>8}")
     for r in rows:
