@@ -14,7 +14,14 @@ learning and exploitation for each reward place; the code is
   exploration, freezes them (``.eval()``), then trains the top layer on their outputs;
   ``--training online`` trains every layer at once from the previous layer's training
   output.
-* ``flat``: one IncSFA on all the pixels (14,400 at scale 4), the paper's learner.
+* ``flat``: one IncSFA on all the pixels (14,400 at scale 4), the learner of
+  :mod:`experiments.incsfa_td` at the higher resolution.
+
+Every IncSFA (fields, top, flat) has the library's defaults but for its sizes; the
+flags ``--rule``, ``--lr``, ``--lr-half-life``, ... override them for all of them (e.g.
+``--rule cimca --lr 0.002 --lr-half-life 5000``, the paper's rule at the rates this
+experiment used before ``rule='eigen'``). The value learner, discount and the other
+protocol settings are those of :class:`experiments.incsfa_td.Config`.
 
 Measured for each: the PVF similarity (canonical correlations of the first 3 and 5
 features with the Laplacian eigenmap of the true transition graph), exploitation reward

@@ -65,7 +65,9 @@ PLACES = tuple(REWARD_PRESETS)
 
 @dataclass
 class Config:
-    """One run. Feature settings are those of :mod:`experiments.incsfa_td`."""
+    """One run. IncSFA has the library's defaults but for J and K, and takes the same
+    optional overrides as :mod:`experiments.incsfa_td`; the value learner is this
+    module's own (an SGD step of a linear head on TD(0) targets per batch)."""
 
     seed: int = 0
     """Seeds the rooms, IncSFA's init, the value head, the replay sampling and actions."""
@@ -87,7 +89,8 @@ class Config:
     consecutive steps with the value head frozen is a step ``frames_per_batch`` times
     larger along the (highly correlated) features than online TD(0)."""
     out_features: int = 8
-    """Slow features J."""
+    """Slow features J (experiments.incsfa_td uses 12 with its LSTD learner; with this
+    TD(0) head 12 features and discount 0.99 did worse: docs/torchrl.md)."""
     whitening_dim: int = 40
     """IncSFA's whitening dimension K."""
     rule: str | None = None
@@ -110,7 +113,7 @@ class Config:
     learn_features: bool = True
     """Keep updating IncSFA during the reward phases (as the paper's agent does)."""
     discount: float = 0.97
-    """Discount gamma of the TD(0) targets and of the look-ahead."""
+    """Discount gamma of the TD(0) targets and of the look-ahead (see out_features)."""
     optimizer: str = "sgd"
     """Optimizer of the linear value head: ``sgd`` or ``adam``."""
     value_lr: float = 0.05
