@@ -14,7 +14,14 @@ learning and exploitation for each reward place; the code is
   exploration, freezes them (``.eval()``), then trains the top layer on their outputs;
   ``--training online`` trains every layer at once from the previous layer's training
   output.
-* ``flat``: one IncSFA on all the pixels (14,400 at scale 4), the paper's learner.
+* ``flat``: one IncSFA on all the pixels (14,400 at scale 4), the learner of
+  :mod:`experiments.incsfa_td` at the higher resolution.
+
+Every IncSFA (fields, top, flat) has the library's defaults but for its sizes; the
+flags ``--rule``, ``--lr``, ``--lr-half-life``, ... override them for all of them (e.g.
+``--rule cimca --lr 0.002 --lr-half-life 5000``, the paper's rule at the rates this
+experiment used before ``rule='eigen'``). The value learner, discount and the other
+protocol settings are those of :class:`experiments.incsfa_td.Config`.
 
 Measured for each: the PVF similarity (canonical correlations of the first 3 and 5
 features with the Laplacian eigenmap of the true transition graph), exploitation reward
@@ -38,10 +45,11 @@ import torch
 from torch import Tensor, nn
 
 from torch_incsfa import IncSFA, QuadraticExpansion, ReceptiveFields
+from torch_incsfa.incsfa import RULES
 
 from .cli import add_config_flags, given_values
 from .envs import VisualRoom
-from .incsfa_td import PLACES, Config, IncSFATD, parse_amnesia
+from .incsfa_td import LAYER_OVERRIDES, PLACES, Config, IncSFATD
 
 MODELS = ("hierarchy", "flat")
 
@@ -78,17 +86,16 @@ class HierConfig(Config):
         return 30 * self.scale
 
     def incsfa_config(self) -> dict:
-        """The flat IncSFA (the top layer uses the same rates)."""
+        """The flat IncSFA: J, K and the library settings the run overrides (the top
+        layer and the fields take the same overrides, with their own sizes)."""
         return super().incsfa_config() | {"in_features": self.image_size**2}
 
     def field_config(self) -> dict:
-        return {
-            "out_features": self.field_features,
-            "whitening_dim": self.field_whitening,
-            "lr": self.lr,
-            "lr_half_life": self.lr_half_life or None,
-            "amnesia": parse_amnesia(self.amnesia),
-        }
+        """Each field's IncSFA, without ``in_features`` (``ReceptiveFields`` sets it
+        from the field size)."""
+        config = self.incsfa_config()
+        del config["in_features"]
+        return config | {"out_features": self.field_features, "whitening_dim": self.field_whitening}
 
 
 def build_hierarchy(config: HierConfig) -> nn.Sequential:
@@ -330,9 +337,10 @@ def parse_args(argv: list[str] | None = None) -> tuple[HierConfig, argparse.Name
         "burn_in",
         "out_features",
         "whitening_dim",
-        "lr",
-        "lr_half_life",
-        "amnesia",
+        *LAYER_OVERRIDES,
+        "value_learner",
+        "td_lr",
+        "discount",
         "field_size",
         "stride",
         "field_features",
@@ -343,7 +351,8 @@ def parse_args(argv: list[str] | None = None) -> tuple[HierConfig, argparse.Name
         "greedy_fraction",
         "explore_chunk",
     )
-    add_config_flags(parser, HierConfig, only=flags, choices={"training": ("online", "greedy")})
+    choices = {"training": ("online", "greedy"), "rule": RULES, "value_learner": ("lstd", "td")}
+    add_config_flags(parser, HierConfig, only=flags, choices=choices)
     args = parser.parse_args(argv)
     models = tuple(m for m in args.models.split(",") if m)
     unknown = set(models) - set(MODELS)
