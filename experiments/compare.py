@@ -26,7 +26,7 @@ from pathlib import Path
 import torch
 
 from .figures import moving_average
-from .incsfa_td import PLACES
+from .incsfa_td import PLACES, Config
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -255,16 +255,19 @@ def main(argv: list[str] | None = None) -> int:
         "then 3,000 random-walk steps with the reward, then 5,000 exploitation steps (5%",
         "random actions, teleport on reward); the reward fraction is measured after the",
         "first 1,000 exploitation steps, against the exact optimal rate. IncSFA, LEM,",
-        "batch SFA and PCA share the TD(0) learner and the one-step look-ahead of",
-        "`experiments.incsfa_td` (`--features`); only the 8 features differ:",
+        "batch SFA and PCA share the value learner (LSTD) and the one-step look-ahead of",
+        "`experiments.incsfa_td` (`--features`) on their defaults; only the "
+        f"{Config.out_features} features differ:",
         "",
         "- **IncSFA**: learned incrementally from the noisy images, adapting in every phase.",
-        "- **LEM (true PVFs)**: an oracle, not a learner: the first 8 non-constant",
+        f"- **LEM (true PVFs)**: an oracle, not a learner: the first {Config.out_features} "
+        "non-constant",
         "  eigenvectors of the Laplacian of the *true* transition graph. The features of an",
         "  observation are the PVF values of the agent's true cell (the image is ignored).",
         "- **batch SFA**: exact batch SFA on all 40,000 exploration images (stored), fixed",
         "  afterwards.",
-        "- **PCA**: the 8 leading principal components of the images, whitened, learned",
+        f"- **PCA**: the {Config.out_features} leading principal components of the images, "
+        "whitened, learned",
         "  incrementally by CCIPCA in every phase.",
         "- **deep auto-encoder + NFQ** (`experiments.ae_nfq`): a 900-256-64-2-64-256-900",
         "  auto-encoder trained on the exploration images without reward, then Neural",

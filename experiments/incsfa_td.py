@@ -8,12 +8,14 @@ Protocol (all step counts and rates are flags):
    paper's "same features, different reward functions"):
 
    a. **value**: ``value_steps`` more random-walk steps with the reward present; the
-      value coefficients theta are learned by linear TD(0) (or LSTD) on the features.
+      value coefficients theta are learned by LSTD (or the paper's TD(0)) on the
+      features.
    b. **exploit**: ``exploit_steps`` steps of one-step look-ahead with the model: the
       agent renders the noise-free next observation of each action, and takes the one
-      with the highest ``r + discount * V(next)`` (``V = 0`` past the goal), with
-      ``epsilon`` random actions. Features and theta keep adapting; the agent
-      teleports on reward (the teleport is an episode boundary for IncSFA and TD).
+      with the highest ``r + discount * V(next)`` (``V = 0`` past the goal; moves into
+      a wall left out, ``skip_no_ops``), with ``epsilon`` random actions. Features and
+      theta keep adapting; the agent teleports on reward (the teleport is an episode
+      boundary for IncSFA and TD).
 
 ``--features`` swaps IncSFA for a baseline feature source (``ccipca``, ``batch-sfa``,
 ``pvf``; see :mod:`experiments.feature_sources`); everything else stays the same.

@@ -85,6 +85,7 @@ TUNING: dict[str, list[str]] = {
     "LSTD, discount 0.99, J = 8": ["--out-features", "8"],
     "TD(0) alpha 0.05, discount 0.99, J = 12": ["--value-learner", "td"],
     "LSTD, discount 0.99, J = 12 (default)": [],
+    "LSTD, discount 0.99, J = 12, moves into walls scored": ["--skip-no-ops", "false"],
     "LSTD, discount 0.99, J = 16": ["--out-features", "16"],
     "LSTD, discount 0.999, J = 12": ["--discount", "0.999"],
 }  # fmt: skip
@@ -169,7 +170,7 @@ def tuning_plan(root: Path, seeds: list[int]) -> list[Run]:
     """The runs behind the choice of the control defaults (docs/tuning.md)."""
     runs = []
     for name, flags in TUNING.items():
-        sources = SOURCES if name.endswith("(default)") else ("pvf",)
+        sources = SOURCES if name.endswith("(default)") or "walls" in name else ("pvf",)
         for source in sources:
             for s in seeds:
                 tag = name.split(" (")[0].replace(" ", "").replace(",", "_").replace(".", "")
@@ -205,8 +206,11 @@ def tuning_report(rows: list[dict], seeds: list[int], command: str) -> str:
         "",
         f"On the tuning seeds {seeds[0]}-{seeds[-1]}, which no reported table uses (the",
         "reported seeds are 0-19, [robustness](robustness.md)). The control stage alone,",
-        "on a perfect basis (the true PVFs), for each candidate; then the chosen setting",
-        "with the learned features. Reward: measured over exploitation steps 1,001-5,000.",
+        "on a perfect basis (the true PVFs), for each candidate; then the chosen setting,",
+        "and the same with the moves into walls scored by the look-ahead (as the paper's",
+        "agent does), with the learned features too. Every candidate but that one skips",
+        "the moves into walls (`--skip-no-ops`, the default). Reward: measured over",
+        "exploitation steps 1,001-5,000.",
         "Policy: the exact reward rate of the greedy policy on the learned values (see",
         "[robustness](robustness.md)), after the value phase and at the end; both as a",
         "fraction of the optimum (with 5% random actions at most about 0.94 / 0.95). Per-seed",
@@ -460,7 +464,7 @@ def _paper_section(rows: list[dict], seeds: list[int]) -> list[str]:
         "",
         "`--config paper`: CIMCA at eta = 0.0002 (constant), TD(0) at alpha = 0.0001, no",
         "constant in the value basis, J = 8 as before, discount 0.97. Each other row",
-        "changes one thing of it (on the sensitivity seeds).",
+        "changes one thing of it, or a few (on the sensitivity seeds).",
         "",
         "| protocol | seeds | smallest cc (min / median) | reward, both places (min / median) "
         "| policy after the value phase (min / median) | policy at the end (min / median) | "
