@@ -123,19 +123,23 @@ inline T dot(const T* __restrict a, const T* __restrict b, int64_t n) {
 
 // The one pass over component j of a CCIPCA step: v_j' = w_old v_j + coef r, then the
 // deflation r -= beta v_j', accumulating what the next step needs: r . v_{j+1}, |r|^2,
-// |v_j'|^2, and where asked v_j' . u (kProj: the output) and v_j' . d (kDeriv: the
-// whitened derivative). All coefficients are known before the pass (see ccipca_sample),
-// so the vector is read and written once.
+// |v_j'|^2, and where asked v_j' . u (kProj: the output), v_j' . d (kDeriv: the
+// whitened derivative) and f_j . u, f_j . d (kFrame 1 or 2: the sample's and the
+// derivative's coordinates in the frame, row j of it being f). All coefficients are known
+// before the pass (see ccipca_sample), so the vector is read and written once, and the
+// frame's coordinates ride along instead of a second sweep over the sample.
 //
 // The instantiations differ only in sums that feed nothing else: v_j', r and the three
-// common sums are the same expressions in all four (tests check that update() leaves
-// exactly the state forward() leaves).
-template <typename T, bool kProj, bool kDeriv>
+// common sums are the same expressions in all of them (tests check that update() leaves
+// exactly the state forward() leaves), and f_j . u sums the products in the lanes and
+// order of dot().
+template <typename T, bool kProj, bool kDeriv, int kFrame>
 inline void component_pass(T* __restrict v, T* __restrict r, const T* __restrict next,
-                           const T* __restrict u, const T* __restrict d, int64_t I, T w_old,
-                           T coef, T beta, T* __restrict sums) {
+                           const T* __restrict u, const T* __restrict d,
+                           const T* __restrict f, int64_t I, T w_old, T coef, T beta,
+                           T* __restrict sums) {
   constexpr int L = kPassLanes<T>;
-  T a_[L] = {}, rr_[L] = {}, nn_[L] = {}, pu_[L] = {}, pd_[L] = {};
+  T a_[L] = {}, rr_[L] = {}, nn_[L] = {}, pu_[L] = {}, pd_[L] = {}, fu_[L] = {}, fd_[L] = {};
   int64_t i = 0;
   for (; i + L <= I; i += L) {
     for (int l = 0; l < L; ++l) {
@@ -148,9 +152,11 @@ inline void component_pass(T* __restrict v, T* __restrict r, const T* __restrict
       nn_[l] += vi * vi;
       if constexpr (kProj) pu_[l] += vi * u[i + l];
       if constexpr (kDeriv) pd_[l] += vi * d[i + l];
+      if constexpr (kFrame >= 1) fu_[l] += f[i + l] * u[i + l];
+      if constexpr (kFrame >= 2) fd_[l] += f[i + l] * d[i + l];
     }
   }
-  T a = T(0), rr = T(0), nn = T(0), pu = T(0), pd = T(0);
+  T a = T(0), rr = T(0), nn = T(0), pu = T(0), pd = T(0), fu = T(0), fd = T(0);
   for (; i < I; ++i) {
     const T vi = w_old * v[i] + coef * r[i];
     v[i] = vi;
@@ -161,12 +167,48 @@ inline void component_pass(T* __restrict v, T* __restrict r, const T* __restrict
     nn += vi * vi;
     if constexpr (kProj) pu += vi * u[i];
     if constexpr (kDeriv) pd += vi * d[i];
+    if constexpr (kFrame >= 1) fu += f[i] * u[i];
+    if constexpr (kFrame >= 2) fd += f[i] * d[i];
   }
   sums[0] = lane_sum(a_, a);
   sums[1] = lane_sum(rr_, rr);
   sums[2] = kProj ? lane_sum(pu_, pu) : T(0);
   sums[3] = kDeriv ? lane_sum(pd_, pd) : T(0);
   sums[4] = lane_sum(nn_, nn);
+  sums[5] = kFrame >= 1 ? lane_sum(fu_, fu) : T(0);
+  sums[6] = kFrame >= 2 ? lane_sum(fd_, fd) : T(0);
+}
+
+// component_pass with its sums chosen at run time (12 instantiations).
+template <typename T, bool kProj, bool kDeriv>
+inline void component_pass_framed(int frame, T* v, T* r, const T* next, const T* u,
+                                  const T* d, const T* f, int64_t I, T w_old, T coef, T beta,
+                                  T* sums) {
+  if (frame == 2) {
+    component_pass<T, kProj, kDeriv, 2>(v, r, next, u, d, f, I, w_old, coef, beta, sums);
+  } else if (frame == 1) {
+    component_pass<T, kProj, kDeriv, 1>(v, r, next, u, d, f, I, w_old, coef, beta, sums);
+  } else {
+    component_pass<T, kProj, kDeriv, 0>(v, r, next, u, d, f, I, w_old, coef, beta, sums);
+  }
+}
+
+template <typename T>
+inline void component_pass_any(bool proj, bool deriv, int frame, T* v, T* r, const T* next,
+                               const T* u, const T* d, const T* f, int64_t I, T w_old, T coef,
+                               T beta, T* sums) {
+  if (proj && deriv) {
+    component_pass_framed<T, true, true>(frame, v, r, next, u, d, f, I, w_old, coef, beta, sums);
+  } else if (proj) {
+    component_pass_framed<T, true, false>(frame, v, r, next, u, d, f, I, w_old, coef, beta,
+                                          sums);
+  } else if (deriv) {
+    component_pass_framed<T, false, true>(frame, v, r, next, u, d, f, I, w_old, coef, beta,
+                                          sums);
+  } else {
+    component_pass_framed<T, false, false>(frame, v, r, next, u, d, f, I, w_old, coef, beta,
+                                           sums);
+  }
 }
 
 // One CCIPCA step (ccipca.ccipca_update, both of its paths) on the centred sample u.
@@ -174,19 +216,31 @@ inline void component_pass(T* __restrict v, T* __restrict r, const T* __restrict
 // V (K rows, ld apart) and counts (K) are updated in place; norms (K) holds |v_j| on entry and the
 // new norms on exit (row_norms of the new V). r (I,) holds the residual: on entry the
 // centred sample u itself, with rr = |u|^2 and a = u . v_0 (computed by the caller in
-// its pass over the sample). proj[j] = v_j' . u (if proj) and dproj[j] = v_j' . d (if
-// d) come out of the same passes: the output and the derivative need no pass over V.
+// its pass over the sample). What `out` asks for comes out of the same passes: the
+// output, the derivative and the frame's coordinates need no pass of their own.
 //
 // Reordered arithmetic: |v_j'|^2 and r . v_j' are computed in closed form from
 // a = r . v_j, |v_j| and |r|^2 (a sum of non-negative terms and a product: no
 // cancellation), so that the deflation coefficient beta = (r . v_j') / |v_j'|^2 is
 // known before the pass and update + deflation fuse into one sweep.
+//
+// What a CCIPCA step also reads out of its passes; each is null when not wanted.
+template <typename T>
+struct PassOutputs {
+  T* proj = nullptr;         // (K) v_j' . u: the output
+  const T* d = nullptr;      // (I) the derivative, for dproj and dcoords
+  T* dproj = nullptr;        // (K) v_j' . d: the whitened derivative (rule 'cimca')
+  const T* frame = nullptr;  // (K, ld) the frame's rows, padded like V
+  T* coords = nullptr;       // (K) f_j . u
+  T* dcoords = nullptr;      // (K) f_j . d (needs coords)
+};
+
 template <typename T>
 void ccipca_sample(T* __restrict V, int64_t ld, int64_t* __restrict counts,
                    T* __restrict norms, int64_t K, int64_t I, const T* __restrict u,
                    T* __restrict r, T rr, T a,
-                   const Amnesia<T>& am, T init_tolerance, const T* __restrict d,
-                   T* __restrict dproj, T* __restrict proj) {
+                   const Amnesia<T>& am, T init_tolerance, const PassOutputs<T>& out) {
+  const int frame_sums = out.coords == nullptr ? 0 : (out.dcoords == nullptr ? 1 : 2);
   const T tiny = T(kTiny);
   // A component starts only on a residual carrying a new direction (ccipca_update).
   const T floor = init_tolerance * init_tolerance * rr;
@@ -222,20 +276,16 @@ void ccipca_sample(T* __restrict V, int64_t ld, int64_t* __restrict counts,
     const T beta = (rv / clamped) / clamped;
     // After the last component the residual is not needed: `next` may be anything.
     const T* next = (j + 1 < K) ? V + (j + 1) * ld : v;
-    T sums[5];
-    if (proj != nullptr && d != nullptr) {
-      component_pass<T, true, true>(v, r, next, u, d, I, w_old, coef, beta, sums);
-    } else if (proj != nullptr) {
-      component_pass<T, true, false>(v, r, next, u, d, I, w_old, coef, beta, sums);
-    } else if (d != nullptr) {
-      component_pass<T, false, true>(v, r, next, u, d, I, w_old, coef, beta, sums);
-    } else {
-      component_pass<T, false, false>(v, r, next, u, d, I, w_old, coef, beta, sums);
-    }
+    T sums[7];
+    const T* f = frame_sums > 0 ? out.frame + j * ld : nullptr;
+    component_pass_any(out.proj != nullptr, out.dproj != nullptr, frame_sums, v, r, next, u,
+                       out.d, f, I, w_old, coef, beta, sums);
     a = sums[0];
     rr = sums[1];
-    if (proj != nullptr) proj[j] = sums[2];
-    if (d != nullptr) dproj[j] = sums[3];
+    if (out.proj != nullptr) out.proj[j] = sums[2];
+    if (out.dproj != nullptr) out.dproj[j] = sums[3];
+    if (frame_sums > 0) out.coords[j] = sums[5];
+    if (frame_sums > 1) out.dcoords[j] = sums[6];
     // The norm the next sample starts from: of the stored vector, summed like sumsq
     // (row_norms) does at the start of a call, so where a stream is cut into calls, or
     // restored from a checkpoint, cannot change a bit.
@@ -809,9 +859,16 @@ void ccipca_loop_impl(const at::Tensor& x, at::Tensor& mean, at::Tensor& vectors
     T rr, a;
     prepare_sample(sample, m, h.center, n, am, I, V, static_cast<const T*>(nullptr), u, r,
                    static_cast<T*>(nullptr), &rr, &a);
-    T* pj = collect ? proj.data() : nullptr;
-    ccipca_sample(V, ld, cnt, norms.data(), K, ld, u, r, rr, a, am, T(h.init_tolerance),
-                  static_cast<const T*>(nullptr), static_cast<T*>(nullptr), pj);
+    PassOutputs<T> want;
+    want.proj = collect ? proj.data() : nullptr;
+    // The coordinates ride along in the passes when the frame will not move at this
+    // sample (a frame already set implies every component has started).
+    const bool fused = fr.framed && !reframe_due(h, n, true, true, *fr.count, K);
+    if (fused) {
+      want.frame = fr.padded;
+      want.coords = coords.data();
+    }
+    ccipca_sample(V, ld, cnt, norms.data(), K, ld, u, r, rr, a, am, T(h.init_tolerance), want);
     if (reframe_due(h, n, *std::min_element(cnt, cnt + K) > 0, fr.framed, *fr.count, K)) {
       fr.anchor(V, ld, norms.data(), change.data(), units.data(), coef.data());
       if (collect) {
@@ -820,7 +877,10 @@ void ccipca_loop_impl(const at::Tensor& x, at::Tensor& mean, at::Tensor& vectors
       }
     }
     if (fr.framed) {
-      fr.coordinates(u, static_cast<const T*>(nullptr), coords.data(), static_cast<T*>(nullptr));
+      if (!fused) {
+        fr.coordinates(u, static_cast<const T*>(nullptr), coords.data(),
+                       static_cast<T*>(nullptr));
+      }
       fr.add(coords.data(), 1, am);
     }
     if (collect) {
@@ -974,8 +1034,7 @@ struct SlowFeatures {
       dz_sq = dot(dz, dz, K);  // |dz|^2: also the rate cap's
       std::vector<T> dr(dz, dz + K);
       ccipca_sample(dv, K, dcnt, &dnorm, int64_t(1), K, dz, dr.data(), dz_sq, dot(dz, dv, K),
-                    am, tol, static_cast<const T*>(nullptr), static_cast<T*>(nullptr),
-                    static_cast<T*>(nullptr));
+                    am, tol, PassOutputs<T>{});
     } else {
       derivative_batch(dv, dcnt, K, dz, m, am, tol);
     }
@@ -1077,22 +1136,37 @@ void incsfa_loop_impl(const at::Tensor& x, const at::Tensor& is_init, IncSFAStat
     T* dptr = learns ? d : nullptr;
     T rr, a;
     prepare_sample(sample, m, h.center, n, am, I, V, prev, u, r, dptr, &rr, &a);
-    T* pj = collect ? proj.data() : nullptr;
-    ccipca_sample(V, ld, cnt, norms.data(), K, ld, u, r, rr, a, am, tol, dptr, dproj.data(),
-                  pj);
+    // The whitened derivative feeds CIMCA only; the eigen rule learns from F d.
+    T* dz_source = learns && !h.eigen ? dproj.data() : nullptr;
+    const bool frame_d = learns && h.eigen;
+    PassOutputs<T> want;
+    want.proj = collect ? proj.data() : nullptr;
+    want.d = dptr;
+    want.dproj = dz_source;
+    // CCIPCA._finish_step: the sample (and, for the eigen rule, the derivative) in the
+    // frame's coordinates, in the passes themselves unless the frame moves at this
+    // sample (a frame already set implies every component has started).
+    const bool fused = fr.framed && !reframe_due(h, n, true, true, *fr.count, K);
+    if (fused) {
+      want.frame = fr.padded;
+      want.coords = coords.data();
+      want.dcoords = frame_d ? dcoords.data() : nullptr;
+    }
+    ccipca_sample(V, ld, cnt, norms.data(), K, ld, u, r, rr, a, am, tol, want);
     bool reframed = false;
     if (reframe_due(h, n, *std::min_element(cnt, cnt + K) > 0, fr.framed, *fr.count, K)) {
       const bool has_change =
           fr.anchor(V, ld, norms.data(), change.data(), units.data(), coef.data());
       reframed = true;
-      projections(V, ld, K, I, u, dptr, pj, dproj.data());
+      projections(V, ld, K, I, u, dz_source != nullptr ? dptr : static_cast<const T*>(nullptr),
+                  want.proj, dproj.data());
       sf.follow(has_change, change.data());
     }
-    if (fr.framed) {  // CCIPCA._finish_step: the sample in the frame's coordinates
-      // (and F d for the eigen rule's derivative statistic, in the same pass)
-      const bool with_d = learns && h.eigen;
-      fr.coordinates(u, with_d ? d : static_cast<const T*>(nullptr), coords.data(),
-                     dcoords.data());
+    if (fr.framed) {
+      if (!fused) {
+        fr.coordinates(u, frame_d ? d : static_cast<const T*>(nullptr), coords.data(),
+                       dcoords.data());
+      }
       fr.add(coords.data(), 1, am);
     }
     // CCIPCA.whitening_scale: S u = scale * (V u) without forming S.
@@ -1100,7 +1174,9 @@ void incsfa_loop_impl(const at::Tensor& x, const at::Tensor& is_init, IncSFAStat
       scale[j] = T(1) / (std::max(norms[j], tiny) * std::sqrt(std::max(norms[j], eps)));
     }
     if (learns) {
-      for (int64_t j = 0; j < K; ++j) dz[j] = scale[j] * dproj[j];
+      if (!h.eigen) {
+        for (int64_t j = 0; j < K; ++j) dz[j] = scale[j] * dproj[j];
+      }
       sf.learn(dz.data(), dcoords.data(), 1, n, fr.framed, tol);
     }
     sf.solve_at(reframed, n, fr, norms.data());
