@@ -1417,20 +1417,22 @@ void incsfa_streams_impl(const at::Tensor& x, const at::Tensor& is_init, IncSFAS
   Frame<T> fr(s.frame, s.frame_covariance, s.frame_count, h);
   SlowFeatures<T> sf(s, h, am, base_lr);
 
-  // Two (K + B, I) workspaces [V; U], swapped every step: V' of one step is written
-  // into the other's first K rows, whose next B rows hold the differences D meanwhile.
-  // Rows are padded to 64 bytes on a 64-byte-aligned base, so that every GEMM sees
-  // the same memory layout whatever the step or the call (BLAS results may depend on
-  // alignment, and a stream cut into calls must give the same bits).
+  // Two (K + 2 B, I) workspaces [V; U; D], swapped every step: V' of one step is
+  // written into the other's first K rows; D, the differences of the streams that learn
+  // a derivative, follow U so that the eigen rule's frame coordinates of both are one
+  // product [U; D] F^T. Rows are padded to 64 bytes on a 64-byte-aligned base, so that
+  // every GEMM sees the same memory layout whatever the step or the call (BLAS results
+  // may depend on alignment, and a stream cut into calls must give the same bits).
   const int64_t ld = (I + 15) / 16 * 16;
-  at::Tensor zbuf = at::zeros({2 * C, ld}, x.options());
+  at::Tensor zbuf = at::zeros({2 * (C + B), ld}, x.options());
   std::vector<T> r(size_t(B * I)), xbar(I), norms(K), scale(K), dz(size_t(B * K)),
       units(h.orthonormalize_every > 0 ? K * I : 0), coef(K), dproj(size_t(B * K)),
-      coords(size_t(B * K)), dcoords(size_t(B * K)), change(size_t(K * K));
+      coords(size_t(2 * B * K)), change(size_t(K * K));
   std::vector<T> G(K * K), PQ(size_t(B * C)), M(size_t(K * C)), proj(size_t(B * K)), gwork;
   std::vector<int64_t> learners;
   T* Zc = zbuf.data_ptr<T>();
-  T* Zo = Zc + C * ld;
+  T* Zo = Zc + (C + B) * ld;
+  T* dcoords = coords.data() + B * K;  // rows B.. of [U; D] F^T
   const T* V0 = s.vectors.data_ptr<T>();
   for (int64_t j = 0; j < K; ++j) std::copy(V0 + j * I, V0 + (j + 1) * I, Zc + j * ld);
   // rows @ basis^T for rows / basis ld apart, into a (nrows, nbasis) array.
@@ -1451,10 +1453,9 @@ void incsfa_streams_impl(const at::Tensor& x, const at::Tensor& is_init, IncSFAS
     }
     const int64_t mcount = int64_t(learners.size());
     // One pass over the (B, I) input of the step: U = x (centred below), its sum, the
-    // differences D = x - previous (into the rows after the other workspace's K rows,
-    // which V' does not use) and previous = x.
+    // differences D = x - previous and previous = x.
     T* U = Zc + K * ld;
-    T* D = Zo + K * ld;
+    T* D = Zc + C * ld;
     std::fill(xbar.begin(), xbar.end(), T(0));
     for (int64_t b = 0, q = 0; b < B; ++b) {
       const T* __restrict xb = xs + (b * steps + t) * I;
@@ -1510,7 +1511,7 @@ void incsfa_streams_impl(const at::Tensor& x, const at::Tensor& is_init, IncSFAS
       norms[j] = std::sqrt(std::max(G[j * K + j], T(0)));
       scale[j] = T(1) / (std::max(norms[j], tiny) * std::sqrt(std::max(norms[j], eps)));
     }
-    if (mcount > 0) {
+    if (mcount > 0 && !h.eigen) {  // the whitened derivative feeds CIMCA only
       at::Tensor dst = wrap(dproj.data(), mcount, K);
       BlasThreads threads(double(mcount) * K * I);
       at::mm_out(dst, wrap(D, mcount, I, ld), wrap(Zo, K, I, ld).t());  // D V'^T
@@ -1526,15 +1527,17 @@ void incsfa_streams_impl(const at::Tensor& x, const at::Tensor& is_init, IncSFAS
       }
     }
     if (fr.framed) {  // CCIPCA._finish_step: the B samples in the frame's coordinates
-      fr.coordinates(U, B, ld, coords.data());
+      // (and, for the eigen rule, the derivatives: [U; D] F^T in one product)
+      fr.coordinates(U, h.eigen ? B + mcount : B, ld, coords.data());
       fr.add(coords.data(), B, am);
     }
     if (mcount > 0) {
-      for (int64_t q = 0; q < mcount; ++q) {
-        for (int64_t j = 0; j < K; ++j) dz[q * K + j] = scale[j] * dproj[q * K + j];
+      if (!h.eigen) {
+        for (int64_t q = 0; q < mcount; ++q) {
+          for (int64_t j = 0; j < K; ++j) dz[q * K + j] = scale[j] * dproj[q * K + j];
+        }
       }
-      if (h.eigen && fr.framed) fr.coordinates(D, mcount, ld, dcoords.data());
-      sf.learn(dz.data(), dcoords.data(), mcount, n, fr.framed, tol);
+      sf.learn(dz.data(), dcoords, mcount, n, fr.framed, tol);
     }
     sf.solve_at(reframed, n, fr, norms.data());
     if (collect) {
