@@ -176,21 +176,41 @@ def test_merged_frame_statistics_are_the_pooled_ones(pooled_frames, kind) -> Non
     x = [rank0["x"], rank1["x"]]
     pooled = frame @ _covariance(torch.cat(x)) @ frame.T
     error = (after[prefix + "frame_covariance"] - pooled).norm() / pooled.norm()
-    # The control: the ranks' statistics averaged without carrying them. Measured:
-    # merged error 0.0010 (CCIPCA), 0.0014 (IncSFA), about what each rank's own
-    # statistic has against its own half (0.0014 - 0.0020: the first samples, centred
-    # by a young mean and projected on a young frame); without carrying 0.49, 0.50.
+
+    # The yardstick: each rank's own statistic against its own half (the first samples
+    # are centred by a young mean and projected on a young frame). The merge must lose
+    # nothing beyond that; the control, the ranks' statistics averaged without carrying
+    # them, loses a lot. Measured: merged error 0.0017 (CCIPCA; own 0.0014 - 0.0016)
+    # and 0.0049 (IncSFA's whitening, re-orthonormalised less often; own 0.0032 -
+    # 0.0065); without carrying 0.49 and 0.50. Derivatives: 0.0033 (own 0.0022 -
+    # 0.0039), without carrying 0.12.
+    def own_error(b: dict, xb: Tensor, statistic: str, covariance: Tensor) -> float:
+        f = b[prefix + "frame"]
+        own = f @ covariance @ f.T
+        return float((b[statistic] - own).norm() / own.norm())
+
+    own = max(own_error(b, xb, prefix + "frame_covariance", _covariance(xb))
+              for b, xb in zip(before, x, strict=True))  # fmt: skip
     naive = sum(b[prefix + "frame_covariance"] for b in before) / 2
     naive_error = (naive - pooled).norm() / pooled.norm()
-    assert error < 0.005 and naive_error > 0.3, (error, naive_error)
+    assert error < min(1.5 * own, 0.01) and naive_error > 0.3, (error, own, naive_error)
     if kind == "IncSFA":
         differences = torch.cat([part.diff(dim=0) for part in x])
         pooled_d = frame @ (differences.T @ differences / len(differences)) @ frame.T
         error_d = (after["derivative_covariance"] - pooled_d).norm() / pooled_d.norm()
+        own_d = max(
+            own_error(
+                b, xb, "derivative_covariance", xb.diff(dim=0).T @ xb.diff(dim=0) / (len(xb) - 1)
+            )
+            for b, xb in zip(before, x, strict=True)
+        )
         naive_d = sum(b["derivative_covariance"] for b in before) / 2
         naive_error_d = (naive_d - pooled_d).norm() / pooled_d.norm()
-        # measured: 0.0019, without carrying 0.12
-        assert error_d < 0.005 and naive_error_d > 0.05, (error_d, naive_error_d)
+        assert error_d < min(1.5 * own_d, 0.01) and naive_error_d > 0.05, (
+            error_d,
+            own_d,
+            naive_error_d,
+        )
 
 
 @needs_gloo
@@ -229,8 +249,9 @@ def test_merged_eigen_features_solve_the_merged_statistics(pooled_frames) -> Non
     np.testing.assert_allclose(g.T @ c @ g, np.eye(2), atol=1e-6)  # unit variance
     np.testing.assert_allclose(g.T @ d @ g, np.diag(expected), atol=1e-6)
     # And they are batch SFA of the pooled data inside the merged frame, which neither
-    # half alone gives (measured: slowness 0.0570 / 0.0821 against 0.0570 / 0.0821, the
-    # ranks' own 0.034 / 0.139 and 0.036 / 0.136; cosines >= 0.999996).
+    # half alone gives (measured: slowness 0.0571 / 0.0822 against 0.0570 / 0.0821,
+    # cosines >= 0.99999; the ranks' own were 0.034 / 0.139 and 0.036 / 0.136 on the
+    # earlier cadence).
     x = torch.cat([rank0["x"], rank1["x"]])
     frame = after["whitening.frame"]
     differences = torch.cat([rank0["x"].diff(dim=0), rank1["x"].diff(dim=0)])
@@ -336,10 +357,10 @@ def test_two_ranks_reach_single_process_quality(make_mixture, quality_runs, run,
     assert int(rank0["whitening.n_samples"]) == 10_000  # time steps per rank
     if run != "cimca":
         # The merged statistics solve to the single process's features and slowness.
-        # Measured (separated / close): cosines >= 0.9999994 / 0.999990; slowness above
-        # one process's by 5.7e-5 / 6.1e-5 for the slowest feature (2.0% / 5.9%), less
-        # for the others. Both sit above batch SFA of the pooled data (slowest 0.00257 /
-        # 0.00097; one process 0.00282 / 0.00103, two ranks 0.00287 / 0.00110): plain
+        # Measured (separated / close): cosines >= 0.99999994 / 0.9999961; slowness
+        # above one process's by 1.1e-5 / 1.4e-5 for the slowest feature (0.44% /
+        # 1.5%), less for the others (one process 0.002569 / 0.000967, two ranks
+        # 0.002580 / 0.000981; batch SFA of the pooled data 0.00257 / 0.00097): plain
         # averages keep the samples seen while the frame was young, and two ranks have
         # two such start-ups.
         same = cosines(sfa.weight.double(), single.weight.double())
