@@ -102,6 +102,28 @@ def similarity(run: dict) -> tuple[float, str]:
     return min(values), key.removeprefix("first")
 
 
+def per_seed_summary(seed: int, run: dict) -> dict:
+    """What the table uses from one run: the page's per-seed JSON."""
+    cfg = run["config"]
+    smallest, k = similarity(run)
+    places = {}
+    for place in PLACES:
+        p = run["places"][place]
+        reach = steps_to_target(
+            run["rewards"][place], cfg["value_steps"], p["optimal_reward_per_step"]
+        )
+        places[place] = {"fraction_of_optimal": round(p["fraction_of_optimal"], 4),
+                         "exploit_steps_to_80_percent": reach}  # fmt: skip
+    return {
+        "seed": seed,
+        f"pvf_similarity_smallest_first{k}": smallest,
+        "places": places,
+        "wall_time_s": round(run["wall_time_s"], 1),
+        "gradient_steps": run.get("gradient_steps"),
+        "peak_memory_mb": run["peak_memory_mb"],
+    }
+
+
 def rows(name: str, runs: list[dict]) -> tuple[list[str], dict]:
     cfg = runs[0]["config"]
     samples = cfg["explore_steps"] + cfg["value_steps"]
@@ -249,6 +271,7 @@ def main(argv: list[str] | None = None) -> int:
         f"    {command}",
         "",
         "Every number is measured by that command; nothing is copied from the paper.",
+        f"The per-seed values behind the table: [`{args.out.stem}.json`]({args.out.stem}.json).",
         f"Seeds per method: {seeds_text}.",
         "",
         "All methods see the same room, the same 40,000 exploration images without reward,",
@@ -296,6 +319,12 @@ def main(argv: list[str] | None = None) -> int:
         *observations(medians),
         "",
     ]
+    summaries = args.out.with_suffix(".json")
+    per_seed = {
+        name: [per_seed_summary(seed, r) for seed, r in zip(seeds[name], method_runs, strict=True)]
+        for name, method_runs in runs.items()
+    }
+    summaries.write_text(json.dumps({"command": command, "runs": per_seed}, separators=(",", ":")))
     args.out.write_text("\n".join(page))
     print("\n".join(page))
     return 0

@@ -109,6 +109,25 @@ def table(config: str, runs: list[dict], jobs: int = 2) -> list[str]:
     return lines
 
 
+def per_seed_summary(seed: int, run: dict) -> dict:
+    """What the tables use from one run, rounded: the page's per-seed JSON."""
+    return {
+        "seed": seed,
+        "pvf_similarity": {k: run["lem_similarity"][k] for k in ("first3", "first5")},
+        "places": {
+            place: {
+                "fraction_of_optimal": round(p["fraction_of_optimal"], 4),
+                "fraction_all_steps": round(
+                    p["reward_per_step_exploit_all"] / p["optimal_reward_per_step"], 4
+                ),
+                "pvf_similarity_final_first3": p["lem_similarity_final"]["first3"],
+            }
+            for place, p in ((place, run["places"][place]) for place in PLACES)
+        },
+        "wall_time_s": round(run["wall_time_s"], 1),
+    }
+
+
 def targets(runs: list[dict]) -> list[str]:
     """The bars of the robustness issue: minimum over the seeds (and the median reward)."""
     lines = []
@@ -179,6 +198,11 @@ def main(argv: list[str] | None = None) -> int:
         "distance to the goal under the teleport distribution).",
         "",
     ]
+    summaries = args.out.with_suffix(".json")
+    lines[6:6] = [
+        f"The per-seed values behind the tables: [`{summaries.name}`]({summaries.name}).",
+        "",
+    ]
     for config, runs in by_config.items():
         lines += [*table(config, runs, args.jobs), "", *targets(runs), ""]
         used = runs[0]["config"]
@@ -212,6 +236,11 @@ def main(argv: list[str] | None = None) -> int:
             "NFQ) are compared in [the comparison](comparison.md).",
             "",
         ]
+    per_seed = {
+        config: [per_seed_summary(seed, r) for seed, r in zip(seeds, runs, strict=True)]
+        for config, runs in by_config.items()
+    }
+    summaries.write_text(json.dumps({"command": command, "runs": per_seed}, separators=(",", ":")))
     args.out.write_text("\n".join(lines))
     print("\n".join(lines))
     return 0
