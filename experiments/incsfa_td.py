@@ -51,7 +51,28 @@ PLACES = tuple(REWARD_PRESETS)
 
 
 @dataclass
-class Config:
+class LayerOverrides:
+    """IncSFA settings an experiment may override; unset (None) each keeps the library's
+    default, so that an experiment sets only J, K and the stream."""
+
+    rule: str | None = None
+    """IncSFA's slow-feature rule, ``eigen`` or ``cimca`` (the paper's); unset: the
+    library's default (``eigen``)."""
+    lr: float | None = None
+    """rule cimca: the slow-feature learning rate eta (paper: 0.0002, constant)."""
+    lr_half_life: float | None = None
+    """rule cimca: rate schedule eta_t = eta / (1 + t / half_life)."""
+    lr_feature_decay: float | None = None
+    """rule cimca: per-feature rate decay eta_i = eta / (1 + c i)."""
+    mca_start: int | None = None
+    """Samples the whitening sees before the slow features start to learn."""
+    amnesia: str | None = None
+    """Amnesic averaging of IncSFA's statistics, ``n1,n2,c,r`` or ``none`` (plain
+    averages, the library's default for IncSFA)."""
+
+
+@dataclass
+class Config(LayerOverrides):
     """One IncSFA-TD run. The defaults are the tuned configuration; ``PAPER`` holds the
     paper's exact values (``--config paper``)."""
 
@@ -77,21 +98,6 @@ class Config:
     """Slow features J (the value function's basis; the paper leaves J open)."""
     whitening_dim: int = 40
     """IncSFA's CCIPCA whitening dimension K."""
-    rule: str | None = None
-    """IncSFA's slow-feature rule, ``eigen`` or ``cimca`` (the paper's); unset: the
-    library's default (``eigen``). The flags below, unset too, leave the library's
-    defaults in place: the experiment sets only J, K and the stream."""
-    lr: float | None = None
-    """rule cimca: the slow-feature learning rate eta (paper: 0.0002, constant)."""
-    lr_half_life: float | None = None
-    """rule cimca: rate schedule eta_t = eta / (1 + t / half_life)."""
-    lr_feature_decay: float | None = None
-    """rule cimca: per-feature rate decay eta_i = eta / (1 + c i)."""
-    mca_start: int | None = None
-    """Samples the whitening sees before the slow features start to learn."""
-    amnesia: str | None = None
-    """Amnesic averaging of IncSFA's statistics, ``n1,n2,c,r`` or ``none`` (plain
-    averages, the library's default for IncSFA)."""
     value_learner: str = "lstd"
     """``lstd`` (least-squares TD: the TD fixed point of all transitions so far) or
     ``td`` (the paper's TD(0), rate ``td_lr``)."""
@@ -127,7 +133,7 @@ class Config:
         return config
 
 
-LAYER_OVERRIDES = ("rule", "lr", "lr_half_life", "lr_feature_decay", "mca_start", "amnesia")
+LAYER_OVERRIDES = tuple(f.name for f in dataclasses.fields(LayerOverrides))
 """Config fields that override one of IncSFA's defaults when set."""
 CIMCA_ONLY = ("lr", "lr_half_life", "lr_feature_decay")
 """Overrides that only ``rule='cimca'`` accepts."""

@@ -64,10 +64,11 @@ PLACES = tuple(REWARD_PRESETS)
 
 
 @dataclass
-class Config:
+class Config(incsfa_td.LayerOverrides):
     """One run. IncSFA has the library's defaults but for J and K, and takes the same
-    optional overrides as :mod:`experiments.incsfa_td`; the value learner is this
-    module's own (an SGD step of a linear head on TD(0) targets per batch)."""
+    optional overrides as :mod:`experiments.incsfa_td` (``LayerOverrides``); the value
+    learner is this module's own (an SGD step of a linear head on TD(0) targets per
+    batch)."""
 
     seed: int = 0
     """Seeds the rooms, IncSFA's init, the value head, the replay sampling and actions."""
@@ -93,21 +94,6 @@ class Config:
     TD(0) head 12 features and discount 0.99 did worse: docs/torchrl.md)."""
     whitening_dim: int = 40
     """IncSFA's whitening dimension K."""
-    rule: str | None = None
-    """IncSFA's slow-feature rule, ``eigen`` or ``cimca`` (the paper's); unset: the
-    library's default (``eigen``). The flags below, unset too, leave the library's
-    defaults in place, as in :mod:`experiments.incsfa_td`."""
-    lr: float | None = None
-    """rule cimca: the slow-feature learning rate eta."""
-    lr_half_life: float | None = None
-    """rule cimca: rate schedule eta_t = eta / (1 + t / half_life)."""
-    lr_feature_decay: float | None = None
-    """rule cimca: per-feature rate decay eta_i = eta / (1 + c i)."""
-    mca_start: int | None = None
-    """Samples the whitening sees before the slow features start to learn."""
-    amnesia: str | None = None
-    """Amnesic averaging of IncSFA's statistics, ``n1,n2,c,r`` or ``none`` (plain
-    averages, the library's default for IncSFA)."""
     zero_init: bool = True
     """Start the value head at zero, as the paper's TD(0) does (else nn.Linear's init)."""
     learn_features: bool = True
