@@ -23,32 +23,49 @@
 // pointer). Exported by the x86 builds of libtorch_cpu, absent elsewhere: then the weak
 // symbol is null and BLAS keeps torch's setting.
 extern "C" int MKL_Set_Num_Threads_Local(int) __attribute__((weak));
+// The OpenMP runtime torch loads (libgomp in the x86 wheels): the number of threads of the
+// calling thread's next parallel regions, an ICV of that thread only. Weak as above.
+extern "C" void omp_set_num_threads(int) __attribute__((weak));
+extern "C" int omp_get_max_threads(void) __attribute__((weak));
 
 namespace {
 
-// The GEMMs inside the loops are small (~10^6..10^7 multiply-adds, a few per time step):
-// forking BLAS threads for each costs more than it saves, and on a machine whose cores
-// are shared with other jobs the spinning threads can slow a step down a hundredfold.
-// So BLAS runs single-threaded inside the loops unless one product is large.
+// The GEMMs inside the loops are small (~10^6..10^7 multiply-adds, a few per time step),
+// and so are the K x K LAPACK calls of the subspace statistics: forking threads for each
+// costs more than it saves, and on a machine whose cores are shared with other jobs the
+// threads waiting for a busy core slow a call down a hundredfold (measured under load,
+// 2 torch threads: a 40 x 40 Cholesky + eigh took 7-17 ms, 0.1 ms on one thread). So
+// BLAS/LAPACK runs single-threaded inside the loops unless one product is large. Both
+// MKL's thread-local count and the calling thread's OpenMP count are needed: MKL's LAPACK
+// still opens OpenMP regions with MKL's count at one.
 constexpr double kThreadedGemm = 1 << 26;  // multiply-adds
 
 class BlasThreads {
  public:
   explicit BlasThreads(double multiply_adds) {
-    if (MKL_Set_Num_Threads_Local != nullptr && multiply_adds < kThreadedGemm) {
-      previous_ = MKL_Set_Num_Threads_Local(1);
-      active_ = true;
+    if (multiply_adds >= kThreadedGemm) return;
+    if (MKL_Set_Num_Threads_Local != nullptr) {
+      previous_mkl_ = MKL_Set_Num_Threads_Local(1);
+      mkl_ = true;
+    }
+    if (omp_set_num_threads != nullptr && omp_get_max_threads != nullptr) {
+      previous_omp_ = omp_get_max_threads();
+      if (previous_omp_ != 1) {
+        omp_set_num_threads(1);
+        omp_ = true;
+      }
     }
   }
   ~BlasThreads() {
-    if (active_) MKL_Set_Num_Threads_Local(previous_);
+    if (omp_) omp_set_num_threads(previous_omp_);
+    if (mkl_) MKL_Set_Num_Threads_Local(previous_mkl_);
   }
   BlasThreads(const BlasThreads&) = delete;
   BlasThreads& operator=(const BlasThreads&) = delete;
 
  private:
-  int previous_ = 0;
-  bool active_ = false;
+  int previous_mkl_ = 0, previous_omp_ = 1;
+  bool mkl_ = false, omp_ = false;
 };
 
 // Same floor as _TINY in ccipca.py / cimca.py (a norm clamp that keeps 0/0 out).
