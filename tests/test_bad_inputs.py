@@ -56,6 +56,26 @@ BAD_INPUTS = [
         ValueError,
         "no statistics were updated",
     ),
+    # Finite in float64, inf in the layer's float32 statistics: checked after the cast.
+    (
+        "float64-beyond-float32",
+        lambda s: _bad(s[200:210].double(), 2, 1e39),
+        ValueError,
+        r"values the statistics dtype torch.float32 cannot hold \(largest \|x\| = 1e\+39",
+    ),
+    # Finite in float32, but its fourth power is not: refused before it overflows.
+    (
+        "huge",
+        lambda s: _bad(s[200:210], 5, 1e10),
+        ValueError,
+        r"input magnitude 1e\+10 exceeds .*float32 statistics of in_features=\d+ stay finite",
+    ),
+    (
+        "huge-negative",
+        lambda s: _bad(s[200:210], 5, -1e20),
+        ValueError,
+        r"input magnitude 1e\+20 .*build the layer with dtype=torch.float64",
+    ),
     (
         "int64",
         lambda s: s[200:210].long(),
@@ -96,7 +116,9 @@ def test_bad_input_is_rejected_before_any_update(
 
 # Eval mode maps any (..., in_features): 4-d input is fine there (tests/test_torchrl.py).
 METADATA_CASES = [
-    case for case in BAD_INPUTS if not case[0].startswith(("nan", "inf", "-inf", "4-d"))
+    case
+    for case in BAD_INPUTS
+    if not case[0].startswith(("nan", "inf", "-inf", "4-d", "float64-beyond", "huge"))
 ]
 
 
@@ -246,3 +268,63 @@ BAD_CONSTRUCTORS = [
 def test_bad_constructor_arguments(build, error, pattern) -> None:
     with pytest.raises(error, match=pattern):
         build()
+
+
+# --- empty input and magnitudes --------------------------------------------------------
+def test_an_empty_chunk_learns_nothing_and_changes_nothing(layer, small_stream, unchanged):
+    # (0, I): no time step. The output has the layer's features and no row.
+    with unchanged(layer):
+        y = layer(small_stream[:0])
+        layer.update(small_stream[:0])
+    assert y.shape == (0, layer(small_stream[200:201]).shape[-1])
+
+
+@pytest.mark.parametrize("call", ["forward", "update"])
+def test_zero_streams_are_refused(small_stream, unchanged, call) -> None:
+    # (0, T, I) used to reach the native loop, which averaged over no stream: NaN mean.
+    for layer in (IncSFA(IN, 2, whitening_dim=4), ReceptiveFields(
+            IncSFA, image_size=(2, 3), field_size=2, stride=1, out_features=2,
+            whitening_dim=3)):  # fmt: skip
+        layer(small_stream[:50])
+        learn = layer.update if call == "update" else layer
+        with unchanged(layer), pytest.raises(ValueError, match=r"has no streams \(B = 0\)"):
+            learn(torch.empty(0, 4, IN))
+
+
+@pytest.mark.parametrize("shared", [False, True])
+def test_streams_without_time_steps_change_nothing(small_stream, unchanged, shared) -> None:
+    # (B, 0, H, W): used to raise a reshape error after the shared layer's buffers changed.
+    fields = ReceptiveFields(IncSFA, image_size=(2, 3), field_size=2, stride=1,
+                             share_weights=shared, out_features=2, whitening_dim=3)  # fmt: skip
+    fields(small_stream[:50])
+    with unchanged(fields):
+        y = fields(torch.empty(2, 0, 2, 3))
+    assert y.shape == (2, 0, fields.out_features)
+    sfa = IncSFA(IN, 2, whitening_dim=4)
+    sfa(small_stream[:50])
+    with unchanged(sfa):  # the stream count stays 1: no episode restarts either
+        assert sfa(torch.empty(3, 0, IN)).shape == (3, 0, 2)
+
+
+def test_a_huge_sample_is_refused_and_learning_goes_on(layer, small_stream, unchanged):
+    # One sample of 1e20 among normal ones used to leave CCIPCA NaN for good.
+    x = _bad(small_stream[200:201], 0, 1e20)
+    with unchanged(layer), pytest.raises(ValueError, match="exceeds"):
+        layer(x)
+    layer(small_stream[200:400])
+    assert all(bool(torch.isfinite(b).all()) for b in layer.buffers() if b.is_floating_point())
+
+
+def test_the_magnitude_limit_leaves_room_below_overflow() -> None:
+    # Just below the float32 limit the statistics of the room's size stay finite; the
+    # limit itself sits two orders of magnitude below where they overflowed (1e10).
+    from torch_incsfa._validation import magnitude_limit
+
+    limit = magnitude_limit(torch.float32, 900)
+    assert 5e7 < limit < 1e8
+    g = torch.Generator().manual_seed(0)
+    x = (torch.rand(600, 900, generator=g) * 2 - 1) * 0.99 * limit
+    for layer in (IncSFA(900, 3, whitening_dim=8), CCIPCA(900, 8)):
+        layer(x)
+        assert all(bool(torch.isfinite(b).all()) for b in layer.buffers() if b.is_floating_point())
+    assert magnitude_limit(torch.float64, 900) > 1e70

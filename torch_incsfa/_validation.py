@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import torch
 from torch import Tensor
 
@@ -72,20 +74,66 @@ def check_not_vmapped(layer: str, x: object) -> None:
         )
 
 
-def check_finite(layer: str, x: Tensor) -> None:
-    """Raise if ``x`` holds NaN or inf. Reads values: call it only outside ``torch.vmap``."""
-    # One reduction instead of an elementwise mask: any NaN or inf makes the sum
-    # non-finite. A finite input whose sum overflows only sends us to the exact check
-    # below, which then passes. (Half precision is summed in float32: 65504 is near.)
-    total = x.sum(dtype=torch.float64 if x.dtype == torch.float64 else torch.float32)
-    if bool(torch.isfinite(total)):
-        return
+def magnitude_limit(dtype: torch.dtype, in_features: int) -> float:
+    """The largest ``|x|`` a layer learns from with statistics of ``dtype``.
+
+    Second moments grow like ``in_features |x|^2`` and CCIPCA's squared norms (a
+    component's norm is its eigenvalue) like ``in_features^2 |x|^4``, so inputs up to
+    ``max^(1/4) / (2 sqrt(in_features))`` keep every buffer finite with a margin
+    (float32, ``in_features = 900``: 7.2e7; unchecked, the room stream's statistics
+    overflowed from 1e10 on, and above 1e19 no component ever started).
+    """
+    return torch.finfo(dtype).max ** 0.25 / (2 * math.sqrt(in_features))
+
+
+def checked_samples(layer: str, x: Tensor, dtype: torch.dtype, in_features: int) -> Tensor:
+    """``x`` cast to the statistics ``dtype``, after checking the values the statistics
+    will see: finite *in that dtype* (1e39 is finite in float64, inf in float32) and
+    within :func:`magnitude_limit`. Reads values: call it only outside ``torch.vmap``.
+
+    Raises:
+        ValueError: naming the problem; nothing has been updated yet.
+    """
+    samples = x.to(dtype)
+    if samples.numel() == 0:
+        return samples
+    # One pass in the common case: min and max are NaN if anything is.
+    low, high = torch.aminmax(samples)
+    limit = magnitude_limit(dtype, in_features)
+    if bool((high <= limit) & (low >= -limit)):
+        return samples
     finite = torch.isfinite(x)
     if not bool(finite.all()):
         bad = int((~finite).sum())
         raise ValueError(
             f"{layer}: input contains NaN or inf ({bad} non-finite value"
             f"{'s' if bad != 1 else ''}); no statistics were updated"
+        )
+    largest = float(x.abs().max())
+    advice = (
+        "no statistics were updated; scale the input down, or keep the statistics in "
+        "float64 (build the layer with dtype=torch.float64)"
+    )
+    if not bool(torch.isfinite(samples).all()):
+        raise ValueError(
+            f"{layer}: input holds values the statistics dtype {dtype} cannot hold "
+            f"(largest |x| = {largest:.3g}, {dtype} ends at {torch.finfo(dtype).max:.3g}); "
+            f"{advice}"
+        )
+    raise ValueError(
+        f"{layer}: input magnitude {largest:.3g} exceeds {limit:.3g}, the largest for "
+        f"which {dtype} statistics of in_features={in_features} stay finite (their "
+        f"squared norms grow like in_features^2 |x|^4); {advice}"
+    )
+
+
+def check_streams(layer: str, x: Tensor) -> None:
+    """Refuse ``(0, T, I)``: zero parallel streams (the per-stream buffers cannot be
+    resized to nothing, and the step averages would divide by zero)."""
+    if x.dim() == 3 and x.shape[0] == 0:
+        raise ValueError(
+            f"{layer}: input of shape {tuple(x.shape)} has no streams (B = 0); pass "
+            "(B, T, in_features) with B >= 1, or skip the call"
         )
 
 

@@ -9,7 +9,7 @@ from torch import Tensor
 
 from . import _native, distributed
 from ._layer import StatefulLayer
-from ._validation import check_finite, check_not_vmapped, check_stream_input
+from ._validation import check_not_vmapped, check_stream_input, checked_samples
 from .amnesic import Amnesia, amnesic_weights, as_amnesia
 from .subspace import accumulate, carry, early_reframe, frame_change, ritz
 
@@ -402,8 +402,10 @@ class CCIPCA(StatefulLayer):
     def _learn(self, x: Tensor, collect: bool = False) -> Tensor | None:
         check_not_vmapped("CCIPCA", x)  # first: under vmap the shape is not the real one
         check_stream_input("CCIPCA", x, self.in_features, self._device)
-        check_finite("CCIPCA", x)
-        samples = x.reshape(-1, self.in_features).to(self._stats_dtype)
+        samples = checked_samples("CCIPCA", x, self._stats_dtype, self.in_features)
+        samples = samples.reshape(-1, self.in_features)
+        if len(samples) == 0:  # (0, I): nothing to learn, and no buffer changes
+            return samples.new_zeros(0, self.n_components) if collect else None
         every = self.sync_every
         if every is None or not distributed.is_active(self.sync_group):
             return self._learn_samples(samples, collect)

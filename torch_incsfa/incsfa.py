@@ -9,7 +9,13 @@ from torch import Tensor
 
 from . import _native, distributed
 from ._layer import StatefulLayer
-from ._validation import check_finite, check_is_init, check_not_vmapped, check_stream_input
+from ._validation import (
+    check_is_init,
+    check_not_vmapped,
+    check_stream_input,
+    check_streams,
+    checked_samples,
+)
 from .amnesic import Amnesia, amnesic_weights
 from .ccipca import CCIPCA, Reframe
 from .cimca import cimca_batch_update, cimca_update
@@ -445,6 +451,7 @@ class IncSFA(StatefulLayer):
         # Validate everything before the first buffer changes.
         check_not_vmapped("IncSFA", x)  # first: under vmap the shape is not the real one
         check_stream_input("IncSFA", x, self.in_features, self._device, streams=True)
+        check_streams("IncSFA", x)
         streams = x.shape[0] if x.dim() == 3 else 1
         steps = 1 if x.dim() == 1 else x.shape[-2]
         starts = None
@@ -452,7 +459,9 @@ class IncSFA(StatefulLayer):
             starts = check_is_init(
                 "IncSFA", is_init, steps, self._device, x.shape[0] if x.dim() == 3 else None
             )
-        check_finite("IncSFA", x)
+        x = checked_samples("IncSFA", x, self._stats_dtype, self.in_features)
+        if x.dim() > 1 and x.shape[-2] == 0:  # T = 0: nothing to learn, no buffer changes
+            return x.new_zeros(*x.shape[:-1], self.out_features) if collect else None
 
         self._set_streams(streams)
         native = _native.select("IncSFA", self.backend, self._device)

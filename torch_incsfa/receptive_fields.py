@@ -11,7 +11,7 @@ from torch import Tensor, nn
 
 from . import _native
 from ._layer import StatefulLayer
-from ._validation import check_finite, check_is_init, check_not_vmapped
+from ._validation import check_is_init, check_not_vmapped, check_streams, checked_samples
 from .ccipca import CCIPCA
 from .incsfa import IncSFA
 
@@ -262,7 +262,11 @@ class ReceptiveFields(StatefulLayer):
         flat, lead = self._split(x)
         self._check_layer_supports(lead)
         starts = self._check_is_init(is_init, lead)
-        check_finite("ReceptiveFields", flat)
+        check_streams("ReceptiveFields", flat)
+        if flat.numel() == 0:  # T = 0: nothing to learn, and no buffer changes
+            return flat.new_zeros(*lead, self.n_fields, self.field_features) if collect else None
+        # The fields see subsets of the pixels: the fields' size sets the limit.
+        flat = checked_samples("ReceptiveFields", flat, self._stats_dtype, self.field_dim)
         fields = self._gather(flat)  # (*lead, F, d)
         if self.share_weights:
             y = self._learn_shared(fields, lead, starts, collect)
