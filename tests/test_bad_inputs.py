@@ -236,7 +236,38 @@ def test_nan_in_last_row_with_is_init(sfa, small_stream, unchanged) -> None:
 
 # --- constructor arguments ------------------------------------------------------------
 BAD_CONSTRUCTORS = [
-    (lambda: CCIPCA(0, 1), ValueError, "must be >= 1"),
+    (lambda: CCIPCA(0, 1), ValueError, "in_features must be an int >= 1, got 0"),
+    # NaN passes a plain `lr <= 0` test; each of these gave NaN buffers after a few
+    # hundred steps, or (amnesia) silently defaulted a missing value.
+    (
+        lambda: IncSFA(6, 2, whitening_dim=4, rule="cimca", lr=float("nan")),
+        ValueError,
+        "lr must be a finite number > 0, got nan",
+    ),
+    (
+        lambda: IncSFA(6, 2, whitening_dim=4, rule="cimca", gamma_margin=float("nan")),
+        ValueError,
+        "gamma_margin must be a finite number > 0",
+    ),
+    (
+        lambda: IncSFA(6, 2, whitening_dim=4, rule="cimca", lr_feature_decay=float("nan")),
+        ValueError,
+        "lr_feature_decay must be a finite number >= 0",
+    ),
+    (
+        lambda: IncSFA(6, 2, whitening_dim=4, rule="cimca", lr_half_life=float("inf")),
+        ValueError,
+        "lr_half_life must be a finite number > 0 or None",
+    ),
+    (lambda: IncSFA(6, 2, whitening_dim=4, eps=-1), ValueError, "eps must be a finite number > 0"),
+    (lambda: IncSFA(6, 2, whitening_dim=4, eps=float("nan")), ValueError, "eps must be"),
+    (lambda: CCIPCA(6, 2, eps=float("nan")), ValueError, "CCIPCA: eps must be"),
+    (lambda: IncSFA(6, 2, whitening_dim=4, mca_start=1.5), ValueError, "mca_start must be an int"),
+    (lambda: IncSFA(6, 2, whitening_dim=4, sync_every=0), ValueError, "sync_every must be an int"),
+    (lambda: CCIPCA(6, 2, amnesia=(20, 500, 2)), ValueError, "amnesia needs 4 values"),
+    (lambda: CCIPCA(6, 2, amnesia=(20, 500, float("nan"), 1000)), ValueError, "finite c >= 0"),
+    (lambda: CCIPCA(6, 2, amnesia=(20, 500, 2, float("nan"))), ValueError, "finite r > 0"),
+    (lambda: CCIPCA(6, 2, amnesia=(float("nan"), 500, 2, 1000)), ValueError, "n1 <= n2"),
     (lambda: CCIPCA(3, 4), ValueError, "n_components=4 exceeds in_features=3"),
     (lambda: CCIPCA(3, 2, orthonormalize_every=0), ValueError, "orthonormalize_every"),
     (lambda: CCIPCA(3, 2, dtype=torch.long), TypeError, "dtype must be floating"),
@@ -244,12 +275,16 @@ BAD_CONSTRUCTORS = [
     (lambda: CCIPCA(3, 2, amnesia=(20, 500, 2, 0)), ValueError, "r > 0"),
     (lambda: IncSFA(6, 5, whitening_dim=4), ValueError, "out_features <= whitening_dim"),
     (lambda: IncSFA(6, 2, whitening_dim=7), ValueError, "whitening_dim <= in_features"),
-    (lambda: IncSFA(6, 2, whitening_dim=4, rule="cimca", lr=0), ValueError, "lr > 0"),
+    (
+        lambda: IncSFA(6, 2, whitening_dim=4, rule="cimca", lr=0),
+        ValueError,
+        "lr must be a finite number > 0",
+    ),
     (lambda: IncSFA(6, 2, whitening_dim=4, mca_start=-1), ValueError, "mca_start must be >= 0"),
     (
         lambda: IncSFA(6, 2, whitening_dim=4, rule="cimca", gamma=0.0),
         ValueError,
-        "gamma must be positive",
+        "gamma must be a finite number > 0 or None",
     ),
     (lambda: IncSFA(6, 2, whitening_dim=4, lr=0.01), ValueError, "only applies to rule='cimca'"),
     (lambda: IncSFA(6, 2, whitening_dim=4, rule="CIMCA"), ValueError, "rule must be one of"),

@@ -474,7 +474,7 @@ def test_sync_every_is_a_hyperparameter_not_state(kind, small_stream) -> None:
     x = small_stream[:50]
     torch.testing.assert_close(fresh.eval()(x), synced.eval()(x), rtol=0, atol=0)
     assert "sync_every=10" in repr(synced) and "sync_every" not in repr(plain)
-    with pytest.raises(ValueError, match="sync_every must be >= 1"):
+    with pytest.raises(ValueError, match="sync_every must be an int >= 1 or None"):
         make(sync_every=0)
 
 

@@ -61,6 +61,38 @@ def check_stream_input(
     return x
 
 
+def check_number(
+    layer: str,
+    name: str,
+    value: object,
+    *,
+    above: float | None = None,
+    at_least: float | None = None,
+    optional: bool = False,
+    integer: bool = False,
+) -> None:
+    """Raise ``ValueError`` unless ``value`` is a finite real number (an int if
+    ``integer``) ``> above`` / ``>= at_least``, or ``None`` when ``optional``. NaN fails
+    every comparison, so it would pass a plain ``value <= 0`` test: checked here."""
+    if value is None and optional:
+        return
+    kind = int if integer else (int, float)
+    ok = isinstance(value, kind) and not isinstance(value, bool) and math.isfinite(value)
+    if ok and above is not None:
+        ok = value > above
+    if ok and at_least is not None:
+        ok = value >= at_least
+    if not ok:
+        need = "an int" if integer else "a finite number"
+        if above is not None:
+            need += f" > {above:g}"
+        if at_least is not None:
+            need += f" >= {at_least:g}"
+        raise ValueError(
+            f"{layer}: {name} must be {need}{' or None' if optional else ''}, got {value!r}"
+        )
+
+
 def check_not_vmapped(layer: str, x: object) -> None:
     """Refuse to learn under ``torch.vmap``: an update writes the buffers one time step
     after another, which has no batched meaning (and would fail on the first

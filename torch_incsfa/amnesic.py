@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 import torch
@@ -41,9 +42,25 @@ def as_amnesia(value: Amnesia | tuple[float, float, float, float] | None) -> Amn
     """Normalise a user value (tuple, list from JSON, ``None``) to :class:`Amnesia`."""
     if value is None:
         return NO_AMNESIA
-    params = Amnesia(*(float(v) for v in value))
-    if not params.n1 <= params.n2 or params.c < 0 or params.r <= 0:
-        raise ValueError(f"amnesia needs n1 <= n2, c >= 0 and r > 0, got {tuple(params)}")
+    values = tuple(value)
+    if len(values) != 4:
+        # Amnesia(*3 values) would default r silently.
+        raise ValueError(
+            f"amnesia needs 4 values (n1, n2, c, r) or None, got {len(values)}: {values!r}"
+        )
+    params = Amnesia(*(float(v) for v in values))
+    # NaN fails every comparison: written so that it fails these too. n1, n2 may be inf
+    # (never forget, as NO_AMNESIA); c and r must be finite.
+    if not (
+        params.n1 <= params.n2
+        and math.isfinite(params.c)
+        and params.c >= 0
+        and math.isfinite(params.r)
+        and params.r > 0
+    ):
+        raise ValueError(
+            f"amnesia needs n1 <= n2, finite c >= 0 and finite r > 0, got {tuple(params)}"
+        )
     return params
 
 

@@ -9,7 +9,7 @@ from torch import Tensor
 
 from . import _native, distributed
 from ._layer import StatefulLayer
-from ._validation import check_not_vmapped, check_stream_input, checked_samples
+from ._validation import check_not_vmapped, check_number, check_stream_input, checked_samples
 from .amnesic import Amnesia, amnesic_weights, as_amnesia
 from .subspace import accumulate, carry, early_reframe, frame_change, ritz
 
@@ -288,15 +288,12 @@ class CCIPCA(StatefulLayer):
     ) -> None:
         super().__init__()
         self.backend = _native.check_backend("CCIPCA", backend)
-        if sync_every is not None and sync_every < 1:
-            raise ValueError(f"CCIPCA: sync_every must be >= 1 or None, got {sync_every}")
+        check_number("CCIPCA", "sync_every", sync_every, at_least=1, optional=True, integer=True)
+        check_number("CCIPCA", "eps", eps, above=0)
         self.sync_every = sync_every
         self.sync_group = sync_group
-        if in_features < 1 or n_components < 1:
-            raise ValueError(
-                f"CCIPCA: in_features and n_components must be >= 1, got "
-                f"{in_features} and {n_components}"
-            )
+        check_number("CCIPCA", "in_features", in_features, at_least=1, integer=True)
+        check_number("CCIPCA", "n_components", n_components, at_least=1, integer=True)
         if n_components > in_features:
             raise ValueError(
                 f"CCIPCA: n_components={n_components} exceeds in_features={in_features}"

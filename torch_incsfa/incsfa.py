@@ -12,6 +12,7 @@ from ._layer import StatefulLayer
 from ._validation import (
     check_is_init,
     check_not_vmapped,
+    check_number,
     check_stream_input,
     check_streams,
     checked_samples,
@@ -213,8 +214,11 @@ class IncSFA(StatefulLayer):
     ) -> None:
         super().__init__()
         self.backend = _native.check_backend("IncSFA", backend)
-        if sync_every is not None and sync_every < 1:
-            raise ValueError(f"IncSFA: sync_every must be >= 1 or None, got {sync_every}")
+        check_number("IncSFA", "sync_every", sync_every, at_least=1, optional=True, integer=True)
+        for name, size in (("in_features", in_features), ("out_features", out_features),
+                           ("whitening_dim", whitening_dim)):  # fmt: skip
+            check_number("IncSFA", name, size, at_least=1, integer=True)
+        check_number("IncSFA", "eps", eps, above=0)
         self.sync_every = sync_every
         self.sync_group = sync_group
         if not 1 <= out_features <= whitening_dim <= in_features:
@@ -245,19 +249,12 @@ class IncSFA(StatefulLayer):
             gamma_margin = _CIMCA_DEFAULTS["gamma_margin"] if gamma_margin is None else gamma_margin
             if lr_feature_decay is None:
                 lr_feature_decay = _CIMCA_DEFAULTS["lr_feature_decay"]
-            if lr_half_life is not None and lr_half_life <= 0:
-                raise ValueError(
-                    f"IncSFA: lr_half_life must be positive or None, got {lr_half_life}"
-                )
-            if lr <= 0 or lr_feature_decay < 0:
-                raise ValueError(
-                    f"IncSFA: need lr > 0 and lr_feature_decay >= 0, got lr={lr}, "
-                    f"lr_feature_decay={lr_feature_decay}"
-                )
-            if gamma is not None and gamma <= 0:
-                raise ValueError(f"IncSFA: gamma must be positive or None, got {gamma}")
-        if mca_start < 0:
-            raise ValueError(f"IncSFA: mca_start must be >= 0, got {mca_start}")
+            check_number("IncSFA", "lr", lr, above=0)
+            check_number("IncSFA", "lr_feature_decay", lr_feature_decay, at_least=0)
+            check_number("IncSFA", "lr_half_life", lr_half_life, above=0, optional=True)
+            check_number("IncSFA", "gamma", gamma, above=0, optional=True)
+            check_number("IncSFA", "gamma_margin", gamma_margin, above=0)
+        check_number("IncSFA", "mca_start", mca_start, at_least=0, integer=True)
         if orthonormalize_every == "auto":
             # CIMCA needs a nearly orthonormal whitening at every step. The eigen rule
             # only needs the frame to follow the subspace (its statistics hold the
