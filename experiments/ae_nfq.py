@@ -44,11 +44,19 @@ import torch
 from torch import Tensor, nn
 
 from .analysis import pvf_similarity
-from .cli import add_config_flags, given_values
+from .cli import add_config_flags, build_config, checked, flag_type, given_values, positive_int_list
 from .envs import VisualRoom
 from .envs.visual_room import REWARD_PRESETS
+from .run_folder import RunFiles, RunFolderError, add_out_flags, out_folder
 
 PLACES = tuple(REWARD_PRESETS)
+PROG = "python -m experiments.ae_nfq"
+RUN_FILES = RunFiles(
+    PROG,
+    ("results.json", "features.pt", "embedding.png", "reward_per_step.png", "tensorboard",
+     *PLACES),
+)  # fmt: skip
+"""What a run writes into its folder: ``--overwrite`` removes these."""
 
 
 @dataclass
@@ -57,49 +65,49 @@ class Config:
 
     places: tuple[str, ...] = PLACES
     """Reward places run after the shared exploration phase."""
-    seed: int = 0
+    seed: int = checked(0, ge=0)
     """Seeds the room, the random actions and the networks' init."""
-    noise: float = 0.05
+    noise: float = checked(0.05, ge=0)
     """Standard deviation of the Gaussian pixel noise."""
-    explore_steps: int = 40_000
+    explore_steps: int = checked(40_000, ge=1)
     """Random-walk steps without reward; their images train the auto-encoder."""
-    value_steps: int = 3_000
+    value_steps: int = checked(3_000, ge=1)
     """Random-walk steps with the reward whose transitions seed NFQ."""
-    exploit_steps: int = 5_000
+    exploit_steps: int = checked(5_000, ge=0)
     """Greedy steps on Q (NFQ refits on the growing batch)."""
-    burn_in: int = 1_000
+    burn_in: int = checked(1_000, ge=0, le="exploit_steps")
     """First exploitation steps left out of ``reward_per_step_exploit``."""
-    code_dim: int = 2
+    code_dim: int = checked(2, ge=1)
     """Bottleneck units (2 in Lange & Riedmiller 2010)."""
-    hidden: str = "256,64"
+    hidden: str = checked("256,64", parse=positive_int_list)
     """Hidden layer widths of the encoder (the decoder mirrors them)."""
-    ae_steps: int = 3_000
+    ae_steps: int = checked(3_000, ge=1)
     """Adam steps of auto-encoder training (mini-batches of ``batch_size``)."""
-    ae_lr: float = 0.001
+    ae_lr: float = checked(0.001, gt=0)
     """Auto-encoder learning rate."""
-    batch_size: int = 128
+    batch_size: int = checked(128, ge=1)
     """Mini-batch size of the auto-encoder (and of the fine-tuned NFQ)."""
-    q_hidden: int = 64
+    q_hidden: int = checked(64, ge=1)
     """Width of the two hidden layers of the Q network."""
-    q_lr: float = 0.003
+    q_lr: float = checked(0.003, gt=0)
     """Q network learning rate (Adam)."""
-    discount: float = 0.9
+    discount: float = checked(0.9, ge=0, lt=1)
     """Discount factor of Q."""
-    nfq_iterations: int = 20
+    nfq_iterations: int = checked(20, ge=1)
     """NFQ iterations (frozen targets, fit) after the value phase."""
-    nfq_epochs: int = 200
+    nfq_epochs: int = checked(200, ge=1)
     """Full-batch Adam steps per NFQ iteration (the inner fit to convergence)."""
-    refit_every: int = 1_000
+    refit_every: int = checked(1_000, ge=0)
     """Exploitation steps between NFQ refits on the grown batch (0: never)."""
-    refit_iterations: int = 5
+    refit_iterations: int = checked(5, ge=1)
     """NFQ iterations of each refit."""
     finetune_encoder: bool = False
     """Back-propagate the Q-error into the encoder during NFQ."""
-    recon_weight: float = 1.0
+    recon_weight: float = checked(1.0, ge=0)
     """Weight of the reconstruction loss kept while fine-tuning the encoder."""
-    epsilon: float = 0.05
+    epsilon: float = checked(0.05, ge=0, le=1)
     """Probability of a random action in the exploitation phase."""
-    log_every: int = 500
+    log_every: int = checked(500, ge=1)
     """Steps between TensorBoard scalars."""
 
 
@@ -477,24 +485,28 @@ class AENFQ:
 
 
 def parse_args(argv: list[str] | None = None) -> tuple[Config, argparse.Namespace]:
-    parser = argparse.ArgumentParser(
-        prog="python -m experiments.ae_nfq", description=__doc__.split("\n\n")[0]
-    )
+    parser = argparse.ArgumentParser(prog=PROG, description=__doc__.split("\n\n")[0])
     parser.add_argument("--reward", choices=(*PLACES, "both"), default="both")
-    parser.add_argument("--out", type=Path, default=Path("runs/ae_nfq"))
-    parser.add_argument("--threads", type=int, default=1, help="torch CPU threads")
+    add_out_flags(parser, RUN_FILES, Path("runs/ae_nfq"))
+    parser.add_argument("--threads", type=flag_type(int, ge=1), default=1, help="torch CPU threads")
     parser.add_argument("--no-progress", action="store_true")
     parser.add_argument("--no-tensorboard", action="store_true")
     add_config_flags(parser, Config, skip=("places",))
     args = parser.parse_args(argv)
     values = given_values(args, Config)
     values["places"] = PLACES if args.reward == "both" else (args.reward,)
-    return Config(**values), args
+    args.out = out_folder(parser, args)
+    return build_config(parser, Config, values), args
 
 
 def main(argv: list[str] | None = None) -> int:
     config, args = parse_args(argv)
     torch.set_num_threads(args.threads)
+    try:
+        RUN_FILES.prepare(args.out, overwrite=args.overwrite)
+    except RunFolderError as exc:
+        print(f"{PROG}: error: {exc}", file=sys.stderr)
+        return 2
     summary = AENFQ(config, args.out).run(
         progress=not args.no_progress, tensorboard=not args.no_tensorboard
     )

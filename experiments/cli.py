@@ -1,6 +1,12 @@
 """Command lines from dataclass configurations: one ``--flag`` per field, typed by the
 field's default, documented by the field's attribute docstring (the string literal
-written right under it), so that a configuration is described once."""
+written right under it), range-checked by the field's :class:`Limits` (declared with
+:func:`checked`), so that a configuration is described once.
+
+A flag outside its range is an argparse error (exit code 2) that names the flag: single
+values when the flag is parsed, relations between fields (``burn_in <= exploit_steps``)
+once the whole configuration is known (:func:`build_config`).
+"""
 
 from __future__ import annotations
 
@@ -9,7 +15,9 @@ import ast
 import dataclasses
 import inspect
 import itertools
-from collections.abc import Iterable
+import math
+import operator
+from collections.abc import Callable, Iterable
 from typing import Any
 
 
@@ -20,6 +28,134 @@ def parse_bool(text: str) -> bool:
     if text.lower() in ("0", "false", "no", "off"):
         return False
     raise argparse.ArgumentTypeError(f"expected true/false, got {text!r}")
+
+
+Bound = int | float | str
+"""A limit: a number, or the name of another field (or property) of the configuration."""
+
+_OPS = {"ge": operator.ge, "gt": operator.gt, "le": operator.le, "lt": operator.lt}
+_WORDS = {"ge": "at least", "gt": "greater than", "le": "at most", "lt": "less than"}
+
+
+@dataclasses.dataclass(frozen=True)
+class Limits:
+    """The values a flag accepts. Bounds are numbers or names of other fields; a float is
+    always required to be finite."""
+
+    ge: Bound | None = None
+    gt: Bound | None = None
+    le: Bound | None = None
+    lt: Bound | None = None
+    choices: tuple[Any, ...] | None = None
+    parse: Callable[[str], Any] | None = None
+    """A parser of a text value that raises ``ValueError`` on a bad one (the flag keeps
+    the text)."""
+    when: tuple[str, Any] | None = None
+    """``(field, value)``: the flag may be set only when that field has that value."""
+
+    def problem(
+        self,
+        value: Any,
+        other: Callable[[str], Any] | None = None,
+        show: Callable[[str], str] = str,
+    ) -> str | None:
+        """What is wrong with ``value``, or ``None``. ``other(name)`` gives another field's
+        value (``None``: relations are not checked), ``show(name)`` how to name it."""
+        if value is None:
+            return None
+        if isinstance(value, float) and not math.isfinite(value):
+            return f"must be a finite number, got {value}"
+        if self.choices is not None and value not in self.choices:
+            return f"must be one of {', '.join(map(str, self.choices))}; got {value!r}"
+        if self.parse is not None:
+            try:
+                self.parse(value)
+            except ValueError as exc:
+                return str(exc)
+        if self.when is not None and other is not None:
+            name, wanted = self.when
+            if other(name) != wanted:
+                return f"applies only with {show(name)} {wanted}"
+        numeric = {
+            op: bound for op in _OPS if (bound := getattr(self, op)) is not None
+            and not isinstance(bound, str)
+        }  # fmt: skip
+        low = next((op for op in ("ge", "gt") if op in numeric), None)
+        high = next((op for op in ("le", "lt") if op in numeric), None)
+        for op, bound in numeric.items():
+            if not _OPS[op](value, bound):
+                if low and high:
+                    left, right = "[" if low == "ge" else "(", "]" if high == "le" else ")"
+                    span = f"{left}{numeric[low]}, {numeric[high]}{right}"
+                    return f"must be in {span}, got {value}"
+                return f"must be {_WORDS[op]} {bound}, got {value}"
+        for op in _OPS:
+            name = getattr(self, op)
+            if isinstance(name, str) and other is not None:
+                bound = other(name)
+                if bound is not None and not _OPS[op](value, bound):
+                    return f"must be {_WORDS[op]} {show(name)} ({bound}), got {value}"
+        return None
+
+
+def checked(default: Any, **limits: Any) -> Any:
+    """A dataclass field with ``default`` and :class:`Limits` ``limits``:
+    ``epsilon: float = checked(0.05, ge=0, le=1)``."""
+    return dataclasses.field(default=default, metadata={"limits": Limits(**limits)})
+
+
+def limits_of(f: dataclasses.Field) -> Limits | None:
+    """The :class:`Limits` declared on a field, ``None`` if none."""
+    return f.metadata.get("limits")
+
+
+def flag_type(kind: Callable[[str], Any], **limits: Any) -> Callable[[str], Any]:
+    """An argparse ``type`` that converts with ``kind`` and refuses values outside
+    ``limits`` (see :class:`Limits`), for flags that are not dataclass fields:
+    ``parser.add_argument("--jobs", type=flag_type(int, ge=1))``."""
+    return _converter(kind, Limits(**limits))
+
+
+def _converter(kind: Callable[[str], Any], limits: Limits | None) -> Callable[[str], Any]:
+    def convert(text: str) -> Any:
+        try:
+            value = kind(text)
+        except (TypeError, ValueError) as exc:
+            if isinstance(exc, argparse.ArgumentTypeError) or kind not in (int, float, str):
+                raise argparse.ArgumentTypeError(str(exc)) from None
+            raise argparse.ArgumentTypeError(f"expected {kind.__name__}, got {text!r}") from None
+        problem = None if limits is None else limits.problem(value)
+        if problem is None and isinstance(value, float) and not math.isfinite(value):
+            problem = f"must be a finite number, got {value}"
+        if problem is not None:
+            raise argparse.ArgumentTypeError(problem)
+        return value
+
+    convert.__name__ = getattr(kind, "__name__", "value")
+    return convert
+
+
+def int_list(text: str, *, minimum: int = 0) -> list[int]:
+    """``"256,64"`` -> ``[256, 64]``; every value at least ``minimum``."""
+    try:
+        values = [int(part) for part in text.split(",")]
+    except ValueError:
+        raise ValueError(f"expected comma-separated integers, got {text!r}") from None
+    if any(v < minimum for v in values):
+        raise ValueError(f"every value must be at least {minimum}, got {text!r}")
+    return values
+
+
+def nonempty(text: str) -> str:
+    """A text that is not blank (a path, a name)."""
+    if not text.strip():
+        raise ValueError("must not be empty")
+    return text
+
+
+def positive_int_list(text: str) -> list[int]:
+    """:func:`int_list` of values at least 1."""
+    return int_list(text, minimum=1)
 
 
 def field_docs(cls: type) -> dict[str, str]:
@@ -51,30 +187,40 @@ def _flag_type(f: dataclasses.Field, default: Any) -> Any:
     return _TYPES[names[0]]
 
 
+def flag_name(name: str) -> str:
+    """``burn_in`` -> ``--burn-in``."""
+    return f"--{name.replace('_', '-')}"
+
+
+def _default(f: dataclasses.Field) -> Any:
+    return f.default if f.default is not dataclasses.MISSING else f.default_factory()
+
+
 def add_config_flags(
     parser: argparse.ArgumentParser,
     cls: type,
     *,
     only: Iterable[str] | None = None,
     skip: Iterable[str] = (),
-    choices: dict[str, tuple[Any, ...]] | None = None,
 ) -> None:
     """``--field-name`` for every field of ``cls`` (or the fields in ``only``) but
     ``skip``. The flags default to ``None``, meaning "not given" (see
-    :func:`given_values`); their help shows the field's docstring and default."""
-    docs, choices, skip = field_docs(cls), choices or {}, set(skip)
+    :func:`given_values`); their help shows the field's docstring and default; their
+    values are checked against the field's :class:`Limits`."""
+    docs, skip = field_docs(cls), set(skip)
     wanted = None if only is None else set(only)
     for f in dataclasses.fields(cls):
         if f.name in skip or (wanted is not None and f.name not in wanted):
             continue
-        default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
-        kind = _flag_type(f, default)
+        default = _default(f)
+        limits = limits_of(f)
         doc = docs.get(f.name, "")
+        choices = None if limits is None else limits.choices
         parser.add_argument(
-            f"--{f.name.replace('_', '-')}",
-            type=kind,
+            flag_name(f.name),
+            type=_converter(_flag_type(f, default), limits),
             default=None,
-            choices=choices.get(f.name),
+            metavar=None if choices is None else "{" + ",".join(map(str, choices)) + "}",
             help=f"{doc} (default: {'the library default' if default is None else default})"
             if doc
             else f"default: {default}",
@@ -88,3 +234,32 @@ def given_values(args: argparse.Namespace, cls: type) -> dict[str, Any]:
         for f in dataclasses.fields(cls)
         if getattr(args, f.name, None) is not None
     }
+
+
+def config_problems(config: Any, show: Callable[[str], str] = str) -> list[tuple[str, str]]:
+    """``(field, problem)`` for every field of the dataclass instance ``config`` outside
+    its :class:`Limits`, relations to other fields included."""
+
+    def other(name: str) -> Any:
+        return getattr(config, name)
+
+    problems = []
+    for f in dataclasses.fields(config):
+        limits = limits_of(f)
+        if limits is not None:
+            problem = limits.problem(getattr(config, f.name), other, show)
+            if problem is not None:
+                problems.append((f.name, problem))
+    return problems
+
+
+def build_config(parser: argparse.ArgumentParser, cls: type, values: dict[str, Any]) -> Any:
+    """``cls(**values)``, or an argparse error (exit code 2) naming each flag whose value
+    is outside its :class:`Limits` given the others (``--burn-in`` above
+    ``--exploit-steps``)."""
+    config = cls(**values)
+    fields = {f.name for f in dataclasses.fields(cls)}
+    problems = config_problems(config, lambda n: flag_name(n) if n in fields else n)
+    if problems:
+        parser.error("; ".join(f"argument {flag_name(n)}: {p}" for n, p in problems))
+    return config

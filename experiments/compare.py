@@ -25,8 +25,10 @@ from pathlib import Path
 
 import torch
 
+from .cli import flag_type
 from .figures import moving_average
 from .incsfa_td import PLACES, Config
+from .run_folder import load_checkpoint
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -65,14 +67,19 @@ def ensure_run(root: Path, folder: str, args: list[str], seed: int, run: bool) -
     if not (out / "results.json").exists():
         if not run:
             return None
-        command = [sys.executable, *args, "--seed", str(seed), "--out", str(out), "--no-progress"]
+        # No results.json: an unfinished run, if any, is started again.
+        command = [sys.executable, *args, "--seed", str(seed), "--out", str(out),
+                   "--overwrite", "--no-progress"]  # fmt: skip
         print("running:", " ".join(command[1:]), flush=True)
         run_logged(command, out)
     result = json.loads((out / "results.json").read_text())
     peak = out / "peak_rss_kb.txt"
     result["peak_memory_mb"] = int(peak.read_text()) / 1024 if peak.exists() else None
+    remedy = f"remove {out} to have the run made again"
     result["rewards"] = {
-        p: torch.load(out / p / "features.pt", weights_only=True)["rewards"].tolist()
+        p: load_checkpoint(out / p / "features.pt", keys=("rewards",), remedy=remedy)[
+            "rewards"
+        ].tolist()
         for p in result["places"]
     }
     return result
@@ -218,11 +225,11 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog="python -m experiments.compare", description=__doc__.split("\n\n")[0]
     )
-    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
+    parser.add_argument("--seeds", type=flag_type(int, ge=0), nargs="+", default=[0, 1, 2, 3, 4])
     parser.add_argument("--root", type=Path, default=Path("runs/compare"))
     parser.add_argument("--incsfa-root", type=Path, default=None)
     parser.add_argument("--methods", nargs="+", default=list(METHODS), choices=list(METHODS))
-    parser.add_argument("--jobs", type=int, default=2, help="runs in parallel")
+    parser.add_argument("--jobs", type=flag_type(int, ge=1), default=2, help="runs in parallel")
     parser.add_argument("--no-run", action="store_true", help="only gather existing runs")
     parser.add_argument("--out", type=Path, default=ROOT / "docs" / "comparison.md")
     args = parser.parse_args(argv)

@@ -35,46 +35,52 @@ import torch
 import torch.distributed as dist
 
 from torch_incsfa import IncSFA
+from torch_incsfa.incsfa import RULES
 
 from .analysis import cell_features, pvf_similarity
-from .cli import add_config_flags, given_values
+from .cli import add_config_flags, build_config, checked, given_values, int_list, nonempty
 from .envs import VisualRoom
+from .run_folder import RunFiles, RunFolderError
+
+PROG = "python -m experiments.distributed_room"
+RUN_FILES = RunFiles(PROG, ("results.json",))
+"""What a run writes into its ``--out``: ``--overwrite`` removes it."""
 
 
 @dataclass
 class Config:
     """One data-parallel exploration run."""
 
-    total_steps: int = 40_000
+    total_steps: int = checked(40_000, ge=1)
     """Random-walk steps over all ranks (each rank takes total_steps / world_size)."""
-    sync_every: int = 100
+    sync_every: int = checked(100, ge=1)
     """Steps of each rank between two merges."""
-    seeds: str = "0,1,2,3,4"
+    seeds: str = checked("0,1,2,3,4", parse=int_list)
     """Comma-separated seeds, one run each. A seed sets IncSFA's initial weights (the
     same on every rank); rank r's room and walk use seed + 1000 r."""
-    noise: float = 0.05
+    noise: float = checked(0.05, ge=0)
     """Standard deviation of the rooms' pixel noise."""
-    out_features: int = 8
+    out_features: int = checked(8, ge=1, le="whitening_dim")
     """Slow features J."""
-    whitening_dim: int = 40
+    whitening_dim: int = checked(40, ge=1, le=900)
     """Whitening dimension K."""
-    rule: str | None = None
+    rule: str | None = checked(None, choices=RULES)
     """IncSFA's slow-feature rule, ``eigen`` or ``cimca`` (the paper's); unset: the
     library's default (``eigen``)."""
-    lr: float | None = None
+    lr: float | None = checked(None, gt=0, when=("rule", "cimca"))
     """rule cimca: the rate of one stream (unset: the library's); R ranks use R lr. The
     earlier tuned single-process setting was 0.002 with a half-life of 5000."""
-    lr_half_life: float | None = None
+    lr_half_life: float | None = checked(None, gt=0, when=("rule", "cimca"))
     """rule cimca: the half-life of one stream, in steps (unset: none); R ranks use
     half_life / R."""
-    chunk: int = 500
+    chunk: int = checked(500, ge=1)
     """Images rendered and learned per call."""
     compare: bool = True
     """Rank 0 also runs one process on one walk of total_steps steps."""
     baselines: bool = False
     """Rank 0 also learns, with the R-rank layer, its own walk alone and all R ranks'
     walks as R parallel streams of one layer (the averaged rule the merges approximate)."""
-    out: str = "runs/distributed_room"
+    out: str = checked("runs/distributed_room", parse=nonempty)
     """Output directory of results.json."""
 
 
@@ -187,9 +193,18 @@ def same_walk_baselines(config: Config, seed: int, world: int, steps: int, env: 
 
 
 def main(argv: list[str] | None = None) -> dict:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    add_config_flags(parser, Config, choices={"rule": ("eigen", "cimca")})
-    config = Config(**given_values(parser.parse_args(argv), Config))
+    parser = argparse.ArgumentParser(prog=PROG, description=__doc__.splitlines()[0])
+    add_config_flags(parser, Config)
+    parser.add_argument(
+        "--overwrite", action="store_true", help="if --out holds a run, remove it first"
+    )
+    args = parser.parse_args(argv)
+    config = build_config(parser, Config, given_values(args, Config))
+    if not args.overwrite:  # every rank checks, so that all stop alike; rank 0 writes
+        try:
+            RUN_FILES.prepare(Path(config.out), overwrite=False)
+        except RunFolderError as exc:
+            parser.error(str(exc))
     torch.set_num_threads(1)
 
     if int(os.environ.get("WORLD_SIZE", "1")) > 1:  # started by torchrun
@@ -214,6 +229,7 @@ def main(argv: list[str] | None = None) -> dict:
                     [r[key] for r in runs], "pvf_similarity"
                 )
         out = Path(config.out)
+        RUN_FILES.prepare(out, overwrite=args.overwrite)
         out.mkdir(parents=True, exist_ok=True)
         (out / "results.json").write_text(json.dumps(result, indent=2) + "\n")
         print(json.dumps(result, indent=2))

@@ -23,13 +23,14 @@ import torch
 
 from torch_incsfa import NO_AMNESIA
 
-from .incsfa_td import Config, IncSFATD
+from .incsfa_td import PLACES, Config, IncSFATD, read_checkpoint
+from .run_folder import RunFolderError
 
 VARIANTS = ("as-run", "frozen-features", "frozen-slow-features", "plain-averages")
 
 
 def replay(run: Path, place: str, variant: str) -> dict:
-    checkpoint = torch.load(run / "checkpoint.pt", weights_only=True)
+    checkpoint = read_checkpoint(run)
     config = Config(**{**checkpoint["config"], "places": (place,)})
     agent = IncSFATD(config, run / f"ablation-{variant}")
     agent.explore_snapshot = checkpoint["explore_snapshot"]
@@ -59,13 +60,18 @@ def replay(run: Path, place: str, variant: str) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m experiments.drift_ablation")
+    prog = "python -m experiments.drift_ablation"
+    parser = argparse.ArgumentParser(prog=prog)
     parser.add_argument("run", type=Path, help="output folder of a finished incsfa_td run")
-    parser.add_argument("--place", default="inner-room")
+    parser.add_argument("--place", choices=PLACES, default="inner-room")
     parser.add_argument("--variants", nargs="+", choices=VARIANTS, default=list(VARIANTS))
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
-    results = [replay(args.run, args.place, v) for v in args.variants]
+    try:
+        results = [replay(args.run, args.place, v) for v in args.variants]
+    except RunFolderError as exc:
+        print(f"{prog}: error: {exc}", file=sys.stderr)
+        return 2
     for r in results:
         print(f"{r['variant']:16s} {r['fraction_of_optimal']:.3f} {r['rewards_per_1000_steps']}")
     (args.run / f"drift_ablation_{args.place}.json").write_text(json.dumps(results, indent=2))

@@ -138,11 +138,15 @@ def plot_rewards(results: dict, places: tuple[str, ...], value_steps: int, path:
     plt.close(fig)
 
 
+FIGURES = ("features.png", "embedding.png", "reward_per_step.png")
+"""The figures of one IncSFA-TD run (:func:`write_figures`)."""
+
+
 def write_figures(out: Path, results: dict, config) -> list[Path]:
     """All panels of one run, into ``out``; returns the paths written."""
     env = VisualRoom(None, noise=config.noise)
     features = torch.tensor(results["explore"]["features"])
-    paths = [out / "features.png", out / "embedding.png", out / "reward_per_step.png"]
+    paths = [out / name for name in FIGURES]
     plot_features(features, env, paths[0])
     plot_embedding(features, env, paths[1], seed=config.seed)
     plot_rewards(results, config.places, config.value_steps, paths[2])

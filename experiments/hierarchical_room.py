@@ -45,50 +45,57 @@ import torch
 from torch import Tensor, nn
 
 from torch_incsfa import IncSFA, QuadraticExpansion, ReceptiveFields
-from torch_incsfa.incsfa import RULES
 
-from .cli import add_config_flags, given_values
+from .cli import add_config_flags, build_config, checked, flag_type, given_values
 from .envs import VisualRoom
 from .incsfa_td import LAYER_OVERRIDES, PLACES, Config, IncSFATD
+from .run_folder import RunFiles, RunFolderError, add_out_flags, out_folder
 
 MODELS = ("hierarchy", "flat")
+PROG = "python -m experiments.hierarchical_room"
+RUN_FILES = RunFiles(PROG, ("results.json", "comparison.png", *MODELS))
+"""What a run writes into its folder (each model's IncSFA-TD run in its own subfolder):
+``--overwrite`` removes these."""
 
 
 @dataclass
 class HierConfig(Config):
     """The IncSFA-TD configuration plus the room's resolution and the hierarchy."""
 
-    scale: int = 4
+    scale: int = checked(4, ge=1)
     """Resolution factor of the room: 30 * scale pixels a side."""
-    field_size: int = 40
+    field_size: int = checked(40, ge=1, le="image_size")
     """Side of a receptive field in pixels (2x2 cells at scale 4)."""
-    stride: int = 20
+    stride: int = checked(20, ge=1)
     """Distance between neighbouring fields in pixels (one cell at scale 4)."""
-    field_features: int = 4
+    field_features: int = checked(4, ge=1, le="field_whitening")
     """Slow features of each field's IncSFA."""
-    field_whitening: int = 6
+    field_whitening: int = checked(6, ge=1)
     """Whitening dimension of each field's IncSFA."""
-    top_whitening: int = 40
+    top_whitening: int = checked(40, ge=1)
     """Whitening dimension of the top IncSFA (``whitening_dim`` is the flat model's)."""
     share_weights: bool = False
     """One IncSFA for all fields (the fields are its parallel streams)."""
-    training: str = "greedy"
+    training: str = checked("greedy", choices=("online", "greedy"))
     """``online`` (all layers learn at once) or ``greedy`` (fields first, then frozen)."""
-    greedy_fraction: float = 0.25
+    greedy_fraction: float = checked(0.25, ge=0, le=1)
     """Share of the exploration spent training the fields alone (``greedy`` only)."""
-    explore_chunk: int = 100
+    explore_chunk: int = checked(100, ge=1)
     """Exploration images per call of the learner. The random walk does not depend on
     the features and the layers learn a chunk exactly as its images one by one, so
     this changes the cost only."""
 
     @property
     def image_size(self) -> int:
+        """Side of the room's images in pixels."""
         return 30 * self.scale
 
-    def incsfa_config(self) -> dict:
-        """The flat IncSFA: J, K and the library settings the run overrides (the top
-        layer and the fields take the same overrides, with their own sizes)."""
-        return super().incsfa_config() | {"in_features": self.image_size**2}
+    @property
+    def in_features(self) -> int:
+        """Pixels of an observation: the flat IncSFA's input size (its
+        ``incsfa_config()``; the top layer and the fields take the same overrides, with
+        their own sizes)."""
+        return self.image_size**2
 
     def field_config(self) -> dict:
         """Each field's IncSFA, without ``in_features`` (``ReceptiveFields`` sets it
@@ -319,13 +326,11 @@ def plot_comparison(results: dict, path: Path) -> None:
 
 
 def parse_args(argv: list[str] | None = None) -> tuple[HierConfig, argparse.Namespace]:
-    parser = argparse.ArgumentParser(
-        prog="python -m experiments.hierarchical_room", description=__doc__.split("\n\n")[0]
-    )
+    parser = argparse.ArgumentParser(prog=PROG, description=__doc__.split("\n\n")[0])
     parser.add_argument("--models", default=",".join(MODELS), help="comma-separated subset")
     parser.add_argument("--reward", choices=(*PLACES, "both"), default="both")
-    parser.add_argument("--out", type=Path, default=Path("runs/hierarchical"))
-    parser.add_argument("--threads", type=int, default=1, help="torch CPU threads")
+    add_out_flags(parser, RUN_FILES, Path("runs/hierarchical"))
+    parser.add_argument("--threads", type=flag_type(int, ge=1), default=1, help="torch CPU threads")
     parser.add_argument("--no-progress", action="store_true")
     flags = (
         "seed",
@@ -351,8 +356,7 @@ def parse_args(argv: list[str] | None = None) -> tuple[HierConfig, argparse.Name
         "greedy_fraction",
         "explore_chunk",
     )
-    choices = {"training": ("online", "greedy"), "rule": RULES, "value_learner": ("lstd", "td")}
-    add_config_flags(parser, HierConfig, only=flags, choices=choices)
+    add_config_flags(parser, HierConfig, only=flags)
     args = parser.parse_args(argv)
     models = tuple(m for m in args.models.split(",") if m)
     unknown = set(models) - set(MODELS)
@@ -361,12 +365,18 @@ def parse_args(argv: list[str] | None = None) -> tuple[HierConfig, argparse.Name
     args.models = models
     values = given_values(args, HierConfig)
     values["places"] = PLACES if args.reward == "both" else (args.reward,)
-    return HierConfig(**values), args
+    args.out = out_folder(parser, args)
+    return build_config(parser, HierConfig, values), args
 
 
 def main(argv: list[str] | None = None) -> int:
     config, args = parse_args(argv)
     torch.set_num_threads(args.threads)
+    try:
+        RUN_FILES.prepare(args.out, overwrite=args.overwrite)
+    except RunFolderError as exc:
+        print(f"{PROG}: error: {exc}", file=sys.stderr)
+        return 2
     args.out.mkdir(parents=True, exist_ok=True)
     results = {}
     for model in args.models:

@@ -29,6 +29,7 @@ import argparse
 import copy
 import dataclasses
 import json
+import math
 import signal
 import sys
 import time
@@ -39,15 +40,51 @@ import torch
 from torch import Tensor
 
 from torch_incsfa import IncSFA, reference
+from torch_incsfa.incsfa import RULES
 
 from .agents import make_value_learner
 from .analysis import cell_features, greedy_policy_rate, pvf_similarity, subspace_change
-from .cli import add_config_flags, given_values
+from .cli import add_config_flags, build_config, checked, flag_name, flag_type, given_values
 from .envs import VisualRoom
 from .envs.visual_room import REWARD_PRESETS
 from .feature_sources import FEATURE_SOURCES, make_feature_source
+from .figures import FIGURES
+from .run_folder import (
+    RunFiles,
+    RunFolderError,
+    add_out_flags,
+    load_checkpoint,
+    out_folder,
+    save_checkpoint,
+)
 
 PLACES = tuple(REWARD_PRESETS)
+PROG = "python -m experiments.incsfa_td"
+RUN_FILES = RunFiles(
+    PROG,
+    ("checkpoint.pt", "checkpoint.pt.tmp", "results.json", "features.pt", "tensorboard",
+     *FIGURES, *PLACES, "ablation-*", "drift_ablation_*.json"),
+    resumable=True,
+)  # fmt: skip
+"""What a run writes into its folder (``experiments.drift_ablation``'s replays of it
+included): ``--overwrite`` removes these."""
+CHECKPOINT_KEYS = ("config", "stage", "phase_step", "total_steps", "core",
+                   "explore_snapshot", "learner", "history", "results",
+                   "previous_features", "elapsed")  # fmt: skip
+"""The entries of ``checkpoint.pt`` (:meth:`IncSFATD.checkpoint`)."""
+
+
+def parse_amnesia(text: str) -> tuple[float, ...] | None:
+    """``"none"`` or ``"n1,n2,c,r"`` -> the ``amnesia`` argument of IncSFA."""
+    if text.strip().lower() == "none":
+        return None
+    try:
+        values = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        values = ()
+    if len(values) != 4 or not all(math.isfinite(v) for v in values):
+        raise ValueError(f"must be 'none' or four finite numbers 'n1,n2,c,r', got {text!r}")
+    return values
 
 
 @dataclass
@@ -55,18 +92,18 @@ class LayerOverrides:
     """IncSFA settings an experiment may override; unset (None) each keeps the library's
     default, so that an experiment sets only J, K and the stream."""
 
-    rule: str | None = None
+    rule: str | None = checked(None, choices=RULES)
     """IncSFA's slow-feature rule, ``eigen`` or ``cimca`` (the paper's); unset: the
     library's default (``eigen``)."""
-    lr: float | None = None
+    lr: float | None = checked(None, gt=0, when=("rule", "cimca"))
     """rule cimca: the slow-feature learning rate eta (paper: 0.0002, constant)."""
-    lr_half_life: float | None = None
+    lr_half_life: float | None = checked(None, gt=0, when=("rule", "cimca"))
     """rule cimca: rate schedule eta_t = eta / (1 + t / half_life)."""
-    lr_feature_decay: float | None = None
+    lr_feature_decay: float | None = checked(None, ge=0, when=("rule", "cimca"))
     """rule cimca: per-feature rate decay eta_i = eta / (1 + c i)."""
-    mca_start: int | None = None
+    mca_start: int | None = checked(None, ge=0)
     """Samples the whitening sees before the slow features start to learn."""
-    amnesia: str | None = None
+    amnesia: str | None = checked(None, parse=parse_amnesia)
     """Amnesic averaging of IncSFA's statistics, ``n1,n2,c,r`` or ``none`` (plain
     averages, the library's default for IncSFA)."""
 
@@ -78,51 +115,56 @@ class Config(LayerOverrides):
 
     places: tuple[str, ...] = PLACES
     """Reward places run after the shared exploration phase."""
-    features: str = "incsfa"
+    features: str = checked("incsfa", choices=FEATURE_SOURCES)
     """Feature source of the value basis: incsfa, ccipca (incremental PCA), batch-sfa
     (fixed after exploration) or pvf (oracle: PVF values of the agent's true cell)."""
-    seed: int = 0
+    seed: int = checked(0, ge=0)
     """Seeds the room's noise and teleports, the random actions and IncSFA's init."""
-    noise: float = 0.05
+    noise: float = checked(0.05, ge=0)
     """Standard deviation of the Gaussian pixel noise."""
-    explore_steps: int = 40_000
+    explore_steps: int = checked(40_000, ge=1)
     """Random-walk steps learning features without reward."""
-    value_steps: int = 3_000
+    value_steps: int = checked(3_000, ge=1)
     """Random-walk steps learning theta after the reward appears."""
-    exploit_steps: int = 5_000
+    exploit_steps: int = checked(5_000, ge=0)
     """Greedy steps (features and theta keep learning)."""
-    burn_in: int = 1_000
+    burn_in: int = checked(1_000, ge=0, le="exploit_steps")
     """First exploitation steps left out of ``reward_per_step_exploit`` (theta is still
     settling there; ``reward_per_step_exploit_all`` averages over every step)."""
-    out_features: int = 12
+    out_features: int = checked(12, ge=1, le="whitening_dim")
     """Slow features J (the value function's basis; the paper leaves J open)."""
-    whitening_dim: int = 40
+    whitening_dim: int = checked(40, ge=1, le="in_features")
     """IncSFA's CCIPCA whitening dimension K."""
-    value_learner: str = "lstd"
+    value_learner: str = checked("lstd", choices=("lstd", "td"))
     """``lstd`` (least-squares TD: the TD fixed point of all transitions so far) or
     ``td`` (the paper's TD(0), rate ``td_lr``)."""
-    td_lr: float = 0.05
+    td_lr: float = checked(0.05, gt=0)
     """TD(0) learning rate alpha (paper: 0.0001)."""
-    discount: float = 0.99
+    discount: float = checked(0.99, ge=0, lt=1)
     """Discount factor of the value function (the paper does not give it)."""
     value_bias: bool = True
     """Append the constant function (the first, constant PVF) to the value basis."""
-    epsilon: float = 0.05
+    epsilon: float = checked(0.05, ge=0, le=1)
     """Probability of a random action in the exploitation phase."""
     skip_no_ops: bool = True
     """The look-ahead leaves out moves into a wall: the model says they keep the agent
     where it is, which is never optimal with a discount below 1. The paper's agent scores
     them too (``--skip-no-ops false``, and ``--config paper``)."""
-    log_every: int = 500
+    log_every: int = checked(500, ge=1)
     """Steps between TensorBoard scalars."""
-    checkpoint_every: int = 5_000
+    checkpoint_every: int = checked(5_000, ge=1)
     """Steps between checkpoints (also written on Ctrl-C / SIGTERM)."""
+
+    @property
+    def in_features(self) -> int:
+        """Pixels of an observation, IncSFA's input size."""
+        return 900
 
     def incsfa_config(self) -> dict:
         """Keyword arguments that rebuild the layer: ``IncSFA(**incsfa_config)``: J, K
         and whatever library setting the run overrides."""
         config = {
-            "in_features": 900,
+            "in_features": self.in_features,
             "out_features": self.out_features,
             "whitening_dim": self.whitening_dim,
         }
@@ -152,16 +194,6 @@ PAPER = {
 """The paper's protocol: CIMCA at a constant eta, TD(0) at alpha, and
 V = sum_j phi_j theta_j without a constant; what it leaves open (J, the discount) is
 taken from the defaults of the previous round (J = 8, discount 0.97)."""
-
-
-def parse_amnesia(text: str) -> tuple[float, ...] | None:
-    """``"none"`` or ``"n1,n2,c,r"`` -> the ``amnesia`` argument of IncSFA."""
-    if text.strip().lower() == "none":
-        return None
-    values = tuple(float(v) for v in text.split(","))
-    if len(values) != 4:
-        raise ValueError(f"amnesia must be 'none' or 'n1,n2,c,r', got {text!r}")
-    return values
 
 
 @dataclass
@@ -242,12 +274,10 @@ class IncSFATD:
             "previous_features": self.previous_features,
             "elapsed": self.elapsed + time.perf_counter() - self._started,
         }
-        tmp = self.out / "checkpoint.pt.tmp"
-        torch.save(state, tmp)
-        tmp.replace(self.out / "checkpoint.pt")  # atomic: a kill never leaves half a file
+        save_checkpoint(state, self.out / "checkpoint.pt")  # a kill never leaves half a file
 
     def restore(self) -> None:
-        state = torch.load(self.out / "checkpoint.pt", weights_only=True)
+        state = read_checkpoint(self.out)
         self.stage, self.phase_step = state["stage"], state["phase_step"]
         self.total_steps = state["total_steps"]
         self.explore_snapshot = state["explore_snapshot"]
@@ -637,40 +667,82 @@ class IncSFATD:
 
 
 def parse_args(argv: list[str] | None = None) -> tuple[Config, argparse.Namespace]:
-    parser = argparse.ArgumentParser(
-        prog="python -m experiments.incsfa_td", description=__doc__.split("\n\n")[0]
-    )
-    parser.add_argument("--reward", choices=(*PLACES, "both"), default="both")
+    parser = argparse.ArgumentParser(prog=PROG, description=__doc__.split("\n\n")[0])
+    parser.add_argument("--reward", choices=(*PLACES, "both"), default=None, help="(default: both)")
     parser.add_argument(
         "--config",
         choices=CONFIGS,
-        default="default",
+        default=None,
         help="'default': the library's IncSFA defaults and the defaults below; 'paper': "
         "the paper's protocol (CIMCA at eta=0.0002, TD(0) at alpha=0.0001, no constant)",
     )
-    parser.add_argument("--out", type=Path, default=Path("runs/incsfa_td"))
-    parser.add_argument(
-        "--resume", type=Path, default=None, help="continue the interrupted run in this folder"
-    )
+    add_out_flags(parser, RUN_FILES, Path("runs/incsfa_td"))
     parser.add_argument(
         "--threads",
-        type=int,
+        type=flag_type(int, ge=1),
         default=1,
         help="torch CPU threads (the per-sample updates are tiny: 1 is fastest)",
     )
     parser.add_argument("--no-progress", action="store_true")
     parser.add_argument("--no-tensorboard", action="store_true")
-    parser.add_argument("--stop-after", type=int, default=None, help=argparse.SUPPRESS)
-    add_config_flags(parser, Config, skip=("places",), choices={"features": FEATURE_SOURCES})
+    parser.add_argument("--stop-after", type=flag_type(int, ge=1), help=argparse.SUPPRESS)
+    add_config_flags(parser, Config, skip=("places",))
     args = parser.parse_args(argv)
     given = given_values(args, Config)
-    values = dict(PAPER) if args.config == "paper" else {}
+    preset = {}  # what --config sets, when given
+    if args.config is not None:
+        defaults = Config()
+        preset = {k: PAPER[k] if args.config == "paper" else getattr(defaults, k) for k in PAPER}
     if given.get("rule") == "eigen":
         # The paper's protocol with the default rule: its CIMCA rate does not apply.
-        values = {k: v for k, v in values.items() if k not in CIMCA_ONLY}
-    values |= given
-    values["places"] = PLACES if args.reward == "both" else (args.reward,)
-    return Config(**values), args
+        preset = {k: v for k, v in preset.items() if k not in CIMCA_ONLY}
+    values = (preset if args.config == "paper" else {}) | given
+    values["places"] = PLACES if args.reward in (None, "both") else (args.reward,)
+    # The flag behind each setting the command line asks for (a resumed run's must agree).
+    args.requested = {k: f"--config {args.config}" for k in preset}
+    args.requested |= {k: flag_name(k) for k in given}
+    if args.reward is not None:
+        args.requested["places"] = "--reward"
+    args.out = out_folder(parser, args)
+    return build_config(parser, Config, values), args
+
+
+def read_checkpoint(out: Path) -> dict:
+    """``out/checkpoint.pt`` (:func:`experiments.run_folder.load_checkpoint`)."""
+    return load_checkpoint(
+        out / "checkpoint.pt",
+        keys=CHECKPOINT_KEYS,
+        remedy=f"the run in {out} cannot be continued from it; start it again with "
+        f"`{PROG} --out {out} --overwrite` and its flags, or put back a copy of the file",
+    )
+
+
+def saved_config(out: Path) -> Config:
+    """The configuration the run in ``out`` was started with (from its checkpoint)."""
+    saved = read_checkpoint(out)["config"]
+    saved["places"] = tuple(saved["places"])
+    try:
+        config = Config(**saved)
+    except TypeError as exc:
+        raise RunFolderError(
+            f"{out / 'checkpoint.pt'} was written by another version of {PROG} ({exc}); "
+            "continue it with that version"
+        ) from None
+    return config
+
+
+def resume_conflicts(saved: Config, asked: Config, requested: dict[str, str]) -> list[str]:
+    """``--flag value (the run has other)`` for every setting in ``requested`` (field ->
+    flag) on which ``asked`` differs from the run's ``saved`` configuration."""
+    conflicts = []
+    for name, flag in requested.items():
+        mine, theirs = getattr(asked, name), getattr(saved, name)
+        if mine != theirs:
+            shown = ",".join(mine) if name == "places" else mine
+            what = ",".join(theirs) if name == "places" else theirs
+            value = "" if flag.startswith("--config") else f" {shown}"
+            conflicts.append(f"{flag}{value} ({name}: the run has {what}, this asks {shown})")
+    return conflicts
 
 
 def print_summary(summary: dict, out: Path) -> None:
@@ -694,22 +766,32 @@ def print_summary(summary: dict, out: Path) -> None:
 def main(argv: list[str] | None = None) -> int:
     config, args = parse_args(argv)
     torch.set_num_threads(args.threads)
-    out = args.resume if args.resume is not None else args.out
-    if args.resume is not None:
-        saved = torch.load(out / "checkpoint.pt", weights_only=True)["config"]
-        saved["places"] = tuple(saved["places"])
-        config = Config(**saved)
-    agent = IncSFATD(config, out, stop_after=args.stop_after)
+    out = args.out
     try:
+        if args.resume is not None:
+            saved = saved_config(out)
+            conflicts = resume_conflicts(saved, config, args.requested)
+            if conflicts:
+                raise RunFolderError(
+                    f"--resume {out} continues that run with its own settings; these flags "
+                    f"ask for others: {'; '.join(conflicts)}. Leave them out to continue "
+                    "the run, or start a new run with another --out"
+                )
+            config = saved
+        else:
+            RUN_FILES.prepare(out, overwrite=args.overwrite)
+        agent = IncSFATD(config, out, stop_after=args.stop_after)
         summary = agent.run(
             resume=args.resume is not None,
             progress=not args.no_progress,
             tensorboard=not args.no_tensorboard,
         )
+    except RunFolderError as exc:
+        print(f"{PROG}: error: {exc}", file=sys.stderr)
+        return 2
     except Interrupted:
         print(
-            f"\ninterrupted at step {agent.total_steps}; continue with "
-            f"python -m experiments.incsfa_td --resume {out}",
+            f"\ninterrupted at step {agent.total_steps}; continue with {PROG} --resume {out}",
             file=sys.stderr,
         )
         return 130

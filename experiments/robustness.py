@@ -36,8 +36,11 @@ from pathlib import Path
 
 import torch
 
+from . import incsfa_td
 from .analysis import cell_features, pvf_similarity, room_stream
+from .cli import flag_type
 from .incsfa_td import PLACES, Config
+from .run_folder import RunFiles, RunFolderError
 
 ROOT = Path(__file__).resolve().parents[1]
 SOURCES = ("incsfa", "pvf", "batch-sfa")
@@ -104,15 +107,34 @@ class Run:
 
 
 def parse_seeds(text: str) -> list[int]:
-    """``"0-19"``, ``"0,3,7"`` or ``"5"``."""
+    """``"0-19"``, ``"0,3,7"`` or ``"5"`` (seeds are non-negative)."""
     seeds: list[int] = []
     for part in text.split(","):
-        if "-" in part:
-            lo, hi = part.split("-")
-            seeds += range(int(lo), int(hi) + 1)
-        else:
-            seeds.append(int(part))
+        bounds = part.strip().split("-")
+        if len(bounds) > 2 or not all(b.strip().isdigit() for b in bounds):
+            raise ValueError(f"expected seeds like 0-19, 0,3,7 or 5, got {text!r}")
+        lo, hi = int(bounds[0]), int(bounds[-1])
+        if hi < lo:
+            raise ValueError(f"seed range {part.strip()!r} is empty (write low-high)")
+        seeds += range(lo, hi + 1)
     return seeds
+
+
+SEEDS = flag_type(str, parse=parse_seeds)
+"""The argparse type of a ``--seeds``-style flag (:func:`parse_seeds` checks it)."""
+FEATURE_RUN_FILES = RunFiles("python -m experiments.robustness feature-run", ("results.json",))
+"""What ``feature-run`` writes into its ``--out``."""
+
+
+def layer_kwargs(text: str) -> dict:
+    """``--layer``: a JSON object of IncSFA keyword arguments."""
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"expected a JSON object, got {text!r} ({exc})") from None
+    if not isinstance(value, dict):
+        raise ValueError(f"expected a JSON object, got {text!r}")
+    return value
 
 
 def plan(
@@ -127,8 +149,9 @@ def plan(
     own flags), ``feature_steps`` is the length of the features-only streams."""
 
     def experiment(out: Path, seed: int, *flags: str) -> list[str]:
+        # The run is missing its results.json: an unfinished run is started again.
         return ["-m", "experiments.incsfa_td", "--seed", str(seed), "--out", str(out),
-                "--no-progress", "--no-tensorboard", *flags, *extra]  # fmt: skip
+                "--overwrite", "--no-progress", "--no-tensorboard", *flags, *extra]  # fmt: skip
 
     runs = []
     for source in SOURCES:
@@ -176,8 +199,8 @@ def tuning_plan(root: Path, seeds: list[int]) -> list[Run]:
                 tag = name.split(" (")[0].replace(" ", "").replace(",", "_").replace(".", "")
                 out = root / "tuning" / f"{tag}-{source}" / f"seed{s}"
                 args = ["-m", "experiments.incsfa_td", "--seed", str(s), "--out", str(out),
-                        "--no-progress", "--no-tensorboard", "--features", source,
-                        *flags]  # fmt: skip
+                        "--overwrite", "--no-progress", "--no-tensorboard", "--features",
+                        source, *flags]  # fmt: skip
                 runs.append(
                     Run(out, args, "tuning", {"setting": name, "source": source, "seed": s})
                 )
@@ -612,9 +635,9 @@ def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     if argv[:1] == ["tuning"]:
         parser = argparse.ArgumentParser(prog="python -m experiments.robustness tuning")
-        parser.add_argument("--seeds", default="1000-1019")
+        parser.add_argument("--seeds", type=SEEDS, default="1000-1019")
         parser.add_argument("--root", type=Path, default=Path("runs/robustness"))
-        parser.add_argument("--jobs", type=int, default=2)
+        parser.add_argument("--jobs", type=flag_type(int, ge=1), default=2)
         parser.add_argument("--out", type=Path, default=ROOT / "docs" / "tuning.md")
         parser.add_argument("--no-progress", action="store_true")
         args = parser.parse_args(argv[1:])
@@ -628,34 +651,46 @@ def main(argv: list[str] | None = None) -> int:
         print(f"wrote {args.out}")
         return 0
     if argv[:1] == ["feature-run"]:
-        parser = argparse.ArgumentParser(prog="python -m experiments.robustness feature-run")
-        parser.add_argument("--seed", type=int, required=True)
+        parser = argparse.ArgumentParser(prog=FEATURE_RUN_FILES.command)
+        parser.add_argument("--seed", type=flag_type(int, ge=0), required=True)
         parser.add_argument("--out", type=Path, required=True)
-        parser.add_argument("--layer", default="{}", help="IncSFA keyword arguments, JSON")
-        parser.add_argument("--steps", type=int, default=40_000)
+        parser.add_argument("--overwrite", action="store_true", help="replace a run in --out")
+        parser.add_argument(
+            "--layer", type=flag_type(layer_kwargs), default={}, help="IncSFA kwargs, JSON"
+        )
+        parser.add_argument("--steps", type=flag_type(int, ge=1), default=40_000)
         args = parser.parse_args(argv[1:])
-        feature_run(args.seed, args.out, json.loads(args.layer), args.steps)
+        try:
+            FEATURE_RUN_FILES.prepare(args.out, overwrite=args.overwrite)
+        except RunFolderError as exc:
+            parser.error(str(exc))
+        feature_run(args.seed, args.out, args.layer, args.steps)
         return 0
     parser = argparse.ArgumentParser(
         prog="python -m experiments.robustness", description=__doc__.split("\n\n")[0]
     )
-    parser.add_argument("--seeds", default="0-19", help="reported seeds, e.g. 0-19")
+    parser.add_argument("--seeds", type=SEEDS, default="0-19", help="reported seeds, e.g. 0-19")
     parser.add_argument(
         "--sensitivity-seeds",
+        type=SEEDS,
         default="0-4",
         help="seeds of the paper-protocol changes and the control sweeps",
     )
     parser.add_argument(
         "--feature-seeds",
+        type=SEEDS,
         default="0-9",
         help="seeds of the features-only sweeps (K, eta, schedules)",
     )
     parser.add_argument("--root", type=Path, default=Path("runs/robustness"))
-    parser.add_argument("--jobs", type=int, default=2, help="runs at a time")
+    parser.add_argument("--jobs", type=flag_type(int, ge=1), default=2, help="runs at a time")
     parser.add_argument("--out", type=Path, default=ROOT / "docs" / "robustness.md")
     parser.add_argument("--no-progress", action="store_true")
-    parser.add_argument("--feature-steps", type=int, default=40_000, help=argparse.SUPPRESS)
+    parser.add_argument(
+        "--feature-steps", type=flag_type(int, ge=1), default=40_000, help=argparse.SUPPRESS
+    )
     args, extra = parser.parse_known_args(argv)  # the rest goes to every experiment run
+    incsfa_td.parse_args(extra)  # checked now, not in the first run
     seeds, sensitivity = parse_seeds(args.seeds), parse_seeds(args.sensitivity_seeds)
     feature_seeds = parse_seeds(args.feature_seeds)
     runs = plan(args.root, seeds, sensitivity, feature_seeds, extra, args.feature_steps)

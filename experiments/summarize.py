@@ -20,11 +20,13 @@ import sys
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
+from . import incsfa_td
+from .cli import flag_type
+from .figures import FIGURES
 from .incsfa_td import CONFIGS, PLACES
-from .robustness import FEATURE_BAR, MEDIAN_BAR, REWARD_BAR, parse_seeds
+from .robustness import FEATURE_BAR, MEDIAN_BAR, REWARD_BAR, SEEDS, parse_seeds
 
 ROOT = Path(__file__).resolve().parents[1]
-FIGURES = ("features.png", "embedding.png", "reward_per_step.png")
 
 
 FOLDERS = {"default": "main/incsfa", "paper": "paper/paper"}
@@ -49,6 +51,7 @@ def ensure_run(root: Path, config: str, seed: int, extra: list[str]) -> dict:
             str(seed),
             "--out",
             str(out),
+            "--overwrite",  # no results.json, no checkpoint: leftovers of a run that died
             "--no-progress",
             *extra,
         ]
@@ -156,12 +159,13 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog="python -m experiments.summarize", description=__doc__.split("\n\n")[0]
     )
-    parser.add_argument("--seeds", default="0-19", help="e.g. 0-19 or 0,3,5")
+    parser.add_argument("--seeds", type=SEEDS, default="0-19", help="e.g. 0-19 or 0,3,5")
     parser.add_argument("--configs", nargs="+", default=list(CONFIGS), choices=CONFIGS)
     parser.add_argument("--root", type=Path, default=Path("runs/robustness"))
-    parser.add_argument("--jobs", type=int, default=2, help="runs in parallel")
+    parser.add_argument("--jobs", type=flag_type(int, ge=1), default=2, help="runs in parallel")
     parser.add_argument("--out", type=Path, default=ROOT / "docs" / "results.md")
     args, extra = parser.parse_known_args(argv)
+    incsfa_td.parse_args(extra)  # the flags for every run, checked now
 
     seeds = parse_seeds(args.seeds)
     jobs = [(c, s) for c in args.configs for s in seeds]

@@ -52,15 +52,18 @@ from torchrl.objectives.value import TD0Estimator
 
 from torch_incsfa import IncSFA
 from torch_incsfa.contrib.torchrl import update_features
-from torch_incsfa.incsfa import RULES
 
 from . import incsfa_td
 from .analysis import cell_features, pvf_similarity
-from .cli import add_config_flags, given_values
+from .cli import add_config_flags, build_config, checked, flag_type, given_values
 from .envs import VisualRoom
 from .envs.visual_room import REWARD_PRESETS
+from .run_folder import RunFiles, RunFolderError, add_out_flags, out_folder
 
 PLACES = tuple(REWARD_PRESETS)
+PROG = "python -m experiments.torchrl_td"
+RUN_FILES = RunFiles(PROG, ("results.json", "reward_per_step.png", "tensorboard"))
+"""What a run writes into its folder: ``--overwrite`` removes these."""
 
 
 @dataclass
@@ -70,55 +73,60 @@ class Config(incsfa_td.LayerOverrides):
     learner is this module's own (an SGD step of a linear head on TD(0) targets per
     batch)."""
 
-    seed: int = 0
+    seed: int = checked(0, ge=0)
     """Seeds the rooms, IncSFA's init, the value head, the replay sampling and actions."""
-    noise: float = 0.05
+    noise: float = checked(0.05, ge=0)
     """Standard deviation of the Gaussian pixel noise."""
-    explore_steps: int = 40_000
+    explore_steps: int = checked(40_000, ge=1)
     """Random-walk frames learning the features without reward."""
-    value_steps: int = 3_000
+    value_steps: int = checked(3_000, ge=1)
     """Random-walk frames per place after the reward appears (value learning only)."""
-    exploit_steps: int = 5_000
+    exploit_steps: int = checked(5_000, ge=0)
     """Epsilon-greedy frames per place (features and value head keep learning)."""
-    burn_in: int = 1_000
+    burn_in: int = checked(1_000, ge=0, le="exploit_steps")
     """First exploitation frames left out of the reported reward per step."""
-    explore_frames_per_batch: int = 1_000
+    explore_frames_per_batch: int = checked(1_000, ge=1)
     """Frames per collector batch while exploring (one IncSFA update call each)."""
-    frames_per_batch: int = 5
+    frames_per_batch: int = checked(5, ge=1)
     """Frames per collector batch in the reward phases: one IncSFA update call and
     ``updates_per_batch`` value-head steps each. Small, because TD(0) on a batch of
     consecutive steps with the value head frozen is a step ``frames_per_batch`` times
     larger along the (highly correlated) features than online TD(0)."""
-    out_features: int = 8
+    out_features: int = checked(8, ge=1, le="whitening_dim")
     """Slow features J (experiments.incsfa_td uses 12 with its LSTD learner; with this
     TD(0) head 12 features and discount 0.99 did worse: docs/torchrl.md)."""
-    whitening_dim: int = 40
+    whitening_dim: int = checked(40, ge=1, le="in_features")
     """IncSFA's whitening dimension K."""
     zero_init: bool = True
     """Start the value head at zero, as the paper's TD(0) does (else nn.Linear's init)."""
     learn_features: bool = True
     """Keep updating IncSFA during the reward phases (as the paper's agent does)."""
-    discount: float = 0.97
+    discount: float = checked(0.97, ge=0, lt=1)
     """Discount gamma of the TD(0) targets and of the look-ahead (see out_features)."""
-    optimizer: str = "sgd"
+    optimizer: str = checked("sgd", choices=("sgd", "adam"))
     """Optimizer of the linear value head: ``sgd`` or ``adam``."""
-    value_lr: float = 0.05
+    value_lr: float = checked(0.05, gt=0)
     """Learning rate of the value head; the loss is 0.5 * the sum of squared TD errors
     of a minibatch, so with SGD this is the per-transition TD rate alpha."""
-    replay_size: int = 0
+    replay_size: int = checked(0, ge=0)
     """Capacity of the replay buffer (frames); 0 trains on each collected batch as it
     comes (on-policy, in time order)."""
-    batch_size: int = 128
+    batch_size: int = checked(128, ge=1)
     """Minibatch size of the value-head updates sampled from the replay buffer."""
-    updates_per_batch: int = 1
+    updates_per_batch: int = checked(1, ge=1)
     """Value-head gradient steps per collected batch."""
-    epsilon: float = 0.05
+    epsilon: float = checked(0.05, ge=0, le=1)
     """Probability of a random action while exploiting."""
     skip_no_ops: bool = True
     """Let the look-ahead ignore actions that the model says leave the agent in place
     (moves into a wall or off the grid; the paper's agent scores them too). Bumping into
     a wall is never optimal, yet a linear V with its maximum at the agent's own cell
     makes it the greedy choice until TD lowers that value."""
+
+    @property
+    def in_features(self) -> int:
+        """Pixels of an observation, IncSFA's input size."""
+        return 900
 
     def incsfa(self) -> IncSFA:
         """The feature layer: J, K and whatever library setting the run overrides."""
@@ -391,22 +399,25 @@ def plot_rewards(rewards: dict, results: dict, value_steps: int, path: Path) -> 
 
 
 def parse_args(argv: list[str] | None = None) -> tuple[Config, argparse.Namespace]:
-    parser = argparse.ArgumentParser(
-        prog="python -m experiments.torchrl_td", description=__doc__.split("\n\n")[0]
-    )
-    parser.add_argument("--out", type=Path, default=Path("runs/torchrl_td"))
-    parser.add_argument("--threads", type=int, default=1, help="torch CPU threads")
+    parser = argparse.ArgumentParser(prog=PROG, description=__doc__.split("\n\n")[0])
+    add_out_flags(parser, RUN_FILES, Path("runs/torchrl_td"))
+    parser.add_argument("--threads", type=flag_type(int, ge=1), default=1, help="torch CPU threads")
     parser.add_argument("--no-progress", action="store_true")
     parser.add_argument("--no-tensorboard", action="store_true")
-    add_config_flags(parser, Config, choices={"optimizer": ("sgd", "adam"), "rule": RULES})
+    add_config_flags(parser, Config)
     args = parser.parse_args(argv)
-    config = Config(**given_values(args, Config))
-    return config, args
+    args.out = out_folder(parser, args)
+    return build_config(parser, Config, given_values(args, Config)), args
 
 
 def main(argv: list[str] | None = None) -> int:
     config, args = parse_args(argv)
     torch.set_num_threads(args.threads)
+    try:
+        RUN_FILES.prepare(args.out, overwrite=args.overwrite)
+    except RunFolderError as exc:
+        print(f"{PROG}: error: {exc}", file=sys.stderr)
+        return 2
     results = Run(
         config, args.out, progress=not args.no_progress, tensorboard=not args.no_tensorboard
     ).run()

@@ -1,0 +1,173 @@
+"""Run folders: which files a run owns, when a folder may be (re)used, and checkpoints
+written atomically and read without running anything.
+
+* A command refuses an ``--out`` folder that already holds a run (any of the files the
+  command writes, :class:`RunFiles`): it names ``--resume`` (where the command has it)
+  and ``--overwrite``, which removes those files, and only those, before the run starts.
+* :func:`save_checkpoint` writes a temporary file and renames it over the checkpoint, so
+  a kill at any moment leaves either the previous checkpoint or the new one.
+* :func:`load_checkpoint` reads with ``torch.load(weights_only=True)``: a file that holds
+  anything but tensors, numbers, strings, lists, tuples and dicts (a pickle that would
+  call a function) is refused before any of it runs, and a damaged file (truncated,
+  empty, garbage, not a checkpoint) gives one :class:`RunFolderError` naming the file and
+  what to do.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import pickle
+import shutil
+from collections.abc import Iterable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+
+
+class RunFolderError(Exception):
+    """A run folder or a file in it that cannot be used; the message says what to do."""
+
+
+@dataclass(frozen=True)
+class RunFiles:
+    """The files a command writes into its run folder.
+
+    Args:
+        command: how the command is started, for messages (``python -m experiments.x``).
+        patterns: the run's top-level entries in the folder, as glob patterns (a folder
+            pattern stands for everything under it).
+        resumable: whether the command has ``--resume DIR``.
+    """
+
+    command: str
+    patterns: tuple[str, ...]
+    resumable: bool = False
+
+    def existing(self, out: Path) -> list[Path]:
+        """The run's files and folders present in ``out``, sorted."""
+        if not out.is_dir():
+            return []
+        found = {path for pattern in self.patterns for path in out.glob(pattern)}
+        return sorted(found)
+
+    def prepare(self, out: Path, *, overwrite: bool) -> None:
+        """Make ``out`` ready for a new run: refuse it if it holds a run, unless
+        ``overwrite``, which removes that run's files first (nothing else in ``out``)."""
+        found = self.existing(out)
+        if not found:
+            return
+        if not overwrite:
+            names = ", ".join(p.name for p in found[:4]) + (", ..." if len(found) > 4 else "")
+            resume = f"continue it with `{self.command} --resume {out}`, " if self.resumable else ""
+            raise RunFolderError(
+                f"--out {out} already holds a run ({names}): {resume}replace it with "
+                "--overwrite (removes that run's files first), or choose another --out"
+            )
+        for path in found:
+            if path.is_dir() and not path.is_symlink():
+                shutil.rmtree(path)
+            else:
+                path.unlink()
+
+
+def add_out_flags(parser: argparse.ArgumentParser, files: RunFiles, default: Path) -> None:
+    """``--out`` and ``--overwrite`` (and ``--resume`` for a resumable command)."""
+    parser.add_argument(
+        "--out",
+        type=Path,
+        default=None,
+        help=f"the run folder (default: {default}); a folder that holds a run is refused "
+        "unless --overwrite",
+    )
+    parser.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="if --out holds a run, remove that run's files first",
+    )
+    if files.resumable:
+        parser.add_argument(
+            "--resume",
+            type=Path,
+            default=None,
+            help="continue the interrupted run in this folder (only flags that do not "
+            "change results may be given with it: --threads, --no-progress, "
+            "--no-tensorboard)",
+        )
+    parser.set_defaults(_out_default=default)
+
+
+def out_folder(parser: argparse.ArgumentParser, args: argparse.Namespace) -> Path:
+    """The run folder of parsed ``args`` (:func:`add_out_flags`); an argparse error for
+    ``--resume`` with ``--out`` or ``--overwrite``."""
+    resume = getattr(args, "resume", None)
+    if resume is not None:
+        given = [flag for flag, value in (("--out", args.out), ("--overwrite", args.overwrite))
+                 if value]  # fmt: skip
+        if given:
+            parser.error(
+                f"{' and '.join(given)} cannot be combined with --resume: --resume DIR "
+                "continues the run in DIR"
+            )
+        return resume
+    return args._out_default if args.out is None else args.out
+
+
+def save_checkpoint(state: dict, path: Path) -> None:
+    """``torch.save(state)`` to ``path`` atomically: to ``path.tmp``, flushed to disk,
+    then renamed over ``path`` (a kill at any point leaves the old file or the new)."""
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as f:
+        torch.save(state, f)
+        f.flush()
+        os.fsync(f.fileno())
+    tmp.replace(path)
+
+
+def load_checkpoint(path: Path, *, keys: Iterable[str] = (), remedy: str) -> dict[str, Any]:
+    """The dict saved in ``path``, read with ``weights_only=True``.
+
+    Args:
+        path: the file.
+        keys: entries the dict must have.
+        remedy: what the user can do if the file cannot be used (ends the message).
+
+    Raises:
+        RunFolderError: the file is missing, damaged, not a dict with ``keys``, or holds
+            objects other than tensors and plain data (nothing of it has run).
+    """
+    try:
+        state = torch.load(path, weights_only=True)
+    except FileNotFoundError:
+        raise RunFolderError(f"{path} does not exist: {remedy}") from None
+    except pickle.UnpicklingError as exc:
+        # weights_only names the function or class a pickle asks for ("GLOBAL x");
+        # other refusals are bytes that are no pickle of plain data at all.
+        found = [line.strip() for line in str(exc).splitlines() if "GLOBAL" in line]
+        if not found:
+            raise RunFolderError(_damaged(path, exc, remedy)) from None
+        raise RunFolderError(
+            f"{path} was refused and nothing in it was run: a checkpoint of these "
+            "experiments holds only tensors, numbers, strings, lists and dicts, and this "
+            f"file asks for code to be run on loading ({found[0]}). Do not load files "
+            f"from sources you do not trust: {remedy}"
+        ) from None
+    except Exception as exc:  # torch.load's errors on a damaged file vary by damage
+        raise RunFolderError(_damaged(path, exc, remedy)) from None
+    missing = [] if not isinstance(state, dict) else [k for k in keys if k not in state]
+    if not isinstance(state, dict) or missing:
+        what = f"lacks {', '.join(missing)}" if missing else f"holds a {type(state).__name__}"
+        raise RunFolderError(f"{path} is not a checkpoint of this command ({what}): {remedy}")
+    return state
+
+
+def _damaged(path: Path, exc: BaseException, remedy: str) -> str:
+    size = path.stat().st_size if path.exists() else 0
+    detail = " ".join(str(exc).split())[:200] or type(exc).__name__
+    return (
+        f"{path} is damaged and cannot be read ({size} bytes; {type(exc).__name__}: "
+        f"{detail}); it was not written completely by this code (checkpoints are replaced "
+        f"atomically), e.g. a copy that broke off or a full disk: {remedy}"
+    )
