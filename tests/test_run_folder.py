@@ -8,6 +8,7 @@ import hashlib
 import json
 import os
 import pickle
+import re
 import signal
 import subprocess
 import sys
@@ -115,12 +116,14 @@ def test_a_raw_pickle_is_refused_too(tmp_path: Path) -> None:
     marker = tmp_path / "ran"
     path = tmp_path / "checkpoint.pt"
     path.write_bytes(pickle.dumps({"config": _Payload(marker)}, protocol=2))
-    with pytest.raises(RunFolderError, match="refused and nothing in it was run.*: do X"):
+    with pytest.raises(RunFolderError, match=r"refused and nothing in it was run.*: do X"):
         load_checkpoint(path, remedy="do X")
     assert not marker.exists()
     # A newer protocol: refused as unreadable, before anything in it is called.
     path.write_bytes(pickle.dumps({"config": _Payload(marker)}, protocol=4))
-    with pytest.raises(RunFolderError, match=f"{path} is damaged and cannot be read.*: do X"):
+    with pytest.raises(
+        RunFolderError, match=re.escape(f"{path} is damaged and cannot be read") + ".*: do X"
+    ):
         load_checkpoint(path, remedy="do X")
     assert not marker.exists()
 
