@@ -5,11 +5,17 @@ deflation), so in PyTorch a step is a long chain of tiny operations, each paying
 dispatcher. ``csrc/stream.cpp`` runs a whole chunk of samples in one call instead.
 
 It is built just in time with :func:`torch.utils.cpp_extension.load` (``ninja``, a
-dependency of the package, and a C++ compiler) and cached by PyTorch in
-``$TORCH_EXTENSIONS_DIR`` (default ``~/.cache/torch_extensions``), so only the first
-process on a machine pays the ~1 minute build. Building from ``pyproject.toml`` would
-need torch inside pip's isolated build environment, which would pull an unpinned
-(CUDA) torch.
+dependency of the package, and a C++ compiler) into ``$TORCH_EXTENSIONS_DIR`` (default
+``~/.cache/torch_extensions``), so only the first process on a machine pays the ~30 s
+build, announced by one line on stderr. The cache entry is named by a hash of what the
+library is made of (the source's bytes, the compiler flags, the CPU's instruction set,
+the torch and Python versions, :func:`extension_name`), and the build compiles a copy of
+the source kept in the entry, not the checkout's file: two checkouts or virtualenvs with
+the same source share one build, a changed source gets its own, and none rebuilds
+another's. An entry that holds the built library is loaded without ninja and without
+writing anything, so a read-only cache works. Building from ``pyproject.toml`` would need
+torch inside pip's isolated build environment, which would pull an unpinned (CUDA)
+torch.
 
 Backends, per layer (``backend=`` argument) or for every ``"auto"`` layer through the
 environment variable ``TORCH_INCSFA_BACKEND``:
@@ -24,9 +30,11 @@ environment variable ``TORCH_INCSFA_BACKEND``:
 from __future__ import annotations
 
 import hashlib
-import logging
+import importlib.util
 import os
+import platform
 import shutil
+import sys
 import threading
 import warnings
 from pathlib import Path
@@ -37,7 +45,6 @@ import torch
 BACKENDS = ("auto", "native", "torch")
 _SOURCE = Path(__file__).resolve().parent / "csrc" / "stream.cpp"
 _ENV = "TORCH_INCSFA_BACKEND"
-_log = logging.getLogger(__name__)
 
 _lock = threading.Lock()
 _module: ModuleType | None = None
@@ -53,14 +60,11 @@ def check_backend(layer: str, backend: str) -> str:
 
 
 def _cpu_tag() -> str:
-    # -march=native code must not be reused by a machine with other instructions (a
-    # shared home directory): the CPU's feature flags are part of the extension name.
+    """A short hash of the CPU's feature flags."""
     try:
         text = Path("/proc/cpuinfo").read_text()
         flags = next((line for line in text.splitlines() if line.startswith("flags")), "")
     except OSError:
-        import platform
-
         flags = platform.processor() + platform.machine()
     return hashlib.sha1(flags.encode()).hexdigest()[:8]
 
@@ -77,23 +81,94 @@ def _ninja_on_path() -> None:
             pass
 
 
-def _build() -> ModuleType:
-    from torch.utils import cpp_extension
+BUILDING = "torch_incsfa: compiling the native kernels, once per machine, about 30 s"
+"""The line written to stderr when a build starts."""
 
-    _ninja_on_path()
+
+def _attempts() -> list[tuple[str, list[str]]]:
+    """``(kind, compiler flags)`` of the builds to try, best first."""
     # -fno-math-errno: sqrt may not touch errno, so loops around it still vectorise;
     # -ffp-contract=fast: fused multiply-adds (one rounding instead of two).
     base = ["-O3", "-fopenmp-simd", "-ffp-contract=fast", "-fno-math-errno"]
     # 512-bit vectors where the CPU has them (GCC's default tuning stops at 256): the
     # fused component pass is ~20% faster; elsewhere the option does nothing.
     native = [*base, "-march=native", "-mprefer-vector-width=512"]
-    attempts = [(f"native_{_cpu_tag()}", native), ("portable", base)]
+    # -march=native code must not be reused by a machine with other instructions (a
+    # shared home directory): the CPU's feature flags are part of its key.
+    return [(f"native_{_cpu_tag()}", native), ("portable", base)]
+
+
+def extension_name(kind: str, flags: list[str], source: bytes) -> str:
+    """The cache entry of one build: ``torch_incsfa_stream_<kind>_<hash>``, the hash of
+    the source's bytes, the flags and the torch and Python versions (a library built from
+    anything else never has this name)."""
+    key = hashlib.sha256()
+    for part in (source, "\0".join(flags), torch.__version__, sys.version, platform.machine()):
+        key.update(part if isinstance(part, bytes) else part.encode())
+        key.update(b"\0")
+    return f"torch_incsfa_stream_{kind}_{key.hexdigest()[:16]}"
+
+
+def _cache_root() -> Path:
+    from torch.utils import cpp_extension
+
+    return Path(os.environ.get("TORCH_EXTENSIONS_DIR") or cpp_extension.get_default_build_root())
+
+
+def _built_library(folder: Path, name: str) -> Path | None:
+    """The finished library of entry ``folder``, or ``None`` (none yet, or a build in
+    progress: torch's lock file is there while one runs)."""
+    library = folder / f"{name}.so"
+    return library if library.is_file() and not (folder / "lock").exists() else None
+
+
+def _import_library(name: str, library: Path) -> ModuleType:
+    spec = importlib.util.spec_from_file_location(name, library)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _load_or_build(kind: str, flags: list[str]) -> ModuleType:
+    """The library of one build: loaded from its cache entry, built there first if
+    needed (from a copy of the source in the entry, so that its build file does not
+    depend on where this checkout is)."""
+    source = _SOURCE.read_bytes()
+    name = extension_name(kind, flags, source)
+    folder = _cache_root() / name
+    library = _built_library(folder, name)
+    if library is not None:
+        return _import_library(name, library)
+    from torch.utils import cpp_extension
+
+    _announce_build()
+    folder.mkdir(parents=True, exist_ok=True)
+    copy = folder / _SOURCE.name
+    if not copy.exists():  # its bytes are fixed by the name: written once, never touched
+        tmp = folder / f"{_SOURCE.name}.{os.getpid()}.tmp"
+        tmp.write_bytes(source)
+        tmp.replace(copy)
+    _ninja_on_path()
+    return cpp_extension.load(
+        name=name, sources=[str(copy)], extra_cflags=flags, build_directory=str(folder)
+    )
+
+
+_announced = False
+
+
+def _announce_build() -> None:
+    global _announced
+    if not _announced:
+        _announced = True
+        print(BUILDING, file=sys.stderr, flush=True)
+
+
+def _build() -> ModuleType:
     errors = []
-    for kind, flags in attempts:
+    for kind, flags in _attempts():
         try:
-            return cpp_extension.load(
-                name=f"torch_incsfa_stream_{kind}", sources=[str(_SOURCE)], extra_cflags=flags
-            )
+            return _load_or_build(kind, flags)
         except Exception as exc:  # any build failure means: try the next, then fall back
             errors.append(f"{kind} build: {type(exc).__name__}: {str(exc).strip()[-400:]}")
     raise RuntimeError("; ".join(errors))
@@ -107,7 +182,6 @@ def native_module() -> ModuleType | None:
     with _lock:
         if _module is None and _error is None:
             try:
-                _log.info("torch_incsfa: building the native kernels (once per machine)")
                 _module = _build()
             except Exception as exc:
                 _error = str(exc)
