@@ -28,7 +28,7 @@ import torch
 from .cli import flag_type
 from .figures import moving_average
 from .incsfa_td import PLACES, Config
-from .run_folder import load_checkpoint
+from .run_folder import RunFolderError, load_checkpoint
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -243,8 +243,12 @@ def main(argv: list[str] | None = None) -> int:
         return ensure_run(root, folder, command, seed, not args.no_run)
 
     items = [(n, s) for n in args.methods for s in args.seeds]
-    with ThreadPoolExecutor(args.jobs) as pool:
-        done = list(pool.map(job, items))
+    try:
+        with ThreadPoolExecutor(args.jobs) as pool:
+            done = list(pool.map(job, items))
+    except RunFolderError as exc:
+        print(f"{parser.prog}: error: {exc}", file=sys.stderr)
+        return 2
     runs: dict[str, list[dict]] = {}
     seeds: dict[str, list[int]] = {}
     for (name, seed), result in zip(items, done, strict=True):

@@ -81,6 +81,7 @@ def test_ae_nfq_cli_smoke_writes_every_output(tmp_path: Path, load_place_results
     for name in ("embedding.png", "reward_per_step.png"):
         assert (out / name).stat().st_size > 10_000
     assert any((out / "tensorboard").iterdir())
+    assert sorted(out.iterdir()) == ae_nfq.RUN_FILES.existing(out)  # all of it --overwrite's
 
 
 def test_ae_nfq_finetune_variant_changes_the_encoder(tmp_path: Path) -> None:

@@ -380,9 +380,10 @@ def test_hierarchical_room_layers_use_the_library_defaults() -> None:
         assert (layer.rule, layer.lr, layer.lr_half_life, layer.mca_start) == (
             "cimca", 0.002, 5000.0, 7,
         )  # fmt: skip
-    config, _ = parse_args([*ROOM_1X, "--lr", "0.002"])
-    with pytest.raises(ValueError, match="lr only applies to rule='cimca'"):
-        build_hierarchy(config)
+    # A CIMCA rate without rule cimca is refused when the flags are parsed.
+    with pytest.raises(SystemExit) as exit_:
+        parse_args([*ROOM_1X, "--lr", "0.002"])
+    assert exit_.value.code == 2
 
 
 def test_hierarchical_room_cli_smoke(tmp_path) -> None:
@@ -403,6 +404,9 @@ def test_hierarchical_room_cli_smoke(tmp_path) -> None:
         assert set(r["places"]) == {"inner-room"}
     assert (out / "comparison.png").stat().st_size > 0
     assert "hierarchy" in done.stdout and "flat" in done.stdout
+    from experiments.hierarchical_room import RUN_FILES
+
+    assert sorted(out.iterdir()) == RUN_FILES.existing(out)  # all of it --overwrite's
 
 
 @pytest.mark.parametrize("rule", RULES)

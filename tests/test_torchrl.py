@@ -268,3 +268,4 @@ def test_torchrl_td_smoke(tmp_path: Path) -> None:
         assert len(r["value_head"]["weight"]) == torchrl_td.Config.out_features
     assert (out / "reward_per_step.png").stat().st_size > 0
     assert any((out / "tensorboard").iterdir())
+    assert sorted(out.iterdir()) == torchrl_td.RUN_FILES.existing(out)  # all --overwrite's
