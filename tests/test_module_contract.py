@@ -361,13 +361,23 @@ def test_mismatched_shapes_are_refused(trained, make_layer, small_stream, unchan
     trained(small_stream[N_TRAIN:])  # the refused layer still works
 
 
-@pytest.mark.parametrize("case", ["missing", "nan", "inf", "unexpected", "not_a_tensor"])
+@pytest.mark.parametrize(
+    "case", ["missing", "nan", "inf", "unexpected", "not_a_tensor", "negative", "float_count"]
+)
 def test_bad_checkpoints_are_refused(trained, case, unchanged) -> None:
     checkpoint = {k: v.clone() for k, v in trained.state_dict().items()}
     key = "whitening.vectors" if isinstance(trained, IncSFA) else "vectors"
     if isinstance(trained, ReceptiveFields):  # the last layer: no earlier one may load
         key = f"layers.{len(trained.layers) - 1}.whitening.vectors"
-    if case == "missing":
+    if case in ("negative", "float_count"):
+        key = key.replace("vectors", "counts")
+    if case == "negative":
+        checkpoint[key][-1] = -3
+        pattern = rf"checkpoint buffer '{re.escape(key)}' holds a negative count \(-3\)"
+    elif case == "float_count":
+        checkpoint[key] = checkpoint[key].double()
+        pattern = rf"checkpoint buffer '{re.escape(key)}' has dtype torch.float64, expected"
+    elif case == "missing":
         del checkpoint[key]
         pattern = rf"missing buffer '{re.escape(key)}'"
     elif case in ("nan", "inf"):

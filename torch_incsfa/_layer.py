@@ -148,6 +148,21 @@ class StatefulLayer(nn.Module):
                 )
             if value.is_floating_point() and not bool(torch.isfinite(value).all()):
                 raise RuntimeError(f"{layer}: checkpoint buffer '{key}' holds NaN or inf values")
+            if value.is_floating_point() != buf.is_floating_point() or (
+                (value.dtype == torch.bool) != (buf.dtype == torch.bool)
+            ):
+                # A float copied into a count would be truncated, a count into a float
+                # statistic is not one: the checkpoint is not this layer's.
+                raise RuntimeError(
+                    f"{layer}: checkpoint buffer '{key}' has dtype {value.dtype}, expected "
+                    f"{buf.dtype}-like (layer: {self._hyperparameters()})"
+                )
+            if not value.is_floating_point() and value.dtype != torch.bool and value.numel():
+                if bool((value < 0).any()):
+                    raise RuntimeError(
+                        f"{layer}: checkpoint buffer '{key}' holds a negative count "
+                        f"({int(value.min())}); counts of samples are >= 0"
+                    )
         if strict:
             # nn.Module reports unexpected keys only after copying every other entry.
             expected = self.state_dict(prefix=prefix, keep_vars=True).keys()
