@@ -363,3 +363,40 @@ def test_the_magnitude_limit_leaves_room_below_overflow() -> None:
         layer(x)
         assert all(bool(torch.isfinite(b).all()) for b in layer.buffers() if b.is_floating_point())
     assert magnitude_limit(torch.float64, 900) > 1e70
+
+
+# --- clear messages (issue 12 item 11) ------------------------------------------------
+@pytest.mark.parametrize("factory", [lambda: CCIPCA(IN, 3), lambda: IncSFA(IN, 2, whitening_dim=4)])
+def test_learning_on_the_meta_device_says_what_to_do(factory) -> None:
+    layer = factory().to("meta")
+    x = torch.randn(5, IN, device="meta")
+    with pytest.raises(RuntimeError, match=r"cannot learn on the meta device.*to_empty"):
+        layer(x)
+    assert layer.eval()(x).shape[0] == 5  # the eval map infers shapes on meta
+
+
+def test_torchscript_is_refused_with_what_to_use_instead() -> None:
+    sfa = IncSFA(IN, 2, whitening_dim=4)
+    for module in (sfa, nn.Sequential(CCIPCA(IN, 3), nn.Linear(3, 1))):
+        with pytest.raises(
+            RuntimeError, match=r"torch\.jit\.script is not supported.*torch\.export"
+        ):
+            torch.jit.script(module)
+    # What the message recommends works: the eval map exports and matches.
+    sfa(torch.randn(50, IN))
+    sfa.eval()
+    x = torch.randn(5, IN)
+    exported = torch.export.export(sfa, (x,))
+    torch.testing.assert_close(exported.module()(x), sfa(x))
+
+
+def test_an_empty_backend_variable_means_unset(monkeypatch, small_stream) -> None:
+    from torch_incsfa import _native
+
+    monkeypatch.setenv("TORCH_INCSFA_BACKEND", "")
+    assert _native.select("IncSFA", "auto", torch.device("cpu")) is _native.select(
+        "IncSFA", "native", torch.device("cpu")
+    )
+    monkeypatch.setenv("TORCH_INCSFA_BACKEND", "fast")
+    with pytest.raises(ValueError, match="TORCH_INCSFA_BACKEND must be one of"):
+        IncSFA(IN, 2, whitening_dim=4)(small_stream[:10])

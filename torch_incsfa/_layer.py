@@ -20,6 +20,16 @@ class StatefulLayer(nn.Module):
       naming the buffer and the layer's hyperparameters, and changes nothing.
     """
 
+    def __prepare_scriptable__(self) -> StatefulLayer:
+        # torch.jit.script calls this first: say so plainly instead of a TorchScript
+        # overload error from deep inside the learning code.
+        raise RuntimeError(
+            f"{type(self).__name__}: torch.jit.script is not supported (learning runs "
+            "data-dependent Python and a compiled C++ loop). For deployment, use the "
+            "eval-mode map as it is, or torch.export / torch.compile on the eval-mode "
+            "module (a linear map of the input; the state is in its buffers)"
+        )
+
     def _hyperparameters(self) -> str:
         return self.extra_repr()
 

@@ -208,7 +208,8 @@ def select(layer: str, backend: str, device: torch.device) -> ModuleType | None:
         device: the device of the layer's buffers.
     """
     if backend == "auto":
-        backend = os.environ.get(_ENV, "auto")
+        # Set but empty (``TORCH_INCSFA_BACKEND=``) means unset, as shells use it.
+        backend = os.environ.get(_ENV, "").strip() or "auto"
         if backend not in BACKENDS:
             raise ValueError(f"{_ENV} must be one of {BACKENDS}, got {backend!r}")
     if backend == "torch" or device.type == "meta":

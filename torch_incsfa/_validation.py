@@ -61,6 +61,18 @@ def check_stream_input(
     return x
 
 
+def check_not_meta(layer: str, device: torch.device) -> None:
+    """Refuse to learn on the meta device: it has shapes and no values (the statistics'
+    first data-dependent step would fail with ``.item() cannot be called on meta
+    tensors``). Eval mode still maps meta tensors to meta outputs (shape inference)."""
+    if device.type == "meta":
+        raise RuntimeError(
+            f"{layer}: cannot learn on the meta device (its buffers hold no values); "
+            "materialise the layer first, e.g. layer.to_empty(device='cpu') followed by "
+            "load_state_dict(...), or build it on a real device"
+        )
+
+
 def check_number(
     layer: str,
     name: str,

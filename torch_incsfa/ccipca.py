@@ -9,7 +9,13 @@ from torch import Tensor
 
 from . import _native, distributed
 from ._layer import StatefulLayer
-from ._validation import check_not_vmapped, check_number, check_stream_input, checked_samples
+from ._validation import (
+    check_not_meta,
+    check_not_vmapped,
+    check_number,
+    check_stream_input,
+    checked_samples,
+)
 from .amnesic import Amnesia, amnesic_weights, as_amnesia
 from .subspace import accumulate, carry, early_reframe, frame_change, ritz
 
@@ -398,6 +404,7 @@ class CCIPCA(StatefulLayer):
 
     def _learn(self, x: Tensor, collect: bool = False) -> Tensor | None:
         check_not_vmapped("CCIPCA", x)  # first: under vmap the shape is not the real one
+        check_not_meta("CCIPCA", self._device)
         check_stream_input("CCIPCA", x, self.in_features, self._device)
         samples = checked_samples("CCIPCA", x, self._stats_dtype, self.in_features)
         samples = samples.reshape(-1, self.in_features)

@@ -11,6 +11,7 @@ from . import _native, distributed
 from ._layer import StatefulLayer
 from ._validation import (
     check_is_init,
+    check_not_meta,
     check_not_vmapped,
     check_number,
     check_stream_input,
@@ -447,6 +448,7 @@ class IncSFA(StatefulLayer):
     def _learn(self, x: Tensor, is_init: Tensor | None, collect: bool) -> Tensor | None:
         # Validate everything before the first buffer changes.
         check_not_vmapped("IncSFA", x)  # first: under vmap the shape is not the real one
+        check_not_meta("IncSFA", self._device)
         check_stream_input("IncSFA", x, self.in_features, self._device, streams=True)
         check_streams("IncSFA", x)
         streams = x.shape[0] if x.dim() == 3 else 1

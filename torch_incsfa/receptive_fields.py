@@ -11,7 +11,13 @@ from torch import Tensor, nn
 
 from . import _native
 from ._layer import StatefulLayer
-from ._validation import check_is_init, check_not_vmapped, check_streams, checked_samples
+from ._validation import (
+    check_is_init,
+    check_not_meta,
+    check_not_vmapped,
+    check_streams,
+    checked_samples,
+)
 from .ccipca import CCIPCA
 from .incsfa import IncSFA
 
@@ -259,6 +265,7 @@ class ReceptiveFields(StatefulLayer):
     def _learn(self, x: Tensor, is_init: Tensor | None, collect: bool) -> Tensor | None:
         # Validate everything before the first layer learns.
         check_not_vmapped("ReceptiveFields", x)  # first: under vmap the shape is not the real one
+        check_not_meta("ReceptiveFields", self._device)
         flat, lead = self._split(x)
         self._check_layer_supports(lead)
         starts = self._check_is_init(is_init, lead)
