@@ -280,7 +280,11 @@ BAD_CONSTRUCTORS = [
         ValueError,
         "lr must be a finite number > 0",
     ),
-    (lambda: IncSFA(6, 2, whitening_dim=4, mca_start=-1), ValueError, "mca_start must be >= 0"),
+    (
+        lambda: IncSFA(6, 2, whitening_dim=4, mca_start=-1),
+        ValueError,
+        "mca_start must be an int >= 0, got -1",
+    ),
     (
         lambda: IncSFA(6, 2, whitening_dim=4, rule="cimca", gamma=0.0),
         ValueError,
