@@ -10,6 +10,16 @@ from torch import Tensor, nn
 from ._validation import is_reduced_precision
 
 
+def _all_finite(tensors: list[Tensor]) -> bool:
+    """Whether every element is finite: ``0 * x`` is 0, or NaN for NaN and inf, and one
+    fused norm per list sees it (isfinite().all() per buffer costs ~10x more; a norm of
+    the values themselves could overflow on large finite statistics)."""
+    if not tensors:
+        return True
+    zeros = torch._foreach_mul(tensors, 0.0)
+    return bool(torch.stack(torch._foreach_norm(zeros)).eq(0).all())
+
+
 class StatefulLayer(nn.Module):
     """Base class of layers whose whole state is in (non-trainable) buffers.
 
@@ -19,6 +29,39 @@ class StatefulLayer(nn.Module):
       before copying any of them, so a mismatched checkpoint raises with a message
       naming the buffer and the layer's hyperparameters, and changes nothing.
     """
+
+    # --- the finiteness guard of a learning call ----------------------------------------
+    # Validated inputs keep the statistics finite in the common case (magnitude_limit),
+    # but floating point cannot resolve a sample orders of magnitude above what the layer
+    # has seen (its residuals drown in rounding, and a later step can turn them into NaN).
+    # Such a call, and every long one (where a copy of the state costs under 1 %), runs
+    # on a copy of the state kept aside: if a buffer ends non-finite, the copy is put
+    # back and the call raises. Short calls within the range seen before skip the copy
+    # (it would cost ~40 % of a one-sample update).
+    _GUARD_STEPS = 256
+    _GUARD_RANGE = 10.0
+    _seen_magnitude: float = 0.0  # per process, not state: a loaded layer starts at 0
+
+    def _guarded(self, layer: str, magnitude: float, steps: int, learn: Any) -> Any:
+        if steps < self._GUARD_STEPS and magnitude <= self._GUARD_RANGE * self._seen_magnitude:
+            return learn()
+        saved = [(module, name, buf.clone()) for module in self.modules()
+                 for name, buf in module._buffers.items() if buf is not None]  # fmt: skip
+        result = learn()
+        if not _all_finite([b for b in self.buffers() if b.is_floating_point()]):
+            bad = [name for name, buf in self.named_buffers()
+                   if buf.is_floating_point() and not bool(torch.isfinite(buf).all())]  # fmt: skip
+            for module, name, buf in saved:
+                module._buffers[name] = buf
+            raise ValueError(
+                f"{layer}: this input made the statistics non-finite ({', '.join(bad)}): "
+                f"its largest |x| = {magnitude:.3g} is far beyond what the layer has seen "
+                f"(up to {self._seen_magnitude:.3g}), more than {self._stats_dtype} can "
+                "resolve; no statistics were updated. Clip or rescale outliers, or keep the "
+                "statistics in float64 (dtype=torch.float64)"
+            )
+        self._seen_magnitude = max(self._seen_magnitude, magnitude)
+        return result
 
     def __prepare_scriptable__(self) -> StatefulLayer:
         # torch.jit.script calls this first: say so plainly instead of a TorchScript

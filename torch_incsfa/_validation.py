@@ -130,22 +130,26 @@ def magnitude_limit(dtype: torch.dtype, in_features: int) -> float:
     return torch.finfo(dtype).max ** 0.25 / (2 * math.sqrt(in_features))
 
 
-def checked_samples(layer: str, x: Tensor, dtype: torch.dtype, in_features: int) -> Tensor:
+def checked_samples(
+    layer: str, x: Tensor, dtype: torch.dtype, in_features: int
+) -> tuple[Tensor, float]:
     """``x`` cast to the statistics ``dtype``, after checking the values the statistics
     will see: finite *in that dtype* (1e39 is finite in float64, inf in float32) and
-    within :func:`magnitude_limit`. Reads values: call it only outside ``torch.vmap``.
+    within :func:`magnitude_limit`; and its largest ``|x|``. Reads values: call it only
+    outside ``torch.vmap``.
 
     Raises:
         ValueError: naming the problem; nothing has been updated yet.
     """
     samples = x.to(dtype)
     if samples.numel() == 0:
-        return samples
+        return samples, 0.0
     # One pass in the common case: min and max are NaN if anything is.
     low, high = torch.aminmax(samples)
     limit = magnitude_limit(dtype, in_features)
-    if bool((high <= limit) & (low >= -limit)):
-        return samples
+    largest = torch.maximum(-low, high)
+    if bool(largest <= limit):
+        return samples, float(largest)
     finite = torch.isfinite(x)
     if not bool(finite.all()):
         bad = int((~finite).sum())

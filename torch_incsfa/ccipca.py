@@ -406,10 +406,14 @@ class CCIPCA(StatefulLayer):
         check_not_vmapped("CCIPCA", x)  # first: under vmap the shape is not the real one
         check_not_meta("CCIPCA", self._device)
         check_stream_input("CCIPCA", x, self.in_features, self._device)
-        samples = checked_samples("CCIPCA", x, self._stats_dtype, self.in_features)
+        samples, magnitude = checked_samples("CCIPCA", x, self._stats_dtype, self.in_features)
         samples = samples.reshape(-1, self.in_features)
         if len(samples) == 0:  # (0, I): nothing to learn, and no buffer changes
             return samples.new_zeros(0, self.n_components) if collect else None
+        return self._guarded("CCIPCA", magnitude, len(samples),
+                             lambda: self._learn_checked(samples, collect))  # fmt: skip
+
+    def _learn_checked(self, samples: Tensor, collect: bool) -> Tensor | None:
         every = self.sync_every
         if every is None or not distributed.is_active(self.sync_group):
             return self._learn_samples(samples, collect)

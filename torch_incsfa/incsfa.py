@@ -458,10 +458,15 @@ class IncSFA(StatefulLayer):
             starts = check_is_init(
                 "IncSFA", is_init, steps, self._device, x.shape[0] if x.dim() == 3 else None
             )
-        x = checked_samples("IncSFA", x, self._stats_dtype, self.in_features)
+        x, magnitude = checked_samples("IncSFA", x, self._stats_dtype, self.in_features)
         if x.dim() > 1 and x.shape[-2] == 0:  # T = 0: nothing to learn, no buffer changes
             return x.new_zeros(*x.shape[:-1], self.out_features) if collect else None
+        return self._guarded("IncSFA", magnitude, steps,
+                             lambda: self._learn_checked(x, streams, starts, collect))  # fmt: skip
 
+    def _learn_checked(
+        self, x: Tensor, streams: int, starts: Tensor | None, collect: bool
+    ) -> Tensor | None:
         self._set_streams(streams)
         native = _native.select("IncSFA", self.backend, self._device)
         if native is not None and not self._native_compatible():

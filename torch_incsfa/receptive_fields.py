@@ -273,13 +273,16 @@ class ReceptiveFields(StatefulLayer):
         if flat.numel() == 0:  # T = 0: nothing to learn, and no buffer changes
             return flat.new_zeros(*lead, self.n_fields, self.field_features) if collect else None
         # The fields see subsets of the pixels: the fields' size sets the limit.
-        flat = checked_samples("ReceptiveFields", flat, self._stats_dtype, self.field_dim)
+        flat, magnitude = checked_samples(
+            "ReceptiveFields", flat, self._stats_dtype, self.field_dim
+        )
         fields = self._gather(flat)  # (*lead, F, d)
+        steps = lead[-1] if lead else 1
         if self.share_weights:
-            y = self._learn_shared(fields, lead, starts, collect)
+            learn = lambda: self._learn_shared(fields, lead, starts, collect)  # noqa: E731
         else:
-            y = self._learn_independent(fields, starts, collect)
-        return y
+            learn = lambda: self._learn_independent(fields, starts, collect)  # noqa: E731
+        return self._guarded("ReceptiveFields", magnitude, steps, learn)
 
     def _call(self, layer: nn.Module, x: Tensor, starts: Tensor | None, collect: bool):
         kwargs = {"is_init": starts} if self._temporal and starts is not None else {}

@@ -1414,6 +1414,10 @@ void ccipca_batch_gram(const T* G, const T* PQ, int64_t K, int64_t B, int64_t* c
   }
 }
 
+// The largest |u|^2 / sum_j |v_j| (a sample's energy over the variance the components
+// hold) for which a parallel-stream step takes the Gram form (incsfa_streams_impl).
+constexpr double kGramRange = 1e3;
+
 template <typename T>
 void incsfa_streams_impl(const at::Tensor& x, const at::Tensor& is_init, IncSFAState& s,
                          const at::Tensor& base_lr, const Hyper& h, at::Tensor& out) {
@@ -1496,14 +1500,26 @@ void incsfa_streams_impl(const at::Tensor& x, const at::Tensor& is_init, IncSFAS
       amnesic_weights(T(n), am, &w_old, &w_new);
       for (int64_t i = 0; i < I; ++i) m[i] = m[i] * w_old + w_new * (xbar[i] / T(B));
     }
+    T spread = T(0);  // the largest |u_b|^2 of the step
     for (int64_t b = 0; b < B; ++b) {
       T* __restrict ub = U + b * ld;
-#pragma omp simd
-      for (int64_t i = 0; i < I; ++i) ub[i] -= m[i];
+      T sq = T(0);
+#pragma omp simd reduction(+ : sq)
+      for (int64_t i = 0; i < I; ++i) {
+        ub[i] -= m[i];
+        sq += ub[i] * ub[i];
+      }
+      spread = std::max(spread, sq);
     }
+    // The Gram form gets the residuals' norms as differences of inner products: exact in
+    // exact arithmetic, but a sample orders of magnitude above what the components hold
+    // loses the small residuals to cancellation (NaN norms at a 1e6 spike among unit
+    // samples in float32). Such steps take the explicit per-component path.
+    T captured = T(0);
+    for (int64_t j = 0; j < K; ++j) captured += std::sqrt(std::max(G[j * K + j], T(0)));
     const bool all_started = *std::min_element(cnt, cnt + K) > 0;
     bool outputs_from_gram = false;
-    if (all_started) {
+    if (all_started && spread <= T(kGramRange) * captured) {
       products(U, B, Zc, C, PQ.data());  // (B, K + B): [P | Q]
       ccipca_batch_gram(G.data(), PQ.data(), K, B, cnt, am, M.data(), gwork);
       at::Tensor dst = wrap(Zo, K, I, ld);
