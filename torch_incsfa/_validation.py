@@ -141,7 +141,9 @@ def checked_samples(
     Raises:
         ValueError: naming the problem; nothing has been updated yet.
     """
-    samples = x.to(dtype)
+    # Contiguous first: the loops need it anyway, and a reduction over a strided view
+    # (a time slice of (B, T, I) streams) costs 4x more.
+    samples = x.to(dtype).contiguous()
     if samples.numel() == 0:
         return samples, 0.0
     # One pass in the common case: min and max are NaN if anything is.
