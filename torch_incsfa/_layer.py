@@ -45,14 +45,26 @@ class StatefulLayer(nn.Module):
     def _guarded(self, layer: str, magnitude: float, steps: int, learn: Any) -> Any:
         if steps < self._GUARD_STEPS and magnitude <= self._GUARD_RANGE * self._seen_magnitude:
             return learn()
-        saved = [(module, name, buf.clone()) for module in self.modules()
-                 for name, buf in module._buffers.items() if buf is not None]  # fmt: skip
+        places = [(module, name) for module in self.modules()
+                  for name, buf in module._buffers.items() if buf is not None]  # fmt: skip
+        live = [module._buffers[name] for module, name in places]
+        # One kept copy per layer, refilled in one fused call (allocating it anew each
+        # time cost twice as much); re-made when the buffers' shapes change.
+        copy = self.__dict__.get("_guard_copy")
+        if copy is None or [(c.shape, c.dtype, c.device) for c in copy] != [
+            (b.shape, b.dtype, b.device) for b in live
+        ]:
+            copy = [b.clone() for b in live]
+            self.__dict__["_guard_copy"] = copy
+        else:
+            torch._foreach_copy_(copy, live)
         result = learn()
         if not _all_finite([b for b in self.buffers() if b.is_floating_point()]):
             bad = [name for name, buf in self.named_buffers()
                    if buf.is_floating_point() and not bool(torch.isfinite(buf).all())]  # fmt: skip
-            for module, name, buf in saved:
+            for (module, name), buf in zip(places, copy, strict=True):
                 module._buffers[name] = buf
+            del self.__dict__["_guard_copy"]  # now the live buffers
             raise ValueError(
                 f"{layer}: this input made the statistics non-finite ({', '.join(bad)}): "
                 f"its largest |x| = {magnitude:.3g} is far beyond what the layer has seen "
