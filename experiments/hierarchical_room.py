@@ -346,6 +346,7 @@ def parse_args(argv: list[str] | None = None) -> tuple[HierConfig, argparse.Name
         "value_learner",
         "td_lr",
         "discount",
+        "skip_no_ops",
         "field_size",
         "stride",
         "field_features",
