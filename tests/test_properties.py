@@ -17,13 +17,18 @@ import torch
 from torch import Tensor, nn
 
 hypothesis = pytest.importorskip("hypothesis")
-from hypothesis import HealthCheck, given, settings  # noqa: E402
+from hypothesis import HealthCheck, example, given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 
 from torch_incsfa import CCIPCA, IncSFA, ReceptiveFields  # noqa: E402
 
+# CI runs a fixed set of examples (derandomized): a failure there reproduces.
 settings.register_profile(
-    "ci", max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow]
+    "ci",
+    max_examples=60,
+    deadline=None,
+    derandomize=True,
+    suppress_health_check=[HealthCheck.too_slow],
 )
 settings.register_profile(
     "thorough", max_examples=2000, deadline=None, suppress_health_check=[HealthCheck.too_slow]
@@ -81,6 +86,10 @@ def cases(draw):
 
 
 @given(cases())
+# Found by a CI run: two streams of the independent fields, one spike of 3e38 in float64,
+# where a later field refused after the earlier fields had learned.
+@example(("ReceptiveFields", "native", torch.float64, None, "auto", (2,), 30, torch.float32,
+          0.0, False, 3e38, 200, 1, False))  # fmt: skip
 def test_a_call_succeeds_with_finite_buffers_or_raises_and_changes_nothing(case) -> None:
     kind, backend, stats, amnesia, every, lead, steps, dtype, scale, constant, special, warm, \
         seed, starts = case  # fmt: skip

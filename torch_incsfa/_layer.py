@@ -10,6 +10,10 @@ from torch import Tensor, nn
 from ._validation import is_reduced_precision
 
 
+class NonFiniteStatistics(ValueError):
+    """A learning call would have left a non-finite buffer; the state was put back."""
+
+
 def _all_finite(tensors: list[Tensor]) -> bool:
     """Whether every element is finite: ``0 * x`` is 0, or NaN for NaN and inf, and one
     fused norm per list sees it (isfinite().all() per buffer costs ~10x more; a norm of
@@ -43,7 +47,11 @@ class StatefulLayer(nn.Module):
     _seen_magnitude: float = 0.0  # per process, not state: a loaded layer starts at 0
 
     def _guarded(self, layer: str, magnitude: float, steps: int, learn: Any) -> Any:
-        if steps < self._GUARD_STEPS and magnitude <= self._GUARD_RANGE * self._seen_magnitude:
+        # Against the least any nested layer has seen: a container (ReceptiveFields)
+        # guards whenever one of the layers it calls would, so that it can undo the
+        # steps its layers took before one of them refused.
+        seen = min(m._seen_magnitude for m in self.modules() if isinstance(m, StatefulLayer))
+        if steps < self._GUARD_STEPS and magnitude <= self._GUARD_RANGE * seen:
             return learn()
         places = [(module, name) for module in self.modules()
                   for name, buf in module._buffers.items() if buf is not None]  # fmt: skip
@@ -58,14 +66,22 @@ class StatefulLayer(nn.Module):
             self.__dict__["_guard_copy"] = copy
         else:
             torch._foreach_copy_(copy, live)
-        result = learn()
-        if not _all_finite([b for b in self.buffers() if b.is_floating_point()]):
-            bad = [name for name, buf in self.named_buffers()
-                   if buf.is_floating_point() and not bool(torch.isfinite(buf).all())]  # fmt: skip
+
+        def restore() -> None:
             for (module, name), buf in zip(places, copy, strict=True):
                 module._buffers[name] = buf
             del self.__dict__["_guard_copy"]  # now the live buffers
-            raise ValueError(
+
+        try:
+            result = learn()
+        except NonFiniteStatistics:  # a nested layer undid its own call, not ours
+            restore()
+            raise
+        if not _all_finite([b for b in self.buffers() if b.is_floating_point()]):
+            bad = [name for name, buf in self.named_buffers()
+                   if buf.is_floating_point() and not bool(torch.isfinite(buf).all())]  # fmt: skip
+            restore()
+            raise NonFiniteStatistics(
                 f"{layer}: this input made the statistics non-finite ({', '.join(bad)}): "
                 f"its largest |x| = {magnitude:.3g} is far beyond what the layer has seen "
                 f"(up to {self._seen_magnitude:.3g}), more than {self._stats_dtype} can "
