@@ -47,6 +47,7 @@ from .analysis import pvf_similarity
 from .cli import add_config_flags, build_config, checked, flag_type, given_values, positive_int_list
 from .envs import VisualRoom
 from .envs.visual_room import REWARD_PRESETS
+from .protocol import RoomProtocol
 from .run_folder import RunFiles, RunFolderError, add_out_flags, out_folder
 
 PLACES = tuple(REWARD_PRESETS)
@@ -60,23 +61,11 @@ RUN_FILES = RunFiles(
 
 
 @dataclass
-class Config:
+class Config(RoomProtocol):
     """One AE + NFQ run (defaults: the tuned configuration)."""
 
     places: tuple[str, ...] = PLACES
     """Reward places run after the shared exploration phase."""
-    seed: int = checked(0, ge=0)
-    """Seeds the room, the random actions and the networks' init."""
-    noise: float = checked(0.05, ge=0)
-    """Standard deviation of the Gaussian pixel noise."""
-    explore_steps: int = checked(40_000, ge=1)
-    """Random-walk steps without reward; their images train the auto-encoder."""
-    value_steps: int = checked(3_000, ge=1)
-    """Random-walk steps with the reward whose transitions seed NFQ."""
-    exploit_steps: int = checked(5_000, ge=0)
-    """Greedy steps on Q (NFQ refits on the growing batch)."""
-    burn_in: int = checked(1_000, ge=0, le="exploit_steps")
-    """First exploitation steps left out of ``reward_per_step_exploit``."""
     code_dim: int = checked(2, ge=1)
     """Bottleneck units (2 in Lange & Riedmiller 2010)."""
     hidden: str = checked("256,64", parse=positive_int_list)

@@ -49,6 +49,7 @@ from .envs import VisualRoom
 from .envs.visual_room import REWARD_PRESETS
 from .feature_sources import FEATURE_SOURCES, make_feature_source
 from .figures import FIGURES
+from .protocol import RoomProtocol
 from .run_folder import (
     RunFiles,
     RunFolderError,
@@ -109,7 +110,7 @@ class LayerOverrides:
 
 
 @dataclass
-class Config(LayerOverrides):
+class Config(RoomProtocol, LayerOverrides):
     """One IncSFA-TD run. The defaults are the tuned configuration; ``PAPER`` holds the
     paper's exact values (``--config paper``)."""
 
@@ -118,19 +119,6 @@ class Config(LayerOverrides):
     features: str = checked("incsfa", choices=FEATURE_SOURCES)
     """Feature source of the value basis: incsfa, ccipca (incremental PCA), batch-sfa
     (fixed after exploration) or pvf (oracle: PVF values of the agent's true cell)."""
-    seed: int = checked(0, ge=0)
-    """Seeds the room's noise and teleports, the random actions and IncSFA's init."""
-    noise: float = checked(0.05, ge=0)
-    """Standard deviation of the Gaussian pixel noise."""
-    explore_steps: int = checked(40_000, ge=1)
-    """Random-walk steps learning features without reward."""
-    value_steps: int = checked(3_000, ge=1)
-    """Random-walk steps learning theta after the reward appears."""
-    exploit_steps: int = checked(5_000, ge=0)
-    """Greedy steps (features and theta keep learning)."""
-    burn_in: int = checked(1_000, ge=0, le="exploit_steps")
-    """First exploitation steps left out of ``reward_per_step_exploit`` (theta is still
-    settling there; ``reward_per_step_exploit_all`` averages over every step)."""
     out_features: int = checked(12, ge=1, le="whitening_dim")
     """Slow features J (the value function's basis; the paper leaves J open)."""
     whitening_dim: int = checked(40, ge=1, le="in_features")

@@ -58,6 +58,7 @@ from .analysis import cell_features, pvf_similarity
 from .cli import add_config_flags, build_config, checked, flag_type, given_values
 from .envs import VisualRoom
 from .envs.visual_room import REWARD_PRESETS
+from .protocol import RoomProtocol
 from .run_folder import RunFiles, RunFolderError, add_out_flags, out_folder
 
 PLACES = tuple(REWARD_PRESETS)
@@ -67,24 +68,12 @@ RUN_FILES = RunFiles(PROG, ("results.json", "reward_per_step.png", "tensorboard"
 
 
 @dataclass
-class Config(incsfa_td.LayerOverrides):
+class Config(RoomProtocol, incsfa_td.LayerOverrides):
     """One run. IncSFA has the library's defaults but for J and K, and takes the same
     optional overrides as :mod:`experiments.incsfa_td` (``LayerOverrides``); the value
     learner is this module's own (an SGD step of a linear head on TD(0) targets per
     batch)."""
 
-    seed: int = checked(0, ge=0)
-    """Seeds the rooms, IncSFA's init, the value head, the replay sampling and actions."""
-    noise: float = checked(0.05, ge=0)
-    """Standard deviation of the Gaussian pixel noise."""
-    explore_steps: int = checked(40_000, ge=1)
-    """Random-walk frames learning the features without reward."""
-    value_steps: int = checked(3_000, ge=1)
-    """Random-walk frames per place after the reward appears (value learning only)."""
-    exploit_steps: int = checked(5_000, ge=0)
-    """Epsilon-greedy frames per place (features and value head keep learning)."""
-    burn_in: int = checked(1_000, ge=0, le="exploit_steps")
-    """First exploitation frames left out of the reported reward per step."""
     explore_frames_per_batch: int = checked(1_000, ge=1)
     """Frames per collector batch while exploring (one IncSFA update call each)."""
     frames_per_batch: int = checked(5, ge=1)
