@@ -13,6 +13,7 @@ import signal
 import subprocess
 import sys
 import textwrap
+import zipfile
 from pathlib import Path
 
 import pytest
@@ -84,11 +85,14 @@ def _malicious_checkpoint(folder: Path, marker: Path) -> Path:
 
 
 def test_the_payload_runs_when_loaded_unsafely(tmp_path: Path) -> None:
-    """The malicious file of the next tests does run code when loaded with pickle's
-    defaults: the refusal below is what stops it."""
+    """The malicious file of the next tests does run code when its pickle is read with
+    pickle's defaults (what torch.load with weights_only off would do; the repository
+    never calls that): the refusal below is what stops it."""
     marker = tmp_path / "ran"
     path = _malicious_checkpoint(tmp_path / "run", marker)
-    torch.load(path, weights_only=False)
+    with zipfile.ZipFile(path) as archive:  # torch.save's format: a zip around data.pkl
+        (name,) = [n for n in archive.namelist() if n.endswith("/data.pkl")]
+        pickle.loads(archive.read(name))  # no tensors in it: no persistent ids needed
     assert marker.exists()
 
 
