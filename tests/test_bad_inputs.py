@@ -421,3 +421,17 @@ def test_a_call_that_would_leave_a_non_finite_buffer_is_undone(unchanged) -> Non
         fields(spike)
     fields(torch.randn(30, IN, generator=g, dtype=torch.float64))  # and it goes on learning
     assert all(bool(torch.isfinite(b).all()) for b in fields.buffers() if b.is_floating_point())
+
+
+def test_short_calls_within_the_range_seen_keep_no_copy(make_layer, small_stream) -> None:
+    # The guard's copy costs ~40 % of a one-sample update: after a guarded call, short
+    # calls within 10x of what was seen skip it, for nested layers too (IncSFA's own
+    # CCIPCA layers learn through IncSFA and once kept the reference at 0).
+    layer = make_layer()
+    layer(small_stream[:300])  # >= 256 steps: guarded
+    assert "_guard_copy" in layer.__dict__
+    del layer.__dict__["_guard_copy"]
+    layer(small_stream[300:310])
+    assert "_guard_copy" not in layer.__dict__
+    layer(small_stream[310:311] * 1e3)  # beyond 10x: guarded again
+    assert "_guard_copy" in layer.__dict__

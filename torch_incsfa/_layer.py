@@ -88,7 +88,12 @@ class StatefulLayer(nn.Module):
                 "resolve; no statistics were updated. Clip or rescale outliers, or keep the "
                 "statistics in float64 (dtype=torch.float64)"
             )
-        self._seen_magnitude = max(self._seen_magnitude, magnitude)
+        # Every nested layer has now seen it too (a container's layers see parts of it):
+        # without this, IncSFA's own CCIPCA layers, which learn through IncSFA and never
+        # through a call of their own, would keep the minimum at 0 and guard every call.
+        for module in self.modules():
+            if isinstance(module, StatefulLayer):
+                module._seen_magnitude = max(module._seen_magnitude, magnitude)
         return result
 
     def __prepare_scriptable__(self) -> StatefulLayer:
