@@ -46,7 +46,7 @@ class StatefulLayer(nn.Module):
     _GUARD_RANGE = 10.0
     _seen_magnitude: float = 0.0  # per process, not state: a loaded layer starts at 0
 
-    def _guarded(self, layer: str, magnitude: float, steps: int, learn: Any) -> Any:
+    def _guarded(self, magnitude: float, steps: int, learn: Any) -> Any:
         # Against the least any nested layer has seen: a container (ReceptiveFields)
         # guards whenever one of the layers it calls would, so that it can undo the
         # steps its layers took before one of them refused.
@@ -82,7 +82,8 @@ class StatefulLayer(nn.Module):
                    if buf.is_floating_point() and not bool(torch.isfinite(buf).all())]  # fmt: skip
             restore()
             raise NonFiniteStatistics(
-                f"{layer}: this input made the statistics non-finite ({', '.join(bad)}): "
+                f"{type(self).__name__}: this input made the statistics non-finite "
+                f"({', '.join(bad)}): "
                 f"its largest |x| = {magnitude:.3g} is far beyond what the layer has seen "
                 f"(up to {self._seen_magnitude:.3g}), more than {self._stats_dtype} can "
                 "resolve; no statistics were updated. Clip or rescale outliers, or keep the "

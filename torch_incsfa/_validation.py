@@ -216,10 +216,5 @@ def check_is_init(
     return is_init.to(device)
 
 
-def statistics_dtype(x: Tensor, stats_dtype: torch.dtype) -> Tensor:
-    """Cast an input to the layer's statistics dtype (half/bfloat16 inputs are upcast)."""
-    return x.to(stats_dtype)
-
-
 def is_reduced_precision(dtype: torch.dtype) -> bool:
     return dtype in _REDUCED_PRECISION

@@ -410,7 +410,7 @@ class CCIPCA(StatefulLayer):
         samples = samples.reshape(-1, self.in_features)
         if len(samples) == 0:  # (0, I): nothing to learn, and no buffer changes
             return samples.new_zeros(0, self.n_components) if collect else None
-        return self._guarded("CCIPCA", magnitude, len(samples),
+        return self._guarded(magnitude, len(samples),
                              lambda: self._learn_checked(samples, collect))  # fmt: skip
 
     def _learn_checked(self, samples: Tensor, collect: bool) -> Tensor | None:

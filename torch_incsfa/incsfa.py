@@ -461,7 +461,7 @@ class IncSFA(StatefulLayer):
         x, magnitude = checked_samples("IncSFA", x, self._stats_dtype, self.in_features)
         if x.dim() > 1 and x.shape[-2] == 0:  # T = 0: nothing to learn, no buffer changes
             return x.new_zeros(*x.shape[:-1], self.out_features) if collect else None
-        return self._guarded("IncSFA", magnitude, steps,
+        return self._guarded(magnitude, steps,
                              lambda: self._learn_checked(x, streams, starts, collect))  # fmt: skip
 
     def _learn_checked(
@@ -471,15 +471,15 @@ class IncSFA(StatefulLayer):
         native = _native.select("IncSFA", self.backend, self._device)
         if native is not None and not self._native_compatible():
             native = None
-        dtype = self._stats_dtype
+        # x is in the statistics dtype already (checked_samples).
         if streams == 1:
-            samples = x.reshape(-1, self.in_features).to(dtype)
+            samples = x.reshape(-1, self.in_features)
             starts = None if starts is None else starts.reshape(-1)
             y = self._learn_synced(native, samples, starts, collect)
             if y is not None and x.dim() == 3:
                 y = y.unsqueeze(0)  # (T, J) -> (1, T, J)
             return y
-        return self._learn_synced(native, x.to(dtype), starts, collect)
+        return self._learn_synced(native, x, starts, collect)
 
     def _learn_synced(
         self, native: Any, samples: Tensor, starts: Tensor | None, collect: bool

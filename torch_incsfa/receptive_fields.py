@@ -282,7 +282,7 @@ class ReceptiveFields(StatefulLayer):
             learn = lambda: self._learn_shared(fields, lead, starts, collect)  # noqa: E731
         else:
             learn = lambda: self._learn_independent(fields, starts, collect)  # noqa: E731
-        return self._guarded("ReceptiveFields", magnitude, steps, learn)
+        return self._guarded(magnitude, steps, learn)
 
     def _call(self, layer: nn.Module, x: Tensor, starts: Tensor | None, collect: bool):
         kwargs = {"is_init": starts} if self._temporal and starts is not None else {}
