@@ -499,17 +499,17 @@ def _why(rows: list[dict], diagnostics: dict) -> list[str]:
     lines = [
         "Batch SFA on the same transitions is what linear SFA can get from the data; "
         "IncSFA's eigen rule is batch SFA on its running statistics inside the "
-        "whitening's frame, which it assumes orthonormal. Per layout: the two minimum "
-        "cosines, the frame's condition at the end of the run (largest entry of "
-        "F F^T - I, worst seed) and, on one-hot input, the relative error of the frame "
-        "covariance the layer holds against the exact one from the visit counts (worst "
-        "seed; 0 is exact):",
+        "whitening's frame, which it assumes orthonormal. Two properties of the layouts "
+        "bound every method's score on ALLO's metric: the smallest relative gap between "
+        "two of the 11 eigenvalues that the metric keeps apart (eigenvectors closer than "
+        "the sample can resolve are mixed by any estimate), and whether the 11th "
+        "eigenvalue is repeated beyond the 11th (the metric then scores one vector of an "
+        "eigenspace it only partly sees).",
         "",
-        "Two properties of the layouts bound every method's score on ALLO's metric: the "
-        "smallest relative gap between two of the 11 eigenvalues that the metric keeps apart (two "
-        "eigenvectors closer than the sample can resolve are mixed by any estimate), and "
-        "whether the 11th eigenvalue is repeated beyond the 11th (the metric then scores "
-        "one vector of an eigenspace it only partly sees).",
+        "Per layout: the two minimum cosines, the frame's condition at the end of the run "
+        "(largest entry of F F^T - I, worst seed), on one-hot input the relative error of "
+        "the frame covariance the layer holds against the exact one from the visit counts "
+        "(worst seed; 0 is exact), and the two spectral limits:",
         "",
         "| layout | obs | IncSFA min | batch SFA min | frame F F^T - I | frame covariance error "
         "| smallest relative gap | eigenspace cut at d |",
@@ -524,6 +524,27 @@ def _why(rows: list[dict], diagnostics: dict) -> list[str]:
             f"{_sci(r['frame_orthonormality_error'])} | {_sci(r['frame_covariance_error'])} | "
             f"{_sci(gap)} | {'yes' if cut else 'no'} |"
         )
+    pairs = [
+        (r, batch[(r["layout"], r["obs"])]) for r in incsfa if (r["layout"], r["obs"]) in batch
+    ]
+    close = [r for r, b in pairs if r["cosine_min"] >= b["cosine_min"] - 0.01]
+    behind = [(r, b) for r, b in pairs if r["cosine_min"] < b["cosine_min"] - 0.01]
+    if pairs:
+        lines += [
+            "",
+            f"IncSFA is within 0.01 of batch SFA (minimum over the seeds) on {len(close)} of "
+            f"{len(pairs)} pairs"
+            + (
+                "."
+                if not behind
+                else "; behind it on "
+                + ", ".join(
+                    f"{r['layout']} {r['obs']} ({r['cosine_min']:.3f} vs {b['cosine_min']:.3f})"
+                    for r, b in behind
+                )
+                + "."
+            ),
+        ]
     errors = [
         r["frame_covariance_error"] for r in incsfa if r["frame_covariance_error"] is not None
     ]
