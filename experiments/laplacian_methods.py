@@ -20,14 +20,13 @@ Laplacian (the constant first), plus an ``info`` dict of what the method wants r
 
 :data:`METHODS` maps a name to a :class:`Method` (the function and the observations it
 runs on, with the reason for those it skips). ``incsfa``, ``batch-sfa`` and
-``empirical`` are defined here; ``allo`` is registered by :func:`method` from the module
-``experiments.laplacian_allo`` when that module exists, and asking for it otherwise
-raises :class:`MethodUnavailable` naming what is missing.
+``empirical`` are defined here; ``allo`` is registered by :func:`method` from
+:mod:`experiments.allo` on first use (that module defines ALLO without the benchmark, and
+its ``METHOD`` adapts it to this protocol).
 """
 
 from __future__ import annotations
 
-import importlib
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
@@ -47,7 +46,6 @@ __all__ = [
     "Budget",
     "Method",
     "MethodResult",
-    "MethodUnavailable",
     "StreamData",
     "method",
     "stream_data",
@@ -163,10 +161,6 @@ class Method:
         if obs in self.skips:
             return self.skips[obs]
         return None if self.skip_layout is None else self.skip_layout(layout, obs)
-
-
-class MethodUnavailable(RuntimeError):
-    """A method that is named but cannot be run here (its module is missing)."""
 
 
 def whitening_dim(layout: Layout, obs: str) -> int:
@@ -341,28 +335,18 @@ METHODS: dict[str, Method] = {
 }
 """The registry: name -> :class:`Method`. ``allo`` joins it through :func:`method`."""
 
-ALLO_MODULE = "experiments.laplacian_allo"
-"""The module that provides ALLO: it must define ``METHOD``, a :class:`Method`."""
-
 
 def method(name: str) -> Method:
-    """The method ``name``; ``allo`` is imported from :data:`ALLO_MODULE` on first use.
+    """The method ``name``; ``allo`` is imported from :mod:`experiments.allo` on first use
+    (importing it here would make the two modules import each other).
 
     Raises:
-        MethodUnavailable: ``allo`` without its module (the message says so).
         ValueError: an unknown name.
     """
     if name == "allo" and name not in METHODS:
-        try:
-            module = importlib.import_module(ALLO_MODULE)
-        except ModuleNotFoundError as exc:
-            if exc.name != ALLO_MODULE:
-                raise
-            raise MethodUnavailable(
-                f"method 'allo' is not available: the module {ALLO_MODULE} (the PyTorch "
-                "ALLO, issue 15) is not in this checkout; run the other methods or merge it"
-            ) from None
-        METHODS["allo"] = module.METHOD
+        from .allo import METHOD
+
+        METHODS["allo"] = METHOD
     if name not in METHODS:
         raise ValueError(f"unknown method {name!r}; known: {', '.join([*METHODS, 'allo'])}")
     return METHODS[name]

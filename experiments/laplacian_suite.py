@@ -45,7 +45,6 @@ from .laplacian_methods import (
     METHODS,
     Budget,
     Method,
-    MethodUnavailable,
     StreamData,
     method,
     run_batch_sfa,
@@ -205,6 +204,95 @@ def diagnose_frames(layout_name: str, steps: int = 2_000) -> dict:
     return out
 
 
+def diagnose_coverage(layout_name: str, seed: int, budget: Budget, every: int = 20_000) -> dict:
+    r"""What the whitening's frame holds while a one-hot walk covers a layout: IncSFA as
+    :func:`~experiments.laplacian_methods.run_incsfa` runs it (library defaults,
+    ``whitening_dim = n - 1``), on the stream of ``seed``.
+
+    At the first frame (CCIPCA's first re-orthonormalisation, as soon as its ``n - 1``
+    components have started): the sample, the cells visited by then, and how much of the
+    constant direction :math:`\hat 1 = 1 / \sqrt n` the frame holds, :math:`\lVert F
+    \hat 1 \rVert` (the centred one-hot code has no variance along it: a frame that
+    holds it has a row fewer for the data). Then every ``every`` samples: the same, the
+    share of the exact covariance of the stream so far outside the frame (:math:`1 -
+    \mathrm{tr}(F \Sigma F^\top) / \mathrm{tr}\,\Sigma`), the relative errors of the
+    frame covariance and of the derivative covariance the layer holds against the exact
+    ones from the counts, and ALLO's metric."""
+    from torch_incsfa import IncSFA
+
+    from .laplacian_methods import N_SLOW, _cell_slow_features, whitening_dim
+    from .laplacian_metrics import with_constant
+
+    layout = load_layout(layout_name)
+    n = layout.n_cells
+    truth = ground_truth(layout)
+    data = stream_data(layout, seed, budget)
+    x = data.observations("onehot")
+    constant = torch.full((n,), n**-0.5, dtype=torch.float64)
+    torch.manual_seed(seed)
+    sfa = IncSFA(n, N_SLOW, whitening_dim=whitening_dim(layout, "onehot"))
+    total, dim = data.cells.numel(), sfa.whitening_dim
+
+    def framed() -> bool:
+        return bool(sfa.whitening.frame[0].abs().sum() > 0)
+
+    t = 0  # one sample at a time until every component has started (a frame may follow)
+    while t < total and not framed() and not bool(sfa.whitening.counts.min() > 0):
+        sfa.update(x[t : t + 1], data.is_init[t : t + 1])
+        t += 1
+    while t < total and not framed():  # then the frame is tried every K samples
+        step = min(dim - t % dim, total - t)
+        sfa.update(x[t : t + step], data.is_init[t : t + step])
+        t += step
+    frame = sfa.whitening.frame.double()
+    out: dict[str, Any] = {
+        "layout": layout_name,
+        "seed": seed,
+        "cells": n,
+        "first_frame_at": t if framed() else None,
+        "visited_at_first_frame": int(data.cells[:t].unique().numel()),
+        "constant_in_first_frame": round(float((frame @ constant).norm()), 4),
+        "checkpoints": [],
+    }
+    for end in range(every, total + 1, every):
+        if end < t:
+            continue
+        sfa.update(x[t:end], data.is_init[t:end])
+        t = end
+        cells, starts = data.cells[:end], data.is_init[:end]
+        p = torch.bincount(cells, minlength=n).double() / end
+        covariance = torch.diag(p) - torch.outer(p, p)
+        keep = ~starts[1:]
+        source, target = cells[:-1][keep], cells[1:][keep]
+        # sum over the moves a -> b of (e_b - e_a)(e_b - e_a)^T, from the move counts
+        moves = torch.zeros(n * n, dtype=torch.float64)
+        moves.index_add_(0, source * n + target, torch.ones(source.numel(), dtype=torch.float64))
+        moves = moves.reshape(n, n)
+        moves = moves - torch.diag(torch.diagonal(moves))  # a stay has no difference
+        derivative = torch.diag(moves.sum(0) + moves.sum(1)) - moves - moves.T
+        derivative = derivative / source.numel()
+        frame = sfa.whitening.frame.double()
+        held = frame @ covariance @ frame.T  # (K, K)
+        held_derivative = frame @ derivative @ frame.T
+        features = _cell_slow_features(sfa.weight, sfa.mean, torch.eye(n))
+        error = sfa.whitening.frame_covariance.double() - held
+        derivative_error = sfa.derivative_covariance.double() - held_derivative
+        out["checkpoints"].append(
+            {
+                "samples": end,
+                "visited": int(cells.unique().numel()),
+                "constant_in_frame": round(float((frame @ constant).norm()), 4),
+                "outside_frame": float(1 - torch.trace(held) / torch.trace(covariance)),
+                "frame_covariance_error": float(error.norm() / held.norm()),
+                "derivative_covariance_error": float(
+                    derivative_error.norm() / held_derivative.norm()
+                ),
+                "cosine": round(allo_cosine_similarity(with_constant(features), truth)[0], 4),
+            }
+        )
+    return out
+
+
 def diagnose_backends(layout_name: str, budget: Budget) -> dict:
     """IncSFA on the same one-hot stream (seed 0) with the native and the per-sample
     PyTorch backends (the same updates, the library says)."""
@@ -248,6 +336,10 @@ def diagnostics_plan(budget: Budget) -> dict[str, Any]:
         "frames_GridRoom-4": lambda: diagnose_frames("GridRoom-4"),
         "frames_GridMaze-19": lambda: diagnose_frames("GridMaze-19"),
         "backends_GridMaze-7": lambda: diagnose_backends("GridMaze-7", budget),
+        # The best and the worst seed of IncSFA on one-hot GridRoom-32, and GridRoom-4.
+        "coverage_GridRoom-4_seed0": lambda: diagnose_coverage("GridRoom-4", 0, budget),
+        "coverage_GridRoom-32_seed1": lambda: diagnose_coverage("GridRoom-32", 1, budget),
+        "coverage_GridRoom-32_seed2": lambda: diagnose_coverage("GridRoom-32", 2, budget),
         "pixel_noise_GridRoom-4": lambda: diagnose_pixel_noise("GridRoom-4", budget, noises),
         "pixel_noise_GridMaze-19": lambda: diagnose_pixel_noise("GridMaze-19", budget, noises),
         "pixel_noise_GridMaze-32": lambda: diagnose_pixel_noise("GridMaze-32", budget, noises),
@@ -369,20 +461,24 @@ def report(
     skipped: list[dict],
     diagnostics: dict,
     config: dict,
-    command: str,
     figure: tuple[Path, list[str]] | None,
 ) -> str:
     """The markdown page."""
     budget = config["budget"]
+    # The first command makes the folder; the others add their cells to it.
+    commands = [r["command"] for r in config["runs"][:1]]
+    commands += [r["command"].replace(" --out ", " --resume ") for r in config["runs"][1:]]
     lines = [
         "# Laplacian representations on the grid benchmark: IncSFA, batch SFA, ALLO",
         "",
-        "Produced by (from the repository root, after `source .ci/env.sh`; resumable):",
+        "Produced by (from the repository root, after `source .ci/env.sh`; resumable; "
+        "the commands after the first add cells to its folder with `--resume`):",
         "",
-        f"    {command}",
+        *[f"    {c}" for c in commands],
         "",
-        "Every number here comes from that command (per-cell results in the run folder's "
-        "`cells/`, the summary in its `results.json`). Layouts: those of Gomez, Bowling & "
+        "Every number here comes from these commands (per-cell results in the run folder's "
+        "`cells/`, the summary in its `results.json`); `seeds` counts the seeds of a row. "
+        "Layouts: those of Gomez, Bowling & "
         "Machado's ALLO code (`experiments/envs/layouts/`, credited there). Each seed draws "
         f"one uniform-random-policy stream of {budget['n_steps']:,} observations in episodes "
         f"of {budget['episode_length']} moves from a uniformly drawn cell (ALLO's protocol), "
@@ -401,15 +497,16 @@ def report(
         "",
         "## Results",
         "",
-        "| layout | cells | method | obs | mean cosine | min over seeds | cc min | wall s | "
-        "us / update | transitions | ALLO published |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+        "| layout | cells | method | obs | seeds | mean cosine | min over seeds | cc min | "
+        "wall s | us / update | transitions | ALLO published |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for r in rows:
         published = PUBLISHED_ALLO.get(r["layout"])
         lines.append(
             f"| {r['layout']} | {r['cells']} | {r['method']} | {r['obs']} | "
-            f"{r['cosine_mean']:.4f} | {r['cosine_min']:.4f} | {r['cc_min']:.3f} | "
+            f"{len(r['seeds'])} | {r['cosine_mean']:.4f} | {r['cosine_min']:.4f} | "
+            f"{r['cc_min']:.3f} | "
             f"{r['wall_seconds']:.1f} | {_fmt(r['us_per_update'], 1)} | {r['transitions']:,} | "
             f"{'-' if published is None else published} |"
         )
@@ -420,7 +517,7 @@ def report(
         layouts = [t["layout"] for t in skipped if (t["method"], t["obs"], t["reason"]) == key]
         if key not in seen:
             seen.add(key)
-            where = "every layout" if len(layouts) == len(config["layouts"]) else ", ".join(layouts)
+            where = "every layout" if len(layouts) == len(ORDER) else ", ".join(layouts)
             lines.append(f"- {s['method']} on {s['obs']} ({where}): {s['reason']}")
     lines += ["", "## Targets", ""]
     lines += _targets(rows)
@@ -573,6 +670,9 @@ def _why(rows: list[dict], diagnostics: dict) -> list[str]:
                 f"{_sci(n['max_error'])} / {_sci(n['final_error'])} | "
                 f"{_sci(t['max_error'])} / {_sci(t['final_error'])} |"
             )
+    coverage = {k: v for k, v in diagnostics.items() if k.startswith("coverage_")}
+    if coverage:
+        lines += ["", *_coverage_lines(coverage)]
     backends = {k: v for k, v in diagnostics.items() if k.startswith("backends_")}
     for v in backends.values():
         n, t = v["native"], v["torch"]
@@ -604,6 +704,61 @@ def _why(rows: list[dict], diagnostics: dict) -> list[str]:
             lines.append(
                 f"| {v['layout']} | " + " | ".join(f"{c:.4f}" for c in v["noise"].values()) + " |"
             )
+    return lines
+
+
+def _coverage_lines(coverage: dict[str, dict]) -> list[str]:
+    """The measured cause of IncSFA's gap on the large one-hot layouts
+    (:func:`diagnose_coverage`)."""
+    lines = [
+        "**The cause on the large one-hot layouts: the whitening's first frame is set before "
+        "the walk has covered the layout, and the statistics lose what the frame misses.** "
+        "CCIPCA starts its K = cells - 1 components within the first K or so samples, from "
+        "residuals that the non-orthogonality of its estimates leaves even when the walk has "
+        "visited a fraction of the cells: most are copies inside the span of the others. The "
+        "first re-orthonormalisation (the first frame of the subspace statistics) completes "
+        "such rows with directions that are not in the data (QR's completion), among them "
+        "the constant direction 1/sqrt(n), along which the centred one-hot code has no "
+        "variance, so the frame has rows fewer for the data; every sample's part along the "
+        "data directions missing from the frame is lost to the statistics. The frame sheds "
+        "the invented directions only as fast as CCIPCA's averages forget (about 1/n), so "
+        "the statistics held are biased by the early samples, and the bias decays as "
+        "they are outweighed. Measured (`diagnose_coverage`: IncSFA as in the table, the "
+        "layer's statistics against the exact ones of the same samples from the visit "
+        "and move counts; |F 1| is how much of the constant direction the frame holds):",
+        "",
+        "| layout | seed | first frame at sample | cells visited then | |F 1| at the first frame "
+        "| samples | |F 1| | covariance error | derivative covariance error | cosine |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for v in coverage.values():
+        first = (
+            f"| {v['layout']} | {v['seed']} | {v['first_frame_at']} | "
+            f"{v['visited_at_first_frame']} of {v['cells']} | {v['constant_in_first_frame']:.4f} "
+        )
+        for i, c in enumerate(v["checkpoints"]):
+            if c["samples"] not in (20_000, 60_000, 100_000, 200_000):
+                continue
+            lead = first if i == 0 else "| | | | | "
+            lines.append(
+                f"{lead}| {c['samples']:,} | {c['constant_in_frame']:.4f} | "
+                f"{c['frame_covariance_error']:.4f} | {c['derivative_covariance_error']:.4f} | "
+                f"{c['cosine']:.4f} |"
+            )
+    lines += [
+        "",
+        "The errors fall roughly as 1/n and the cosine rises with them: IncSFA converges on "
+        "these layouts, but from a biased start, and at 200,000 samples a 1% error in the "
+        "statistics still mixes eigenvectors whose eigenvalues are 1e-4 apart. What would "
+        "fix it: a frame that holds only directions the data has shown, with the "
+        "statistics of a direction that enters late normalised by its own sample count "
+        "(not by the stream's), so that nothing the frame missed biases the average. Two "
+        "simpler fixes were tried and do not work (the closing note of issue 15): dropping "
+        "the dependent rows at each re-orthonormalisation (float32 rounding at the start "
+        "threshold still lets an invented direction through; GridRoom-32 seed 2 0.81), and "
+        "deferring the first frame until CCIPCA's rows are independent (on GridRoom-32 they "
+        "never are within 200,000 samples).",
+    ]
     return lines
 
 
@@ -707,24 +862,49 @@ def parse_args(argv: list[str]) -> tuple[argparse.Namespace, argparse.ArgumentPa
     return parser.parse_args(argv), parser
 
 
-def canonical_command(config: dict, out: Path) -> str:
-    """The command that makes this run folder's cells from scratch (protocol flags only
-    where they differ from the defaults)."""
+def canonical_command(run: dict, budget: Budget, out: Path) -> str:
+    """The command that makes one invocation's cells (protocol flags only where they
+    differ from the defaults)."""
     parts = [
         COMMAND,
         "--layouts",
-        ",".join(config["layouts"]),
+        ",".join(run["layouts"]),
         "--methods",
-        ",".join(config["methods"]),
+        ",".join(run["methods"]),
         "--obs",
-        ",".join(config["obs"]),
+        ",".join(run["obs"]),
         "--seeds",
-        *map(str, config["seeds"]),
+        *map(str, run["seeds"]),
     ]
     for f in dataclasses.fields(Budget):
-        if config["budget"][f.name] != f.default:
-            parts += [flag_name(f.name), str(config["budget"][f.name])]
+        if getattr(budget, f.name) != f.default:
+            parts += [flag_name(f.name), str(getattr(budget, f.name))]
     return " ".join([*parts, "--out", str(out)])
+
+
+def _plan_args(run: dict) -> tuple[list[str], list[Method], list[str], list[int]]:
+    return run["layouts"], [method(n) for n in run["methods"]], run["obs"], run["seeds"]
+
+
+def merge_skipped(groups: list[list[dict]]) -> list[dict]:
+    """The skipped (layout, method, obs) of several plans, each once, in order."""
+    seen, merged = set(), []
+    for group in groups:
+        for s in group:
+            key = (s["layout"], s["method"], s["obs"])
+            if key not in seen:
+                seen.add(key)
+                merged.append(s)
+    return merged
+
+
+def stored_cells(out: Path) -> list[dict]:
+    """Every cell result in ``out/cells``, in the table's order (layout, method, obs,
+    seed)."""
+    results = [json.loads(p.read_text()) for p in (out / "cells").glob("*.json")]
+    return sorted(
+        results, key=lambda r: (ORDER.index(r["layout"]), r["method"], r["obs"], r["seed"])
+    )
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -736,10 +916,7 @@ def main(argv: list[str] | None = None) -> int:
         names = parse_list(args.methods, (*METHODS, "allo"), "method")
     except ValueError as exc:
         parser.error(str(exc))
-    try:
-        methods = [method(name) for name in names]
-    except MethodUnavailable as exc:
-        parser.error(str(exc))
+    methods = [method(name) for name in names]
     out = out_folder(parser, args)
     given = given_values(args, Budget)
     if args.resume is not None:
@@ -764,20 +941,21 @@ def main(argv: list[str] | None = None) -> int:
             parser.error(str(exc))
         budget = build_config(parser, Budget, given)
     torch.set_num_threads(args.threads)
-    cells, skipped = plan(layouts, methods, observations, args.seeds)
+    cells, _ = plan(layouts, methods, observations, args.seeds)
+    this_run = {"layouts": layouts, "methods": names, "obs": observations, "seeds": args.seeds}
+    this_run["command"] = canonical_command(this_run, budget, out)
+    previous = saved.get("runs", []) if args.resume is not None else []
     config = {
         "budget": dataclasses.asdict(budget),
-        "layouts": layouts,
-        "methods": names,
-        "obs": observations,
-        "seeds": args.seeds,
         "threads": args.threads,
+        "runs": [*[r for r in previous if r["command"] != this_run["command"]], this_run],
     }
     out.mkdir(parents=True, exist_ok=True)
-    _write_json(out / "config.json", config)  # on --resume: the same protocol, the new cells
-    results = execute(
-        cells, budget, out, progress=not args.no_progress, tensorboard=not args.no_tensorboard
-    )
+    _write_json(out / "config.json", config)
+    execute(cells, budget, out, progress=not args.no_progress, tensorboard=not args.no_tensorboard)
+    # The report covers every cell of the folder, made by any of its commands.
+    results = stored_cells(out)
+    skipped = merge_skipped([plan(*_plan_args(r))[1] for r in config["runs"]])
     diagnostics = {} if args.no_diagnostics else run_diagnostics(budget, out, not args.no_progress)
     rows = summarize(results)
     summary = {
@@ -789,9 +967,8 @@ def main(argv: list[str] | None = None) -> int:
     }
     _write_json(out / "results.json", summary)
     figure = plot(results, args.doc.parent / "figures" / "laplacian_eigenvectors.png")
-    command = canonical_command(config, out)
     args.doc.parent.mkdir(parents=True, exist_ok=True)
-    args.doc.write_text(report(rows, skipped, diagnostics, config, command, figure))
+    args.doc.write_text(report(rows, skipped, diagnostics, config, figure))
     print(f"wrote {out / 'results.json'} and {args.doc}")
     return 0
 

@@ -11,7 +11,6 @@ import torch
 from experiments.envs.gridworld import Layout, load_layout
 from experiments.laplacian_methods import (
     Budget,
-    MethodUnavailable,
     empirical_transitions,
     method,
     sfa_from_moments,
@@ -200,13 +199,11 @@ def test_empirical_transitions_converge_to_the_model() -> None:
     assert float(vectors[:, 0].std() / vectors[:, 0].mean().abs()) < 1e-10  # the constant
 
 
-def test_allo_without_its_module_is_a_clear_error() -> None:
-    import importlib.util
-
-    if importlib.util.find_spec("experiments.laplacian_allo") is not None:
-        pytest.skip("the ALLO module is present")
-    with pytest.raises(MethodUnavailable, match=r"experiments\.laplacian_allo"):
-        method("allo")
+def test_the_registry_names_its_methods_and_their_limits() -> None:
+    allo = method("allo")
+    assert allo.name == "allo" and allo.skip_reason(load_layout("GridMaze-7"), "xy") is None
+    assert "paper's observations" in allo.skip_reason(load_layout("GridMaze-7"), "onehot")
+    assert "at most 200 cells" in allo.skip_reason(load_layout("GridRoom-32"), "pixels")
     with pytest.raises(ValueError, match="unknown method"):
         method("lem")
     reason = method("incsfa").skip_reason(load_layout("GridMaze-7"), "xy")

@@ -1,0 +1,44 @@
+"""The benchmark command: cells resumable, commands that add cells to a folder, the report."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from experiments import laplacian_suite
+
+QUIET = ["--no-diagnostics", "--no-progress", "--no-tensorboard", "--n-steps", "3000"]
+
+
+def _run(*args: str) -> None:
+    assert laplacian_suite.main([*args, *QUIET]) == 0
+
+
+def test_a_folder_grows_by_resumed_commands_and_reports_every_cell(tmp_path: Path) -> None:
+    out, doc = tmp_path / "run", tmp_path / "doc" / "laplacian.md"
+    common = ["--layouts", "GridMaze-7", "--seeds", "0", "--doc", str(doc)]
+    _run(*common, "--methods", "incsfa,empirical", "--obs", "onehot", "--out", str(out))
+    cells = sorted(p.name for p in (out / "cells").glob("*.json"))
+    assert cells == ["GridMaze-7__empirical__onehot__0.json", "GridMaze-7__incsfa__onehot__0.json"]
+    stamp = (out / "cells" / cells[1]).stat().st_mtime_ns
+    _run(*common, "--methods", "batch-sfa,incsfa", "--obs", "onehot,xy", "--resume", str(out))
+    assert (out / "cells" / cells[1]).stat().st_mtime_ns == stamp  # not run again
+
+    results = json.loads((out / "results.json").read_text())
+    rows = {(r["method"], r["obs"]): r for r in results["rows"]}
+    assert set(rows) == {("incsfa", "onehot"), ("empirical", "onehot"), ("batch-sfa", "onehot")}
+    # 3,000 observations of an 11-cell maze: every method finds the eigenvectors (measured
+    # 0.981 to 0.99 on seed 0; the sample, not the methods, limits them at this length).
+    assert min(r["cosine_min"] for r in rows.values()) > 0.97
+    assert {(s["method"], s["obs"]) for s in results["skipped"]} == {
+        ("incsfa", "xy"),
+        ("batch-sfa", "xy"),
+    }
+    text = doc.read_text()
+    commands = [line.strip() for line in text.splitlines() if "laplacian_suite --" in line]
+    assert len(commands) == 2
+    assert commands[0].endswith(f"--n-steps 3000 --out {out}")
+    assert "--methods batch-sfa,incsfa" in commands[1] and commands[1].endswith(f"--resume {out}")
+    table = [line for line in text.splitlines() if line.startswith("| GridMaze-7 | 11 |")]
+    assert len(table) == 3 and all("| 1 |" in line for line in table)  # one seed each
+    assert "cannot represent" in text  # why SFA skips xy
