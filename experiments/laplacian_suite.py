@@ -293,6 +293,38 @@ def diagnose_coverage(layout_name: str, seed: int, budget: Budget, every: int = 
     return out
 
 
+def diagnose_cost(layout_name: str, budget: Budget, rounds: int = 3, allo_steps: int = 200) -> dict:
+    """The wall time of IncSFA's whole run (one-hot, seed 0) against ALLO's at its budget,
+    side by side in one process and alternating, ``rounds`` times: ALLO's time per
+    gradient step is measured on ``allo_steps`` steps (on ``xy``, its cost does not depend
+    on the layout) and scaled to its budget of :class:`~experiments.allo.AlloConfig`
+    steps. Medians over the rounds; one thread (``--threads``)."""
+    from .allo import AlloConfig, run_allo
+
+    layout = load_layout(layout_name)
+    data = stream_data(layout, 0, budget)
+    full = AlloConfig()
+    short = dataclasses.replace(full, train_steps=allo_steps, log_every=allo_steps)
+    incsfa, per_step = [], []
+    for _ in range(rounds):
+        start = time.perf_counter()
+        run_incsfa(layout, data, "onehot", 0, budget)
+        incsfa.append(time.perf_counter() - start)
+        result = run_allo(layout, data, "xy", 0, budget, config=short)
+        per_step.append(result.info["learn_seconds"] / allo_steps)
+    incsfa_seconds = statistics.median(incsfa)
+    allo_seconds = statistics.median(per_step) * full.train_steps
+    return {
+        "layout": layout_name,
+        "threads": torch.get_num_threads(),
+        "incsfa_seconds": round(incsfa_seconds, 2),
+        "allo_seconds_per_step": round(statistics.median(per_step), 5),
+        "allo_steps": full.train_steps,
+        "allo_seconds": round(allo_seconds, 1),
+        "ratio": round(incsfa_seconds / allo_seconds, 4),
+    }
+
+
 def diagnose_backends(layout_name: str, budget: Budget) -> dict:
     """IncSFA on the same one-hot stream (seed 0) with the native and the per-sample
     PyTorch backends (the same updates, the library says)."""
@@ -336,6 +368,8 @@ def diagnostics_plan(budget: Budget) -> dict[str, Any]:
         "frames_GridRoom-4": lambda: diagnose_frames("GridRoom-4"),
         "frames_GridMaze-19": lambda: diagnose_frames("GridMaze-19"),
         "backends_GridMaze-7": lambda: diagnose_backends("GridMaze-7", budget),
+        "cost_GridRoom-4": lambda: diagnose_cost("GridRoom-4", budget),
+        "cost_GridRoom-32": lambda: diagnose_cost("GridRoom-32", budget),
         # The best and the worst seed of IncSFA on one-hot GridRoom-32, and GridRoom-4.
         "coverage_GridRoom-4_seed0": lambda: diagnose_coverage("GridRoom-4", 0, budget),
         "coverage_GridRoom-32_seed1": lambda: diagnose_coverage("GridRoom-32", 1, budget),
@@ -565,9 +599,11 @@ def _targets(rows: list[dict]) -> list[str]:
             ahead = best["cosine_min"] > peer["cosine_mean"]
             ratio = peer["wall_seconds"] / max(best["wall_seconds"], 1e-9)
             lines.append(
-                f"- {layout}: IncSFA ({best['obs']}, min {best['cosine_min']:.3f}) "
-                f"{'ahead of' if ahead else 'behind'} the measured ALLO ({peer['obs']}, mean "
-                f"{peer['cosine_mean']:.3f}); ALLO's wall time / IncSFA's = {ratio:.0f}"
+                f"- {layout}: IncSFA ({best['obs']}, min over {len(best['seeds'])} seeds "
+                f"{best['cosine_min']:.3f}) {'ahead of' if ahead else 'behind'} the measured "
+                f"ALLO ({peer['obs']}, mean over {len(peer['seeds'])} seed"
+                f"{'s' if len(peer['seeds']) > 1 else ''} {peer['cosine_mean']:.3f}); ALLO's "
+                f"wall time / IncSFA's in the table: {ratio:.0f} (side by side: below)"
             )
         else:
             lines.append(
@@ -673,6 +709,22 @@ def _why(rows: list[dict], diagnostics: dict) -> list[str]:
     coverage = {k: v for k, v in diagnostics.items() if k.startswith("coverage_")}
     if coverage:
         lines += ["", *_coverage_lines(coverage)]
+    cost = {k: v for k, v in diagnostics.items() if k.startswith("cost_")}
+    if cost:
+        lines += [
+            "",
+            "Compute, side by side in one process (`diagnose_cost`: IncSFA's whole one-hot "
+            "run, seed 0, against ALLO's time per gradient step on xy scaled to its "
+            "20,000 steps; alternating, median of 3 rounds, one thread):",
+            "",
+            "| layout | IncSFA s | ALLO s per step | ALLO s (20,000 steps) | IncSFA / ALLO |",
+            "| --- | --- | --- | --- | --- |",
+        ]
+        for v in cost.values():
+            lines.append(
+                f"| {v['layout']} | {v['incsfa_seconds']:.1f} | {v['allo_seconds_per_step']:.4f}"
+                f" | {v['allo_seconds']:,.0f} | {v['ratio']:.4f} |"
+            )
     backends = {k: v for k, v in diagnostics.items() if k.startswith("backends_")}
     for v in backends.values():
         n, t = v["native"], v["torch"]
