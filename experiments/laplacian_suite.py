@@ -711,15 +711,12 @@ def _why(rows: list[dict], diagnostics: dict) -> list[str]:
         lines += ["", *_coverage_lines(coverage)]
     cost = {k: v for k, v in diagnostics.items() if k.startswith("cost_")}
     if cost:
-        lines += [
-            "",
+        lines += _table_head(
             "Compute, side by side in one process (`diagnose_cost`: IncSFA's whole one-hot "
             "run, seed 0, against ALLO's time per gradient step on xy scaled to its "
             "20,000 steps; alternating, median of 3 rounds, one thread):",
-            "",
-            "| layout | IncSFA s | ALLO s per step | ALLO s (20,000 steps) | IncSFA / ALLO |",
-            "| --- | --- | --- | --- | --- |",
-        ]
+            ["layout", "IncSFA s", "ALLO s per step", "ALLO s (20,000 steps)", "IncSFA / ALLO"],
+        )
         for v in cost.values():
             lines.append(
                 f"| {v['layout']} | {v['incsfa_seconds']:.1f} | {v['allo_seconds_per_step']:.4f}"
@@ -739,24 +736,26 @@ def _why(rows: list[dict], diagnostics: dict) -> list[str]:
         ]
     noise = {k: v for k, v in diagnostics.items() if k.startswith("pixel_noise_")}
     if noise:
-        lines += [
-            "",
+        levels = next(iter(noise.values()))["noise"]
+        lines += _table_head(
             "Batch SFA (the exact linear solution on the data) on the pixels of the seed-0 "
             "stream at several noise levels; at noise 0 the pixels are the one-hot code "
             "plus the constant walls. The noise adds to every direction's derivative "
             "variance, through the whitening in proportion to the number of cells, and the "
             "slow eigenvalues to tell apart are of order 1e-4 on the large layouts:",
-            "",
-            "| layout | "
-            + " | ".join(f"noise {k}" for k in next(iter(noise.values()))["noise"])
-            + " |",
-            "| --- |" + " --- |" * len(next(iter(noise.values()))["noise"]),
-        ]
+            ["layout", *(f"noise {k}" for k in levels)],
+        )
         for v in noise.values():
             lines.append(
                 f"| {v['layout']} | " + " | ".join(f"{c:.4f}" for c in v["noise"].values()) + " |"
             )
     return lines
+
+
+def _table_head(text: str, columns: list[str]) -> list[str]:
+    """A paragraph, then the header of the markdown table under it."""
+    header = "| " + " | ".join(columns) + " |"
+    return ["", text, "", header, "|" + " --- |" * len(columns)]
 
 
 def _coverage_lines(coverage: dict[str, dict]) -> list[str]:
