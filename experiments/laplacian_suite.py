@@ -999,7 +999,10 @@ def main(argv: list[str] | None = None) -> int:
     config = {
         "budget": dataclasses.asdict(budget),
         "threads": args.threads,
-        "runs": [*[r for r in previous if r["command"] != this_run["command"]], this_run],
+        # A command run again keeps its place: the first one made the folder.
+        "runs": previous
+        if any(r["command"] == this_run["command"] for r in previous)
+        else [*previous, this_run],
     }
     out.mkdir(parents=True, exist_ok=True)
     _write_json(out / "config.json", config)

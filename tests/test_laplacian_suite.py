@@ -23,6 +23,8 @@ def test_a_folder_grows_by_resumed_commands_and_reports_every_cell(tmp_path: Pat
     stamp = (out / "cells" / cells[1]).stat().st_mtime_ns
     _run(*common, "--methods", "batch-sfa,incsfa", "--obs", "onehot,xy", "--resume", str(out))
     assert (out / "cells" / cells[1]).stat().st_mtime_ns == stamp  # not run again
+    # The first command again (nothing left to run): it keeps its place, first.
+    _run(*common, "--methods", "incsfa,empirical", "--obs", "onehot", "--resume", str(out))
 
     results = json.loads((out / "results.json").read_text())
     rows = {(r["method"], r["obs"]): r for r in results["rows"]}
