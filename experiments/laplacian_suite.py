@@ -798,8 +798,9 @@ def _coverage_lines(coverage: dict[str, dict]) -> list[str]:
             )
     lines += [
         "",
-        "The errors fall roughly as 1/n and the cosine rises with them: IncSFA converges on "
-        "these layouts, but from a biased start, and at 200,000 samples a 1% error in the "
+        "The errors fall almost as 1/n (on GridRoom-32 from 6% at 20,000 samples to under 1% "
+        "at 200,000) and the cosine rises with them: IncSFA converges on these layouts, but "
+        "from a biased start, and at 200,000 samples a 1% error in the "
         "statistics still mixes eigenvectors whose eigenvalues are 1e-4 apart. What would "
         "fix it: a frame that holds only directions the data has shown, with the "
         "statistics of a direction that enters late normalised by its own sample count "
