@@ -553,6 +553,15 @@ def report(
             seen.add(key)
             where = "every layout" if len(layouts) == len(ORDER) else ", ".join(layouts)
             lines.append(f"- {s['method']} on {s['obs']} ({where}): {s['reason']}")
+    for name in dict.fromkeys(r["method"] for r in rows):
+        missing = [
+            n for n in ORDER if not any(r["method"] == name and r["layout"] == n for r in rows)
+        ]
+        if missing:
+            lines.append(
+                f"- {name} (not measured in this folder) on {', '.join(missing)}: its runs are "
+                "the slow ones of this table; the folder's commands are resumable"
+            )
     lines += ["", "## Targets", ""]
     lines += _targets(rows)
     if any(r["method"] == "incsfa" for r in rows):
