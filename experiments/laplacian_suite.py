@@ -43,15 +43,25 @@ from .cli import add_config_flags, build_config, flag_name, flag_type, given_val
 from .envs.gridworld import LAYOUT_NAMES, OBSERVATIONS, load_layout, observe, random_walk
 from .laplacian_methods import (
     METHODS,
+    N_SLOW,
     Budget,
     Method,
     StreamData,
+    _cell_slow_features,
     method,
     run_batch_sfa,
     run_incsfa,
     stream_data,
+    transition_counts,
+    whitening_dim,
 )
-from .laplacian_metrics import D, allo_cosine_similarity, canonical_correlations, ground_truth
+from .laplacian_metrics import (
+    D,
+    allo_cosine_similarity,
+    canonical_correlations,
+    ground_truth,
+    with_constant,
+)
 from .run_folder import RunFiles, RunFolderError, add_out_flags, out_folder
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -220,9 +230,6 @@ def diagnose_coverage(layout_name: str, seed: int, budget: Budget, every: int = 
     ones from the counts, and ALLO's metric."""
     from torch_incsfa import IncSFA
 
-    from .laplacian_methods import N_SLOW, _cell_slow_features, whitening_dim
-    from .laplacian_metrics import with_constant
-
     layout = load_layout(layout_name)
     n = layout.n_cells
     truth = ground_truth(layout)
@@ -262,15 +269,12 @@ def diagnose_coverage(layout_name: str, seed: int, budget: Budget, every: int = 
         cells, starts = data.cells[:end], data.is_init[:end]
         p = torch.bincount(cells, minlength=n).double() / end
         covariance = torch.diag(p) - torch.outer(p, p)
-        keep = ~starts[1:]
-        source, target = cells[:-1][keep], cells[1:][keep]
-        # sum over the moves a -> b of (e_b - e_a)(e_b - e_a)^T, from the move counts
-        moves = torch.zeros(n * n, dtype=torch.float64)
-        moves.index_add_(0, source * n + target, torch.ones(source.numel(), dtype=torch.float64))
-        moves = moves.reshape(n, n)
-        moves = moves - torch.diag(torch.diagonal(moves))  # a stay has no difference
-        derivative = torch.diag(moves.sum(0) + moves.sum(1)) - moves - moves.T
-        derivative = derivative / source.numel()
+        # The mean of (e_b - e_a)(e_b - e_a)^T over the moves a -> b, from the counts
+        # N + N^T of the moves so far (a stay, on the diagonal, has no difference).
+        counts = transition_counts(layout, dataclasses.replace(data, cells=cells, is_init=starts))
+        n_moves = counts.sum() / 2
+        counts = counts - torch.diag(torch.diagonal(counts))
+        derivative = (torch.diag(counts.sum(1)) - counts) / n_moves
         frame = sfa.whitening.frame.double()
         held = frame @ covariance @ frame.T  # (K, K)
         held_derivative = frame @ derivative @ frame.T
