@@ -466,6 +466,7 @@ def summarize(results: list[dict]) -> list[dict]:
                 "obs": obs,
                 "cells": runs[0]["cells"],
                 "seeds": [r["seed"] for r in runs],
+                "cosines": [r["cosine"] for r in runs],
                 "cosine_mean": statistics.mean(r["cosine"] for r in runs),
                 "cosine_min": min(r["cosine"] for r in runs),
                 "cc_min": min(r["cc_min"] for r in runs),
@@ -535,15 +536,16 @@ def report(
         "",
         "## Results",
         "",
-        "| layout | cells | method | obs | seeds | mean cosine | min over seeds | cc min | "
-        "wall s | us / update | transitions | ALLO published |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+        "| layout | cells | method | obs | seeds | cosine per seed | mean cosine | "
+        "min over seeds | cc min | wall s | us / update | transitions | ALLO published |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for r in rows:
         published = PUBLISHED_ALLO.get(r["layout"])
         lines.append(
             f"| {r['layout']} | {r['cells']} | {r['method']} | {r['obs']} | "
-            f"{len(r['seeds'])} | {r['cosine_mean']:.4f} | {r['cosine_min']:.4f} | "
+            f"{len(r['seeds'])} | {', '.join(format(c, '.4f') for c in r['cosines'])} | "
+            f"{r['cosine_mean']:.4f} | {r['cosine_min']:.4f} | "
             f"{r['cc_min']:.3f} | "
             f"{r['wall_seconds']:.1f} | {_fmt(r['us_per_update'], 1)} | {r['transitions']:,} | "
             f"{'-' if published is None else published} |"
