@@ -1,0 +1,96 @@
+"""The layers' hyperparameters as frozen, named records.
+
+One record per stage, built once by the module from its constructor arguments and read
+by name everywhere else: the functional update (:mod:`torch_incsfa.functional`), the
+compiled loops (:meth:`CCIPCAHyper.native` / :meth:`IncSFAHyper.native` give the
+``{name: number}`` table that ``csrc/stream.cpp`` reads by name), the data-parallel merge
+and :class:`~torch_incsfa.ReceptiveFields` (which runs fields of equal records in one
+native call). "Off" is ``None`` everywhere; the native table leaves such an entry out.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from .amnesic import Amnesia
+
+INIT_TOLERANCE = 1e-3
+"""A CCIPCA component starts from a residual whose squared norm exceeds this share of
+the sample's (:func:`~torch_incsfa.ccipca_update`'s ``init_tolerance``)."""
+
+
+@dataclass(frozen=True)
+class CCIPCAHyper:
+    """How a CCIPCA stage learns (see :class:`~torch_incsfa.CCIPCA` for each field)."""
+
+    amnesia: Amnesia
+    center: bool
+    orthonormalize_every: int | None
+    rayleigh_ritz: bool
+    track_subspace: bool
+    eps: float
+    init_tolerance: float = INIT_TOLERANCE
+
+    def native(self) -> dict[str, float]:
+        """The table the compiled loops read by name (``None`` entries left out)."""
+        table = {f"amnesia_{k}": float(v) for k, v in self.amnesia._asdict().items()}
+        table.update(
+            center=float(self.center),
+            rayleigh_ritz=float(self.rayleigh_ritz),
+            track_subspace=float(self.track_subspace),
+            eps=float(self.eps),
+            init_tolerance=float(self.init_tolerance),
+        )
+        if self.orthonormalize_every is not None:
+            table["orthonormalize_every"] = float(self.orthonormalize_every)
+        return table
+
+
+@dataclass(frozen=True)
+class CIMCA:
+    """``IncSFA(rule=CIMCA(...))``: the paper's covariance-free minor-component rule and
+    its schedule (``rule="cimca"`` is ``CIMCA()``, the authors' setting).
+
+    Args:
+        lr: slow-feature learning rate :math:`\\eta` per time step.
+        gamma: fixed lateral-inhibition strength :math:`\\gamma`; ``None`` estimates it
+            online (a one-component CCIPCA on the whitened derivatives).
+        gamma_margin: factor on that online estimate.
+        lr_feature_decay: :math:`c_\\eta`: feature ``i`` learns at
+            :math:`\\eta / (1 + c_\\eta i)`.
+        lr_half_life: rates decay as :math:`1 / (1 + t / \\tau)` over derivative updates
+            :math:`t`; ``None`` keeps them constant.
+    """
+
+    lr: float = 2e-4
+    gamma: float | None = None
+    gamma_margin: float = 1.2
+    lr_feature_decay: float = 0.0
+    lr_half_life: float | None = None
+
+
+@dataclass(frozen=True)
+class IncSFAHyper:
+    """How an IncSFA layer learns: its whitening stage, its rule (``None`` for the
+    default eigen rule, a :class:`CIMCA` record otherwise) and the warm-up."""
+
+    whitening: CCIPCAHyper
+    cimca: CIMCA | None
+    mca_start: int
+
+    @property
+    def eigen(self) -> bool:
+        return self.cimca is None
+
+    def native(self) -> dict[str, float]:
+        """The whitening's table plus the rule's entries (``None`` ones left out)."""
+        table = self.whitening.native()
+        table["eigen"] = float(self.eigen)
+        table["mca_start"] = float(self.mca_start)
+        if self.cimca is not None:
+            table["gamma_margin"] = float(self.cimca.gamma_margin)
+            if self.cimca.gamma is not None:
+                table["gamma"] = float(self.cimca.gamma)
+            if self.cimca.lr_half_life is not None:
+                table["lr_half_life"] = float(self.cimca.lr_half_life)
+        return table
