@@ -2,12 +2,12 @@
 
 from __future__ import annotations
 
-from typing import Any, NamedTuple
+from typing import Any
 
 import torch
 from torch import Tensor
 
-from . import _native, distributed
+from . import _native, distributed, functional
 from ._layer import StatefulLayer
 from ._validation import (
     check_not_meta,
@@ -16,173 +16,14 @@ from ._validation import (
     check_stream_input,
     checked_samples,
 )
-from .amnesic import Amnesia, amnesic_weights, as_amnesia
-from .subspace import accumulate, carry, early_reframe, frame_change, ritz
+from .amnesic import Amnesia, as_amnesia
+from .ccipca_rules import ccipca_batch_update, ccipca_update
+from .hyper import CCIPCAHyper
+from .linalg import TINY as _TINY
+from .linalg import orthonormalize, whitening_scale
+from .state import CCIPCAState
 
-_TINY = 1e-30
-
-
-def ccipca_update(
-    vectors: Tensor,
-    counts: Tensor,
-    sample: Tensor,
-    amnesia: Amnesia,
-    *,
-    init_tolerance: float = 1e-3,
-    all_started: bool = False,
-) -> tuple[Tensor, Tensor]:
-    """One CCIPCA step on one centred sample (pure: the inputs are not modified).
-
-    For each component :math:`j = 1..K` in turn, on the residual :math:`u` (which
-    starts as the centred sample):
-
-    .. math::
-
-        v_j \\leftarrow w_1\\, v_j + w_2 \\,\\frac{u^\\top v_j}{\\lVert v_j \\rVert}\\, u,
-        \\qquad u \\leftarrow u - (u^\\top \\hat v_j)\\, \\hat v_j
-
-    with the amnesic weights :math:`w_1 = (n-1-l)/n`, :math:`w_2 = (1+l)/n` of the
-    component's own update count :math:`n`. A component that has not started yet is
-    initialised with the residual itself, but only when that residual is not
-    degenerate (at least ``init_tolerance`` of the sample's norm): the first centred
-    sample is zero, and a residual fully explained by earlier components carries no
-    new direction.
-
-    Args:
-        vectors: ``(K, I)`` unnormalised eigenvector estimates, :math:`\\lVert v_j\\rVert
-            \\approx \\lambda_j`; rows of components not started yet are zero.
-        counts: ``(K,)`` int64 number of updates each component has had.
-        sample: ``(I,)`` centred sample.
-        amnesia: amnesic averaging parameters.
-        init_tolerance: relative residual norm below which a component is not started.
-        all_started: promise that every count is positive (skips the start-up logic;
-            the results are identical).
-
-    Returns:
-        The new ``(vectors, counts)``.
-    """
-    new_vectors = torch.empty_like(vectors)
-    norms = vectors.norm(dim=1).clamp_min(_TINY)  # (K,) row j is untouched until its turn
-    n = (counts + 1).to(vectors.dtype)
-    w_old, w_new = amnesic_weights(n, amnesia)  # (K,), (K,)
-    residual = sample
-    if all_started:
-        # Fast path once every component has begun: ~5 tensor ops per component.
-        for j in range(vectors.shape[0]):
-            v = vectors[j]
-            coef = w_new[j] * (residual @ v) / norms[j]
-            v_new = torch.add(w_old[j] * v, residual * coef)
-            new_vectors[j] = v_new
-            unit = v_new / v_new.norm().clamp_min(_TINY)
-            residual = residual - (residual @ unit) * unit
-        return new_vectors, counts + 1
-    started = counts > 0
-    floor = init_tolerance**2 * (sample @ sample)
-    begins = torch.zeros_like(started)
-    for j in range(vectors.shape[0]):
-        v = vectors[j]
-        updated = w_old[j] * v + w_new[j] * ((residual @ v) / norms[j]) * residual
-        fresh = (residual @ residual) > floor
-        begins[j] = fresh & ~started[j]
-        v_new = torch.where(started[j], updated, torch.where(fresh, residual, v))
-        new_vectors[j] = v_new
-        unit = v_new / v_new.norm().clamp_min(_TINY)
-        residual = residual - (residual @ unit) * unit
-    return new_vectors, counts + (started | begins).long()
-
-
-def ccipca_batch_update(
-    vectors: Tensor,
-    counts: Tensor,
-    samples: Tensor,
-    amnesia: Amnesia,
-    *,
-    init_tolerance: float = 1e-3,
-) -> tuple[Tensor, Tensor]:
-    """One CCIPCA step on the ``B`` centred samples of one time step of ``B`` parallel
-    streams (pure: the inputs are not modified).
-
-    Each component takes *one* step with the mean of the ``B`` per-sample increments,
-    and every sample is then deflated by the updated component. For component
-    :math:`j = 1..K` in turn, on the residuals :math:`u_b` (which start as the samples):
-
-    .. math::
-
-        v_j \\leftarrow w_1\\, v_j + \\frac{w_2}{B} \\sum_b
-            \\frac{u_b^\\top v_j}{\\lVert v_j \\rVert}\\, u_b,
-        \\qquad u_b \\leftarrow u_b - (u_b^\\top \\hat v_j)\\, \\hat v_j
-
-    with the amnesic weights of the component's count :math:`n`, which grows by one per
-    time step. A component that has not started takes the residual of the first
-    stream (lowest ``b``) whose residual is not degenerate, as :func:`ccipca_update`
-    does for its one sample. With ``B = 1`` this is :func:`ccipca_update`.
-
-    Args:
-        vectors: ``(K, I)`` unnormalised eigenvector estimates.
-        counts: ``(K,)`` int64 number of updates each component has had.
-        samples: ``(B, I)`` centred samples, ``B >= 1``.
-        amnesia: amnesic averaging parameters.
-        init_tolerance: relative residual norm below which a component is not started.
-
-    Returns:
-        The new ``(vectors, counts)``.
-    """
-    new_vectors = torch.empty_like(vectors)
-    norms = vectors.norm(dim=1).clamp_min(_TINY)  # (K,)
-    n = (counts + 1).to(vectors.dtype)
-    w_old, w_new = amnesic_weights(n, amnesia)  # (K,), (K,)
-    started = counts > 0
-    residual = samples  # (B, I)
-    floor = init_tolerance**2 * (samples * samples).sum(1)  # (B,)
-    begins = torch.zeros_like(started)
-    for j in range(vectors.shape[0]):
-        v = vectors[j]
-        coef = w_new[j] * (residual @ v) / norms[j]  # (B, I) @ (I,) -> (B,)
-        updated = w_old[j] * v + (coef @ residual) / residual.shape[0]  # (B,) @ (B, I)
-        fresh = (residual * residual).sum(1) > floor  # (B,)
-        first_fresh = residual[torch.argmax(fresh.to(torch.uint8))]  # (I,) lowest fresh b
-        begins[j] = fresh.any() & ~started[j]
-        v_new = torch.where(started[j], updated, torch.where(begins[j], first_fresh, v))
-        new_vectors[j] = v_new
-        unit = v_new / v_new.norm().clamp_min(_TINY)
-        residual = residual - (residual @ unit)[:, None] * unit  # (B, 1) * (I,) -> (B, I)
-    return new_vectors, counts + (started | begins).long()
-
-
-def orthonormalize(vectors: Tensor) -> Tensor:
-    """Gram-Schmidt the directions of ``vectors`` in row order, keeping their norms.
-
-    CCIPCA's estimates lose orthogonality where eigenvalues are close; whitening
-    with a non-orthogonal basis gives a signal that is not white. Row ``j`` keeps its
-    length (the eigenvalue estimate) and sign, and becomes orthogonal to rows ``< j``.
-
-    Args:
-        vectors: ``(K, I)`` with ``K <= I`` and non-zero rows.
-
-    Returns:
-        ``(K, I)`` with orthogonal rows of the same norms.
-
-    Examples::
-
-        >>> v = orthonormalize(torch.tensor([[2.0, 0.0], [1.0, 1.0]]))
-        >>> [round(n, 4) for n in v.norm(dim=1).tolist()]  # the norms are kept
-        [2.0, 1.4142]
-        >>> v[1].abs()  # row 1 is now orthogonal to row 0
-        tensor([0.0000, 1.4142])
-    """
-    norms = vectors.norm(dim=1, keepdim=True)  # (K, 1)
-    q, r = torch.linalg.qr(vectors.T)  # (I, K), (K, K)
-    signs = torch.where(torch.diagonal(r) < 0, -1.0, 1.0).to(vectors.dtype)  # (K,)
-    return (q * signs).T * norms
-
-
-class Reframe(NamedTuple):
-    """What a re-orthonormalisation did to the frame of the subspace statistics."""
-
-    change: Tensor | None
-    """``(K, K)`` map from the old frame's coordinates to the new one's (``T`` of
-    :func:`~torch_incsfa.subspace.frame_change`, times the Ritz rotation if any);
-    ``None`` when this was the first frame (there were no statistics to carry)."""
+__all__ = ["CCIPCA", "ccipca_batch_update", "ccipca_update", "orthonormalize"]
 
 
 class CCIPCA(StatefulLayer):
@@ -374,44 +215,52 @@ class CCIPCA(StatefulLayer):
     @property
     def eigenvalues(self) -> Tensor:
         """``(n_components,)`` eigenvalue estimates, largest first."""
-        return self._order()[0]
+        return torch.sort(self.vectors.norm(dim=1), descending=True, stable=True).values
 
     @property
     def components(self) -> Tensor:
         """``(n_components, in_features)`` unit eigenvector estimates, sorted like
         :attr:`eigenvalues`."""
-        _, order = self._order()
-        return self._unit_vectors()[order]
+        return functional.ccipca_map(self.state, self.hyper, whiten=False)
 
     @property
     def weight(self) -> Tensor:
         """``(n_components, in_features)`` the eval-mode map: ``y = (x - mean) @ weight.T``.
         Rows sorted like :attr:`components`: the components themselves, or with
         ``whiten`` the components divided by :math:`\\sqrt{\\max(\\lambda_j, \\epsilon)}`."""
-        _, order = self._order()
-        basis = self.whitening_matrix() if self.whiten else self._unit_vectors()
-        return basis[order]
-
-    def _order(self) -> tuple[Tensor, Tensor]:
-        values, order = torch.sort(self.vectors.norm(dim=1), descending=True, stable=True)
-        return values, order
-
-    def _unit_vectors(self) -> Tensor:
-        norms = self.vectors.norm(dim=1, keepdim=True).clamp_min(_TINY)
-        return self.vectors / norms
+        return functional.ccipca_map(self.state, self.hyper, whiten=self.whiten)
 
     def whitening_scale(self) -> Tensor:
         r"""``(n_components,)`` factors :math:`1 / (\lambda_j \sqrt{\lambda_j})` that turn
         raw projections onto the unnormalised vectors into whitened coordinates:
         ``whitening_matrix() == whitening_scale()[:, None] * vectors``."""
-        values = self.vectors.norm(dim=1)  # (K,)
-        return 1.0 / (values.clamp_min(_TINY) * values.clamp_min(self.eps).sqrt())
+        return whitening_scale(self.vectors.norm(dim=1), self.eps)
 
     def whitening_matrix(self) -> Tensor:
         r"""``(n_components, in_features)`` matrix :math:`S` with rows
         :math:`\lambda_j^{-1/2}\hat v_j`, in the layer's internal component order
         (stable over time, unlike the sorted order); ``S (x - mean)`` is white."""
         return self.whitening_scale()[:, None] * self.vectors
+
+    # --- the named state and hyperparameters -------------------------------------------
+    @property
+    def state(self) -> CCIPCAState:
+        """The layer's buffers as a :class:`~torch_incsfa.state.CCIPCAState` (the tensors
+        themselves: updating them in place updates the layer)."""
+        b = self._buffers  # nn.Module attribute lookup is slow; this runs every call
+        return CCIPCAState(*(b[name] for name in CCIPCAState._fields))
+
+    @property
+    def hyper(self) -> CCIPCAHyper:
+        """The layer's hyperparameters as a :class:`~torch_incsfa.hyper.CCIPCAHyper`."""
+        return CCIPCAHyper(
+            amnesia=self.amnesia,
+            center=self.center,
+            orthonormalize_every=self.orthonormalize_every,
+            rayleigh_ritz=self.rayleigh_ritz,
+            track_subspace=self.track_subspace,
+            eps=self.eps,
+        )
 
     # --- learning ------------------------------------------------------------------
     @torch.no_grad()
@@ -456,16 +305,9 @@ class CCIPCA(StatefulLayer):
         native = _native.select("CCIPCA", self.backend, self._device)
         if native is not None:
             return self._learn_native(native, samples, collect)
-        start = self._prepare()
-        outputs = []
-        for offset, sample in enumerate(samples):
-            self._step(sample, start + offset + 1)
-            if collect:
-                outputs.append(self._project(sample.unsqueeze(0)))
-        if not collect:
-            return None
-        # An empty chunk (T = 0) learns nothing and projects to an empty (0, K) output.
-        return torch.cat(outputs) if outputs else samples.new_empty(0, self.n_components)
+        return functional.ccipca_learn(
+            self.state, self.hyper, samples, whiten=self.whiten, collect=collect
+        )
 
     def _learn_native(self, native, samples: Tensor, collect: bool) -> Tensor | None:
         """The compiled loop (``csrc/stream.cpp``), then the outputs of every row."""
@@ -494,96 +336,6 @@ class CCIPCA(StatefulLayer):
         else:
             scale = 1.0 / norms.clamp_min(_TINY)
         return torch.gather(proj * scale, 1, order)
-
-    def _prepare(self) -> int:
-        """Read the host-side facts a call needs (one sync per call, none per sample)."""
-        self._all_started = bool(self.counts.min() > 0)
-        self._framed = bool(self.frame[0].norm() > 0)
-        return int(self.n_samples)
-
-    def _step(self, sample: Tensor, n: int) -> Reframe | None:
-        """Update on one validated sample; ``n`` is the sample count including it.
-        Returns what a re-orthonormalisation at this sample did, if one took place."""
-        if self.center:
-            w_old, w_new = amnesic_weights(self.n_samples.to(sample.dtype) + 1, self.amnesia)
-            self.running_mean.mul_(w_old).add_(w_new * sample)
-        centred = sample - self.running_mean
-        vectors, counts = ccipca_update(
-            self.vectors, self.counts, centred, self.amnesia, all_started=self._all_started
-        )
-        return self._finish_step(vectors, counts, centred[None], n)
-
-    def _step_streams(self, samples: Tensor, n: int) -> Reframe | None:
-        """:meth:`_step` for the ``(B, I)`` samples of one time step of ``B`` parallel
-        streams (:func:`ccipca_batch_update`; the running mean moves towards their mean)."""
-        if self.center:
-            w_old, w_new = amnesic_weights(self.n_samples.to(samples.dtype) + 1, self.amnesia)
-            self.running_mean.mul_(w_old).add_(w_new * samples.mean(0))
-        centred = samples - self.running_mean  # (B, I)
-        vectors, counts = ccipca_batch_update(self.vectors, self.counts, centred, self.amnesia)
-        return self._finish_step(vectors, counts, centred, n)
-
-    def _finish_step(
-        self, vectors: Tensor, counts: Tensor, centred: Tensor, n: int
-    ) -> Reframe | None:
-        """The part of a step after the CCIPCA update: re-orthonormalisation, subspace
-        statistics, counters. ``centred`` is ``(B, I)``."""
-        if not self._all_started:
-            # A component starts whenever the residual first carries a new direction,
-            # which can be arbitrarily late (e.g. a stream that is constant at first):
-            # check every sample until all have started, or the Gram-Schmidt pass and
-            # the fast path would depend on how the stream was split into calls.
-            self._all_started = bool(counts.min() > 0)
-        reframe = None
-        every = self.orthonormalize_every
-        # With subspace statistics the first frame comes as soon as every component has
-        # started, the next ones at doubling sample counts (early_reframe), then every
-        # `every` samples.
-        early = self.track_subspace and (
-            not self._framed or early_reframe(int(self.frame_count), self.n_components, every or 0)
-        )
-        if every is not None and self._all_started and (n % every == 0 or early):
-            vectors, reframe = self._reframe(vectors)
-        self.vectors.copy_(vectors)
-        self.counts.copy_(counts)
-        self.n_samples.add_(1)
-        if self._framed:
-            # Coordinates in the frame itself, fixed between re-orthonormalisations: the
-            # statistic then holds one basis exactly, however the vectors move meanwhile
-            # (the drift would mix fast directions into the slowest ones).
-            count = self.frame_count.to(vectors.dtype) + 1
-            w_old, w_new = amnesic_weights(count, self.amnesia)
-            projections = centred @ self.frame.T  # (B, I) @ (I, K) -> (B, K)
-            covariance = accumulate(self.frame_covariance, projections, w_old, w_new)
-            self.frame_covariance.copy_(covariance)
-            self.frame_count.add_(1)
-        return reframe
-
-    def _reframe(self, vectors: Tensor) -> tuple[Tensor, Reframe]:
-        """Re-orthonormalise ``vectors`` and move the subspace statistics into the new
-        frame (and to the Ritz vectors, with ``rayleigh_ritz``). Returns the new vectors
-        and the change of frame coordinates, for the statistics of an owning layer."""
-        norms = vectors.norm(dim=1)  # (K,)
-        units = orthonormalize(vectors) / norms.clamp_min(_TINY)[:, None]  # (K, I)
-        if not self.track_subspace:
-            return orthonormalize(vectors), Reframe(None)
-        change = None
-        covariance = torch.zeros_like(self.frame_covariance)
-        if self._framed:
-            change = frame_change(units, self.frame)  # (K, K)
-            covariance = carry(self.frame_covariance, change)
-            if self.rayleigh_ritz and int(self.frame_count) >= self.n_components:
-                values, rotation = ritz(covariance)
-                units = rotation @ units  # (K, K) @ (K, I): the Ritz vectors
-                change = rotation @ change
-                covariance = torch.diag(values)
-                # A Ritz value of zero (no variance at all along a direction) would turn the
-                # component into a zero vector that CCIPCA can never move again.
-                norms = values.clamp_min(_TINY)
-        self.frame.copy_(units)
-        self.frame_covariance.copy_(covariance)
-        self._framed = True
-        return norms[:, None] * units, Reframe(change)
 
     def _project(self, x: Tensor) -> Tensor:
         return (x - self.running_mean) @ self.weight.T  # (..., I) @ (I, K) -> (..., K)

@@ -52,6 +52,8 @@ from typing import Any
 import torch
 from torch import Tensor
 
+from .functional import solve_slow_features
+from .linalg import orthonormalize, unit_rows
 from .subspace import carry, frame_change
 
 try:  # builds without distributed support have the module but not its functions
@@ -59,7 +61,6 @@ try:  # builds without distributed support have the module but not its functions
 except ImportError:  # pragma: no cover
     dist = None  # type: ignore[assignment]
 
-_TINY = 1e-30
 
 
 def is_active(group: Any = None) -> bool:
@@ -150,8 +151,6 @@ def merge_ccipca_vectors(vector_sum: Tensor, norm_sum: Tensor, count_sum: Tensor
     average of the ranks' eigenvalue estimates (averaging vectors that differ in
     direction would shrink them).
     """
-    from .ccipca import orthonormalize  # ccipca imports this module
-
     average = weighted_average(vector_sum, count_sum[:, None])  # (K, I)
     norms = weighted_average(norm_sum, count_sum)  # (K,)
     started = (count_sum > 0) & (average.norm(dim=1) > 0)
@@ -164,14 +163,14 @@ def merge_ccipca_vectors(vector_sum: Tensor, norm_sum: Tensor, count_sum: Tensor
 
 def merge_unit_rows(row_sum: Tensor) -> Tensor:
     """Averaged unit vectors (CIMCA's weights), each row normalised again."""
-    return row_sum / row_sum.norm(dim=1, keepdim=True).clamp_min(_TINY)
+    return unit_rows(row_sum)
 
 
 def merged_frame(vectors: Tensor) -> Tensor:
     """The frame of the merged subspace statistics: the unit rows of the merged CCIPCA
     vectors, orthonormal since :func:`merge_ccipca_vectors` re-orthonormalised them (the
     frame a re-orthonormalisation of those vectors would set locally)."""
-    return vectors / vectors.norm(dim=1, keepdim=True).clamp_min(_TINY)
+    return unit_rows(vectors)
 
 
 # --- layer states --------------------------------------------------------------------
@@ -282,8 +281,9 @@ def sync_incsfa(layer: Any, group: Any = None) -> None:
     into the merged frame like the whitening's), the gamma estimator, the slow features,
     the slowness estimate and the counters. Under ``rule="eigen"`` the slow features and
     their slowness are then solved from the merged statistics, as at a
-    re-orthonormalisation (``IncSFA._solve_at``; until the statistics allow a solve they
-    are the average of the ranks' weights and slowness); under ``rule="cimca"`` the
+    re-orthonormalisation (:func:`~torch_incsfa.functional.solve_slow_features`; until
+    the statistics allow a solve they are the average of the ranks' weights and
+    slowness); under ``rule="cimca"`` the
     weights are model-averaged. The previous sample of each stream stays local."""
     if not is_active(group):
         return
@@ -325,9 +325,8 @@ def sync_incsfa(layer: Any, group: Any = None) -> None:
     layer.running_slowness.copy_(merged_slowness)
     layer.n_derivatives.copy_(mean_count(n_sum, world).reshape(()))
     if layer.rule == "eigen" and whitening.change is not None:
-        from .ccipca import Reframe  # ccipca imports this module
-
         # The merge moved the whitening's frame as a re-orthonormalisation does (by this
         # rank's T_r): solve there, as the layer does, from the merged buffers alone, so
         # every rank gets the same features.
-        layer._solve_at(Reframe(whitening.change), int(w.n_samples))
+        if int(w.n_samples) > layer.mca_start:
+            solve_slow_features(layer.state, layer.hyper)

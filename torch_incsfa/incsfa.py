@@ -7,7 +7,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from . import _native, distributed
+from . import _native, distributed, functional
 from ._layer import StatefulLayer
 from ._validation import (
     check_is_init,
@@ -18,15 +18,14 @@ from ._validation import (
     check_streams,
     checked_samples,
 )
-from .amnesic import Amnesia, amnesic_weights
-from .ccipca import CCIPCA, Reframe
-from .cimca import cimca_batch_update, cimca_update
-from .subspace import accumulate, carry, slow_directions
+from .amnesic import Amnesia
+from .ccipca import CCIPCA
+from .hyper import CIMCA, IncSFAHyper
+from .state import IncSFAState
 
 RULES = ("eigen", "cimca")
 
 
-_TINY = 1e-30
 # The paper's rule and its knobs, with the values of the authors' setting.
 _CIMCA_DEFAULTS = {
     "lr": 2e-4,
@@ -426,18 +425,39 @@ class IncSFA(StatefulLayer):
     def current_gamma(self) -> Tensor | None:
         """The :math:`\\gamma` the next CIMCA step uses (fixed or estimated); ``None``
         under ``rule='eigen'``, which has no such step."""
-        if self.rule == "eigen":
-            return None
-        if self.gamma is not None:
-            return torch.tensor(self.gamma, dtype=self._stats_dtype, device=self._device)
-        return self.gamma_margin * self.derivative_pca.vectors[0].norm()
+        cimca = self.hyper.cimca
+        return None if cimca is None else functional.current_gamma(self.state, cimca)
 
-    def _learning_rates(self) -> Tensor:
-        """``(J,)`` CIMCA's rates before the schedule (zeros under ``rule='eigen'``)."""
-        index = torch.arange(self.out_features, dtype=self._stats_dtype, device=self._device)
-        if self.rule == "eigen":
-            return torch.zeros_like(index)
-        return self.lr / (1 + self.lr_feature_decay * index)
+    # --- the named state and hyperparameters -------------------------------------------
+    @property
+    def state(self) -> IncSFAState:
+        """The layer's buffers, its two CCIPCA stages' included, as an
+        :class:`~torch_incsfa.state.IncSFAState` (the tensors themselves)."""
+        own = self._buffers  # nn.Module attribute lookup is slow; this runs every call
+        return IncSFAState(
+            self.whitening.state,
+            self.derivative_pca.state,
+            *(own[name] for name in IncSFAState._fields[2:]),
+        )
+
+    @property
+    def hyper(self) -> IncSFAHyper:
+        """The layer's hyperparameters as an :class:`~torch_incsfa.hyper.IncSFAHyper`."""
+        cimca = None
+        if self.rule == "cimca":
+            cimca = CIMCA(
+                lr=self.lr,
+                gamma=self.gamma,
+                gamma_margin=self.gamma_margin,
+                lr_feature_decay=self.lr_feature_decay,
+                lr_half_life=self.lr_half_life,
+            )
+        return IncSFAHyper(self.whitening.hyper, cimca, self.mca_start)
+
+    def learning_rates(self) -> Tensor:
+        """``(out_features,)`` CIMCA's rates before the schedule (zeros under
+        ``rule='eigen'``)."""
+        return functional.learning_rates(self.hyper.cimca, self.out_features, self.mca_weights)
 
     # --- learning ------------------------------------------------------------------
     @torch.no_grad()
@@ -503,9 +523,16 @@ class IncSFA(StatefulLayer):
     ) -> Tensor | None:
         if native is not None:
             return self._learn_native(native, samples, starts, collect)
-        if samples.dim() == 2:
-            return self._learn_stream(samples, starts, collect)
-        return self._learn_streams(samples, starts, collect)
+        if samples.dim() == 2:  # one stream: B = 1
+            starts = None if starts is None else starts[None]
+            y = functional.incsfa_learn(
+                self.state, self.hyper, samples[None], starts, self.learning_rates(),
+                collect=collect,
+            )  # fmt: skip
+            return None if y is None else y[0]
+        return functional.incsfa_learn(
+            self.state, self.hyper, samples, starts, self.learning_rates(), collect=collect
+        )
 
     @torch.no_grad()
     def sync_(self, group: Any = None) -> IncSFA:
@@ -558,7 +585,7 @@ class IncSFA(StatefulLayer):
             samples.contiguous(),
             starts,
             self._native_state(),
-            self._learning_rates(),
+            self.learning_rates(),
             self._hyper(),
             out,
         )
@@ -588,155 +615,6 @@ class IncSFA(StatefulLayer):
             own["derivative_covariance"],
             own["derivative_count"],
         ]
-
-    def _learn_stream(self, samples: Tensor, starts: Tensor | None, collect: bool) -> Tensor | None:
-        """The reference loop of one stream: ``(T, I)`` samples, sample by sample."""
-        steps = [False] * len(samples) if starts is None else starts.tolist()
-        w = self.whitening
-        n = w._prepare()
-        self.derivative_pca._prepare()
-        has_previous = bool(self.has_previous)
-        lrs = self._learning_rates()
-        outputs = []
-        for sample, starts_episode in zip(samples, steps, strict=True):
-            n += 1
-            reframe = w._step(sample, n)
-            self._follow_frame(reframe)
-            if has_previous and not starts_episode:
-                self._learn_derivatives((sample - self.previous_input)[None], n, lrs)
-            self._solve_at(reframe, n)
-            self.previous_input.copy_(sample)
-            has_previous = True
-            if collect:
-                # Whitened coordinates without forming S: S u = scale * (V u).
-                centred = sample - w.running_mean
-                z = w.whitening_scale() * (w.vectors @ centred)  # (K,)
-                outputs.append(self.mca_weights @ z)  # (J,)
-        self.has_previous.fill_(has_previous)
-        if not collect:
-            return None
-        # An empty chunk (T = 0) learns nothing and maps to an empty (0, J) output.
-        return torch.stack(outputs) if outputs else samples.new_empty(0, self.out_features)
-
-    def _learn_streams(
-        self, samples: Tensor, starts: Tensor | None, collect: bool
-    ) -> Tensor | None:
-        """The reference loop of ``B`` parallel streams: ``(B, T, I)``, step by step."""
-        w = self.whitening
-        n_streams, n_steps, _ = samples.shape
-        # Host-side facts, read once per call: which stream learns a derivative when.
-        flags = [[False] * n_steps] * n_streams if starts is None else starts.tolist()
-        has_previous = self.has_previous.tolist()
-        n = w._prepare()
-        self.derivative_pca._prepare()
-        lrs = self._learning_rates()
-        outputs = []
-        for t in range(n_steps):
-            x = samples[:, t]  # (B, I)
-            n += 1
-            reframe = w._step_streams(x, n)
-            self._follow_frame(reframe)
-            learns = [b for b in range(n_streams) if has_previous[b] and not flags[b][t]]
-            if learns:
-                index = torch.tensor(learns, device=x.device)
-                self._learn_derivatives(x[index] - self.previous_input[index], n, lrs)
-            self._solve_at(reframe, n)
-            self.previous_input.copy_(x)
-            has_previous = [True] * n_streams
-            if collect:
-                centred = x - w.running_mean  # (B, I)
-                z = centred @ w.vectors.T * w.whitening_scale()  # (B, I) @ (I, K) -> (B, K)
-                outputs.append(z @ self.mca_weights.T)  # (B, K) @ (K, J) -> (B, J)
-        if n_steps:
-            self.has_previous.fill_(True)
-        if not collect:
-            return None
-        if not outputs:
-            return samples.new_empty(n_streams, 0, self.out_features)
-        return torch.stack(outputs, dim=1)  # (B, T, J)
-
-    def _follow_frame(self, reframe: Reframe | None) -> None:
-        """Carry the derivative statistics along when the whitening's frame moved."""
-        if self.rule == "eigen" and reframe is not None and reframe.change is not None:
-            self.derivative_covariance.copy_(carry(self.derivative_covariance, reframe.change))
-
-    def _learn_derivatives(self, differences: Tensor, n: int, lrs: Tensor) -> None:
-        """Learn from the ``(m, I)`` temporal differences ``d`` of one time step (``m = 1``
-        for one stream)."""
-        w = self.whitening
-        raw = differences @ w.vectors.T  # (m, I) @ (I, K) -> (m, K): V d
-        derivatives = raw * w.whitening_scale()  # (m, K) whitened: S d
-        if self.rule == "eigen":
-            if w._framed:
-                coordinates = differences @ w.frame.T  # (m, K): F d, as CCIPCA's statistic
-                count = self.derivative_count.to(raw.dtype) + 1
-                w_old, w_new = amnesic_weights(count, self.amnesia)
-                covariance = accumulate(self.derivative_covariance, coordinates, w_old, w_new)
-                self.derivative_covariance.copy_(covariance)
-                self.derivative_count.add_(1)
-        else:
-            self._cimca_step(derivatives, n, lrs)
-            # CIMCA's features move every step: their slowness is a running average of
-            # the squared responses (rule 'eigen' reads it off each solve instead).
-            w_old, w_new = amnesic_weights(self.n_derivatives.to(raw.dtype) + 1, self.amnesia)
-            speed = (derivatives @ self.mca_weights.T).square().mean(0)  # (m, J) -> (J,)
-            self.running_slowness.mul_(w_old).add_(w_new * speed)
-        self.n_derivatives.add_(1)
-
-    def _cimca_step(self, derivatives: Tensor, n: int, lrs: Tensor) -> None:
-        """rule='cimca': the gamma estimator and one CIMCA step on ``(m, K)`` whitened
-        derivatives (the per-sample rule for one, the batch-mean rule for several)."""
-        single = len(derivatives) == 1
-        if single:
-            self.derivative_pca._step(derivatives[0], 0)
-        else:
-            self.derivative_pca._step_streams(derivatives, 0)
-        if n <= self.mca_start:
-            return
-        gamma = self.current_gamma
-        if self.lr_half_life is not None:
-            lrs = lrs / (1 + self.n_derivatives.to(lrs.dtype) / self.lr_half_life)
-        # A step is stable only while eta (|dz|^2 + gamma) < 1. While the whitening is
-        # young its eigenvalue estimates are tiny and dz can be huge: cap the rate there
-        # (inactive in steady state, where |dz|^2 is about 2 whitening_dim at most). For
-        # several derivatives |dz|^2 = ||dz dz^T|| becomes the Frobenius norm of their
-        # mean outer product (>= its largest eigenvalue).
-        if single:
-            size = derivatives[0] @ derivatives[0]
-        else:
-            size = torch.linalg.matrix_norm(derivatives.T @ derivatives / len(derivatives))
-        lrs = torch.minimum(lrs, 1 / (1 + size + gamma))
-        if single:
-            weights = cimca_update(self.mca_weights, derivatives[0], lrs, gamma)
-        else:
-            weights = cimca_batch_update(self.mca_weights, derivatives, lrs, gamma)
-        self.mca_weights.copy_(weights)
-
-    def _solve_at(self, reframe: Reframe | None, n: int) -> None:
-        """rule='eigen': at each re-orthonormalisation of the whitening (early ones at
-        doubling intervals included, :func:`~torch_incsfa.subspace.early_reframe`), the
-        slow features become the slow directions of the subspace statistics
-        (:func:`~torch_incsfa.subspace.slow_directions`), once they hold at least K
-        samples and K derivatives."""
-        if self.rule != "eigen" or reframe is None or n <= self.mca_start:
-            return
-        w, k = self.whitening, self.whitening_dim
-        if int(w.frame_count) < k or int(self.derivative_count) < k:
-            return
-        # z = S u has coordinates F u / sqrt(max(lambda, eps)) (CCIPCA.whitening_scale):
-        # the features' coefficients on z are those on F u times that root.
-        root = w.vectors.norm(dim=1).clamp_min(self.eps).sqrt()  # (K,)
-        solved = slow_directions(
-            w.frame_covariance,
-            self.derivative_covariance,
-            self.out_features,
-            eps=self.eps,
-            reference=(self.mca_weights / root).T,  # (K, J): the current features
-        )
-        if solved is not None:
-            directions, slowness = solved  # (K, J), (J,)
-            self.mca_weights.copy_(directions.T * root)  # (J, K)
-            self.running_slowness.copy_(slowness)
 
     def forward(self, x: Tensor, is_init: Tensor | None = None) -> Tensor:
         """Slow features of ``x``; in training mode learn from ``x`` first, in order.

@@ -1,0 +1,49 @@
+"""Linear-algebra helpers every stage shares (a leaf module: it imports no other part of
+the library)."""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+TINY = 1e-30
+"""Floor of a norm before dividing by it (a zero vector stays zero, never NaN)."""
+
+
+def unit_rows(vectors: Tensor) -> Tensor:
+    """``vectors`` with each row divided by its norm (zero rows stay zero)."""
+    return vectors / vectors.norm(dim=1, keepdim=True).clamp_min(TINY)
+
+
+def whitening_scale(norms: Tensor, eps: float) -> Tensor:
+    r"""Factors :math:`1 / (\lambda_j \sqrt{\max(\lambda_j, \epsilon)})` that turn raw
+    projections onto CCIPCA's unnormalised vectors (norm :math:`\lambda_j`) into whitened
+    coordinates: ``S = whitening_scale(vectors.norm(dim=1), eps)[:, None] * vectors``."""
+    return 1.0 / (norms.clamp_min(TINY) * norms.clamp_min(eps).sqrt())
+
+
+def orthonormalize(vectors: Tensor) -> Tensor:
+    """Gram-Schmidt the directions of ``vectors`` in row order, keeping their norms.
+
+    CCIPCA's estimates lose orthogonality where eigenvalues are close; whitening
+    with a non-orthogonal basis gives a signal that is not white. Row ``j`` keeps its
+    length (the eigenvalue estimate) and sign, and becomes orthogonal to rows ``< j``.
+
+    Args:
+        vectors: ``(K, I)`` with ``K <= I`` and non-zero rows.
+
+    Returns:
+        ``(K, I)`` with orthogonal rows of the same norms.
+
+    Examples::
+
+        >>> v = orthonormalize(torch.tensor([[2.0, 0.0], [1.0, 1.0]]))
+        >>> [round(n, 4) for n in v.norm(dim=1).tolist()]  # the norms are kept
+        [2.0, 1.4142]
+        >>> v[1].abs()  # row 1 is now orthogonal to row 0
+        tensor([0.0000, 1.4142])
+    """
+    norms = vectors.norm(dim=1, keepdim=True)  # (K, 1)
+    q, r = torch.linalg.qr(vectors.T)  # (I, K), (K, K)
+    signs = torch.where(torch.diagonal(r) < 0, -1.0, 1.0).to(vectors.dtype)  # (K,)
+    return (q * signs).T * norms
