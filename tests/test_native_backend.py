@@ -243,7 +243,7 @@ def test_edited_layer_runs_the_reference_path(monkeypatch) -> None:
     # The compiled loop assumes one amnesic function for all statistics.
     sfa = IncSFA(IN, 2, whitening_dim=4, backend="native")
     sfa.derivative_pca.amnesia = FAST_AMNESIA
-    assert not sfa._native_compatible()
+    assert not sfa.hyper.as_constructed
     monkeypatch.setattr(IncSFA, "_learn_native", None)  # would raise if called
     sfa(_stream(torch.float32)[:30])
 

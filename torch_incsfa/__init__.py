@@ -1,25 +1,35 @@
 """torch-incsfa: incremental slow feature analysis as stateful, no-grad PyTorch layers."""
 
-from . import reference
+from . import backends, distributed, functional, reference
 from .amnesic import NO_AMNESIA, Amnesia
 from .ccipca import CCIPCA, ccipca_batch_update, ccipca_update, orthonormalize
 from .cimca import cimca_batch_update, cimca_update
 from .expansion import QuadraticExpansion, quadratic_features
+from .hyper import CIMCA, CCIPCAHyper, IncSFAHyper
 from .incsfa import IncSFA
 from .receptive_fields import ReceptiveFields, field_index
+from .state import CCIPCAState, IncSFAState
 
 __all__ = [
     "CCIPCA",
+    "CIMCA",
     "NO_AMNESIA",
     "Amnesia",
+    "CCIPCAHyper",
+    "CCIPCAState",
     "IncSFA",
+    "IncSFAHyper",
+    "IncSFAState",
     "QuadraticExpansion",
     "ReceptiveFields",
+    "backends",
     "ccipca_batch_update",
     "ccipca_update",
     "cimca_batch_update",
     "cimca_update",
+    "distributed",
     "field_index",
+    "functional",
     "orthonormalize",
     "quadratic_features",
     "reference",

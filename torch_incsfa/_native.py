@@ -17,14 +17,12 @@ writing anything, so a read-only cache works. Building from ``pyproject.toml`` w
 torch inside pip's isolated build environment, which would pull an unpinned (CUDA)
 torch.
 
-Backends, per layer (``backend=`` argument) or for every ``"auto"`` layer through the
-environment variable ``TORCH_INCSFA_BACKEND``:
-
-* ``"auto"``: the native loops when they are available and the layer is on the CPU,
-  else the PyTorch path (with a one-time warning saying why);
-* ``"native"``: the native loops, or an error;
-* ``"torch"``: the pure PyTorch reference path (per-sample calls of
-  :func:`~torch_incsfa.ccipca_update` and :func:`~torch_incsfa.cimca_update`).
+Which implementation runs is the process-wide setting :data:`torch_incsfa.backends.native`
+(``enabled``, ``strict``; the environment variable ``TORCH_INCSFA_BACKEND`` until set):
+the native loops when they are available and the layer is on the CPU, else the PyTorch
+path (with a one-time warning saying why), or an error under ``strict``. The layers'
+``backend=`` argument of earlier versions still overrides it per layer, with a
+deprecation warning.
 """
 
 from __future__ import annotations
@@ -42,9 +40,10 @@ from types import ModuleType
 
 import torch
 
-BACKENDS = ("auto", "native", "torch")
+from . import backends
+
+BACKENDS = backends.MODES
 _SOURCE = Path(__file__).resolve().parent / "csrc" / "stream.cpp"
-_ENV = "TORCH_INCSFA_BACKEND"
 
 _lock = threading.Lock()
 _module: ModuleType | None = None
@@ -52,10 +51,20 @@ _error: str | None = None
 _warned: set[str] = set()
 
 
-def check_backend(layer: str, backend: str) -> str:
-    """Validate a ``backend=`` argument."""
+def check_backend(layer: str, backend: str | None) -> str | None:
+    """Validate a (deprecated) per-layer ``backend=`` argument; ``None``: the setting of
+    :mod:`torch_incsfa.backends`."""
+    if backend is None:
+        return None
     if backend not in BACKENDS:
         raise ValueError(f"{layer}: backend must be one of {BACKENDS}, got {backend!r}")
+    warnings.warn(
+        f"{layer}(backend={backend!r}) is deprecated: the implementation is a process-wide "
+        "setting, torch_incsfa.backends.native (e.g. `with torch_incsfa.backends.native."
+        "using('torch'):`); the argument will be removed in the next version",
+        FutureWarning,
+        stacklevel=4,
+    )
     return backend
 
 
@@ -199,24 +208,24 @@ def _warn_once(key: str, message: str) -> None:
         warnings.warn(message, RuntimeWarning, stacklevel=4)
 
 
-def select(layer: str, backend: str, device: torch.device) -> ModuleType | None:
+def select(layer: str, backend: str | None, device: torch.device) -> ModuleType | None:
     """The native module to run a layer's learning loop with, or ``None`` for PyTorch.
 
     Args:
         layer: the layer's name, for messages.
-        backend: the layer's ``backend`` argument.
+        backend: the layer's deprecated ``backend`` override, ``None`` for the setting of
+            :data:`torch_incsfa.backends.native`.
         device: the device of the layer's buffers.
     """
-    if backend == "auto":
-        # Set but empty (``TORCH_INCSFA_BACKEND=``) means unset, as shells use it.
-        backend = os.environ.get(_ENV, "").strip() or "auto"
-        if backend not in BACKENDS:
-            raise ValueError(f"{_ENV} must be one of {BACKENDS}, got {backend!r}")
+    if backend is None or backend == "auto":
+        backend = backends.native.mode
     if backend == "torch" or device.type == "meta":
         return None
     if device.type != "cpu":
         if backend == "native":
-            raise RuntimeError(f"{layer}: backend='native' runs on the CPU only, not {device}")
+            raise RuntimeError(
+                f"{layer}: the native backend (strict) runs on the CPU only, not {device}"
+            )
         _warn_once(
             f"device:{device.type}",
             f"torch_incsfa: the native kernels are CPU-only; {layer} on {device} uses the "

@@ -8,6 +8,7 @@ import torch
 from torch import Tensor
 
 from . import _native, distributed, functional
+from ._deprecation import EXECUTION_POLICY, deprecated_arguments
 from ._layer import StatefulLayer
 from ._validation import (
     check_not_meta,
@@ -75,20 +76,17 @@ class CCIPCA(StatefulLayer):
             ``rayleigh_ritz`` needs them; IncSFA's slow-feature solve asks for them
             without the rotation). Needs ``orthonormalize_every``.
         eps: floor on eigenvalues when whitening.
-        backend: ``"auto"`` (the compiled CPU loop when available, see
-            :doc:`performance`), ``"native"`` or ``"torch"`` (per-sample
-            :func:`ccipca_update`); both compute the same updates up to float rounding.
-        sync_every: data-parallel learning: after every this many samples learned
-            (whenever ``n_samples`` reaches a multiple of it, also inside a chunk)
-            merge the statistics over ``sync_group`` with :meth:`sync_`; ``None``
-            (default) never. A no-op unless :mod:`torch.distributed` is initialised
-            with more than one rank.
-        sync_group: the process group of those merges (``None``: the default group).
-            Not part of the state.
         device: device of the buffers.
         dtype: floating dtype of the statistics (half precision is kept in float32).
 
-    **Data-parallel learning** (:meth:`sync_`, ``sync_every``; see :doc:`distributed`).
+    How the updates run is not a constructor argument: the native CPU loop or the
+    PyTorch reference is the process-wide setting :mod:`torch_incsfa.backends`, merges
+    with other ranks are set up by :func:`torch_incsfa.distributed.sync_every` (the
+    ``backend``, ``sync_every`` and ``sync_group`` arguments of earlier versions still
+    work, with a deprecation warning).
+
+    **Data-parallel learning** (:meth:`sync_`, :func:`~torch_incsfa.distributed.sync_every`;
+    see :doc:`distributed`).
     Each rank learns from its own stream; a merge replaces every rank's statistics by
     the same combination: the running mean is the ``n_samples``-weighted average (the
     exact mean of the pooled data for plain averages), each vector :math:`v_j` the
@@ -135,14 +133,14 @@ class CCIPCA(StatefulLayer):
         rayleigh_ritz: bool = True,
         track_subspace: bool | None = None,
         eps: float = 1e-8,
-        backend: str = "auto",
-        sync_every: int | None = None,
-        sync_group: Any = None,
         device: torch.device | str | None = None,
         dtype: torch.dtype | None = None,
+        **deprecated: Any,
     ) -> None:
         super().__init__()
-        self.backend = _native.check_backend("CCIPCA", backend)
+        old = deprecated_arguments("CCIPCA", deprecated, EXECUTION_POLICY)
+        self.backend = _native.check_backend("CCIPCA", old.get("backend"))
+        sync_every, sync_group = old.get("sync_every"), old.get("sync_group")
         check_number("CCIPCA", "sync_every", sync_every, at_least=1, optional=True, integer=True)
         check_number("CCIPCA", "eps", eps, above=0)
         self.sync_every = sync_every

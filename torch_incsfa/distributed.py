@@ -62,7 +62,6 @@ except ImportError:  # pragma: no cover
     dist = None  # type: ignore[assignment]
 
 
-
 def is_active(group: Any = None) -> bool:
     """Whether a merge over ``group`` (``None``: the default group) would do anything."""
     if dist is None or not dist.is_available() or not dist.is_initialized():
@@ -171,6 +170,38 @@ def merged_frame(vectors: Tensor) -> Tensor:
     vectors, orthonormal since :func:`merge_ccipca_vectors` re-orthonormalised them (the
     frame a re-orthonormalisation of those vectors would set locally)."""
     return unit_rows(vectors)
+
+
+# --- the schedule of merges ---------------------------------------------------------
+def sync_every(module: Any, every: int | None, group: Any = None) -> Any:
+    """Merge the statistics of every CCIPCA / IncSFA layer in ``module`` over ``group``
+    after every ``every`` time steps it learns (whenever its sample count reaches a
+    multiple of ``every``, also inside a chunk); ``every=None`` stops the merges. Returns
+    ``module``, changed in place, as :meth:`torch.nn.SyncBatchNorm.convert_sync_batchnorm`
+    does for BatchNorm.
+
+    The schedule is execution policy, not state: it is not in the ``state_dict``. The
+    merges are a no-op unless :mod:`torch.distributed` is initialised with more than one
+    rank. A layer inside an IncSFA (its whitening and :math:`\\gamma` estimator) is merged
+    by that IncSFA's merge, not on its own. See :doc:`distributed`.
+
+    Examples::
+
+        >>> from torch_incsfa import IncSFA, distributed
+        >>> sfa = distributed.sync_every(IncSFA(20, 3, whitening_dim=8), 1000)
+        >>> sfa.sync_every
+        1000
+    """
+    if every is not None and (isinstance(every, bool) or not isinstance(every, int) or every < 1):
+        raise ValueError(f"sync_every: every must be an int >= 1 or None, got {every!r}")
+    # The mergeable layers are those with a sync_ method (CCIPCA, IncSFA: they import
+    # this module, so it cannot import them); those inside another merge with it.
+    mergeable = [m for m in module.modules() if callable(getattr(m, "sync_", None))]
+    inner = {id(m) for layer in mergeable for m in layer.modules() if m is not layer}
+    for layer in mergeable:
+        if id(layer) not in inner:
+            layer.sync_every, layer.sync_group = every, group
+    return module
 
 
 # --- layer states --------------------------------------------------------------------

@@ -65,14 +65,6 @@ class Progress:
 
 
 # --- CCIPCA -----------------------------------------------------------------------------
-def derivative_hyper(hyper: IncSFAHyper) -> CCIPCAHyper:
-    """The hyperparameters of IncSFA's :math:`\\gamma` estimator: a one-component CCIPCA
-    of the whitened derivatives, uncentred, never re-orthonormalised, with the
-    whitening's amnesia."""
-    w = hyper.whitening
-    return CCIPCAHyper(w.amnesia, False, None, False, False, w.eps, w.init_tolerance)
-
-
 def ccipca_step(
     state: CCIPCAState, hyper: CCIPCAHyper, samples: Tensor, progress: Progress
 ) -> Reframe | None:
@@ -251,7 +243,7 @@ def cimca_step(
     rule for several), after ``mca_start`` samples."""
     cimca = hyper.cimca
     assert cimca is not None
-    ccipca_step(state.derivative_pca, derivative_hyper(hyper), derivatives, gamma_progress)
+    ccipca_step(state.derivative_pca, hyper.derivative, derivatives, gamma_progress)
     if n <= hyper.mca_start:
         return
     gamma = current_gamma(state, cimca)

@@ -11,7 +11,9 @@ native call). "Off" is ``None`` everywhere; the native table leaves such an entr
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
+from ._validation import check_number
 from .amnesic import Amnesia
 
 INIT_TOLERANCE = 1e-3
@@ -69,18 +71,81 @@ class CIMCA:
     lr_half_life: float | None = None
 
 
+CIMCA_KNOBS = tuple(CIMCA.__dataclass_fields__)
+"""The fields of :class:`CIMCA`, the knobs of the paper's rule."""
+RULES = ("eigen", "cimca")
+"""IncSFA's rules by name."""
+
+
+def derivative_hyper(whitening: CCIPCAHyper) -> CCIPCAHyper:
+    """The :math:`\\gamma` estimator IncSFA builds beside a whitening stage: a
+    one-component CCIPCA of the whitened derivatives, uncentred, never
+    re-orthonormalised, with the whitening's amnesia."""
+    return CCIPCAHyper(
+        whitening.amnesia, False, None, False, False, whitening.eps, whitening.init_tolerance
+    )
+
+
+def rule_record(rule: str | CIMCA, knobs: dict[str, Any]) -> CIMCA | None:
+    """IncSFA's ``rule`` argument (``"eigen"``, ``"cimca"`` or a :class:`CIMCA` record)
+    and CIMCA knobs given apart (``knobs``: the deprecated constructor arguments, the
+    scikit-learn estimator's parameters) as one checked :class:`CIMCA` record, ``None``
+    for the eigen rule."""
+    if isinstance(rule, CIMCA):
+        if knobs:
+            raise ValueError(
+                f"IncSFA: {', '.join(knobs)} given twice: in rule=CIMCA(...) and as arguments"
+            )
+        cimca = rule
+    elif rule == "cimca":
+        cimca = CIMCA(**knobs)
+    elif rule == "eigen":
+        if knobs:
+            raise ValueError(
+                f"IncSFA: {', '.join(knobs)} only appl{'ies' if len(knobs) == 1 else 'y'} "
+                "to rule='cimca' or rule=CIMCA(...) (the default rule='eigen' has no learning "
+                "rate: it "
+                "solves for the slow features of its running statistics)"
+            )
+        return None
+    else:
+        raise ValueError(f"IncSFA: rule must be one of {RULES} or a CIMCA record, got {rule!r}")
+    check_number("IncSFA", "lr", cimca.lr, above=0)
+    check_number("IncSFA", "lr_feature_decay", cimca.lr_feature_decay, at_least=0)
+    check_number("IncSFA", "lr_half_life", cimca.lr_half_life, above=0, optional=True)
+    check_number("IncSFA", "gamma", cimca.gamma, above=0, optional=True)
+    check_number("IncSFA", "gamma_margin", cimca.gamma_margin, above=0)
+    return cimca
+
+
 @dataclass(frozen=True)
 class IncSFAHyper:
-    """How an IncSFA layer learns: its whitening stage, its rule (``None`` for the
-    default eigen rule, a :class:`CIMCA` record otherwise) and the warm-up."""
+    """How an IncSFA layer learns: its whitening stage, its :math:`\\gamma` estimator,
+    its rule (``None`` for the default eigen rule, a :class:`CIMCA` record otherwise)
+    and the warm-up."""
 
     whitening: CCIPCAHyper
+    derivative: CCIPCAHyper
     cimca: CIMCA | None
     mca_start: int
 
     @property
     def eigen(self) -> bool:
         return self.cimca is None
+
+    @property
+    def as_constructed(self) -> bool:
+        """Whether the stages are set up as the IncSFA constructor sets them (centred
+        whitening without the Ritz rotation, subspace statistics exactly under the eigen
+        rule, the :math:`\\gamma` estimator of :func:`derivative_hyper`). The compiled
+        loops assume it; a layer whose stages were edited apart runs in PyTorch."""
+        w = self.whitening
+        return (
+            w.center
+            and not w.rayleigh_ritz
+            and w.track_subspace == self.eigen
+            and self.derivative == derivative_hyper(w)
+        )
 
     def native(self) -> dict[str, float]:
         """The whitening's table plus the rule's entries (``None`` ones left out)."""

@@ -8,6 +8,7 @@ import torch
 from torch import Tensor
 
 from . import _native, distributed, functional
+from ._deprecation import EXECUTION_POLICY, deprecated_arguments
 from ._layer import StatefulLayer
 from ._validation import (
     check_is_init,
@@ -18,19 +19,16 @@ from ._validation import (
     check_streams,
     checked_samples,
 )
-from .amnesic import Amnesia
+from .amnesic import Amnesia, as_amnesia
 from .ccipca import CCIPCA
-from .hyper import CIMCA, IncSFAHyper
+from .hyper import CIMCA, CIMCA_KNOBS, RULES, IncSFAHyper, rule_record
 from .state import IncSFAState
 
-RULES = ("eigen", "cimca")
+__all__ = ["RULES", "IncSFA"]
 
-
-# The paper's rule and its knobs, with the values of the authors' setting.
-_CIMCA_DEFAULTS = {
-    "lr": 2e-4,
-    "gamma_margin": 1.2,
-    "lr_feature_decay": 0.0,
+_MOVED_ARGUMENTS = {
+    **{name: f"pass rule=CIMCA({name}=...) (torch_incsfa.CIMCA)" for name in CIMCA_KNOBS},
+    **EXECUTION_POLICY,
 }
 
 
@@ -105,21 +103,12 @@ class IncSFA(StatefulLayer):
         out_features: number of slow features :math:`J \\le` ``whitening_dim``.
         whitening_dim: number of principal components kept by the whitening stage,
             :math:`K \\ll I` (noise directions get amplified otherwise).
-        rule: ``"eigen"`` (default) or ``"cimca"`` (the paper's), see above.
-        lr: rule ``cimca``: slow-feature learning rate :math:`\\eta` (default 0.0002,
-            the paper's).
-        gamma: rule ``cimca``: fixed lateral-inhibition strength :math:`\\gamma`;
-            ``None`` estimates it online. It must exceed the largest eigenvalue of the
-            derivative covariance; for white input that eigenvalue is at most 4.
-        gamma_margin: rule ``cimca``: factor applied to the online estimate of that
-            eigenvalue (default 1.2).
-        lr_feature_decay: rule ``cimca``: :math:`c_\\eta`, slower rates for higher
-            features (the authors' code uses 1.2); 0 (default) gives every feature the
-            rate ``lr``.
-        lr_half_life: rule ``cimca``: if set, the rates decay as :math:`\\eta_i(t) =
-            \\eta_i / (1 + t / \\tau)` with :math:`t` the number of derivative updates so
-            far and :math:`\\tau` this value; ``None`` keeps them constant.
-            (These five apply to ``cimca`` only: given with ``rule="eigen"`` they raise.)
+        rule: ``"eigen"`` (default), or the paper's CIMCA rule: ``"cimca"`` (its
+            default setting) or a :class:`~torch_incsfa.CIMCA` record with its learning
+            rate, :math:`\\gamma` and schedule (``lr``, ``gamma``, ``gamma_margin``,
+            ``lr_feature_decay``, ``lr_half_life``; see there). Those knobs were
+            constructor arguments before; passing them so still works, with a
+            deprecation warning.
         mca_start: number of samples the whitening stage sees before the slow
             features start learning (a warm-up: no CIMCA step, or no solve, before).
         amnesia: amnesic averaging parameters of every running statistic (the mean,
@@ -134,20 +123,17 @@ class IncSFA(StatefulLayer):
             ``eigen``, every ``whitening_dim`` under ``cimca`` (whose whitening must
             stay orthonormal at every step); ``None`` never (``cimca`` only).
         eps: floor on the whitening eigenvalues.
-        backend: ``"auto"`` (the compiled CPU loop when available, see
-            :doc:`performance`), ``"native"`` or ``"torch"`` (the per-sample reference
-            implementation); both compute the same updates up to float rounding.
-        sync_every: data-parallel learning: after every this many time steps learned
-            (whenever the whitening's ``n_samples`` reaches a multiple of it, also
-            inside a chunk) merge the statistics over ``sync_group`` with
-            :meth:`sync_`; ``None`` (default) never. A no-op unless
-            :mod:`torch.distributed` is initialised with more than one rank.
-        sync_group: the process group of those merges (``None``: the default group).
-            Not part of the state.
         device: device of the buffers.
         dtype: floating dtype of the statistics (half precision is kept in float32).
 
-    **Data-parallel learning** (:meth:`sync_`, ``sync_every``; see :doc:`distributed`).
+    How the updates are executed is not a constructor argument: the native CPU loops or
+    the PyTorch reference is the process-wide setting :mod:`torch_incsfa.backends`, and
+    merges with other ranks are set up by :func:`torch_incsfa.distributed.sync_every`
+    (the ``backend``, ``sync_every`` and ``sync_group`` arguments of earlier versions
+    still work, with a deprecation warning).
+
+    **Data-parallel learning** (:meth:`sync_`, :func:`~torch_incsfa.distributed.sync_every`;
+    see :doc:`distributed`).
     Each rank learns from its own stream(s) with its own copy of the layer (start every
     rank from the same state: the same seed or checkpoint); a merge gives every rank
     the same statistics. The whitening CCIPCA and the :math:`\\gamma` estimator merge
@@ -196,64 +182,35 @@ class IncSFA(StatefulLayer):
         out_features: int,
         *,
         whitening_dim: int,
-        rule: str = "eigen",
-        lr: float | None = None,
-        gamma: float | None = None,
-        gamma_margin: float | None = None,
-        lr_feature_decay: float | None = None,
-        lr_half_life: float | None = None,
+        rule: str | CIMCA = "eigen",
         mca_start: int = 0,
         amnesia: Amnesia | tuple[float, float, float, float] | None = None,
         orthonormalize_every: int | str | None = "auto",
         eps: float = 1e-8,
-        backend: str = "auto",
-        sync_every: int | None = None,
-        sync_group: Any = None,
         device: torch.device | str | None = None,
         dtype: torch.dtype | None = None,
+        **deprecated: Any,
     ) -> None:
         super().__init__()
-        self.backend = _native.check_backend("IncSFA", backend)
+        old = deprecated_arguments("IncSFA", deprecated, _MOVED_ARGUMENTS)
+        self.backend = _native.check_backend("IncSFA", old.get("backend"))
+        sync_every, self.sync_group = old.get("sync_every"), old.get("sync_group")
         check_number("IncSFA", "sync_every", sync_every, at_least=1, optional=True, integer=True)
+        self.sync_every = sync_every
         for name, size in (("in_features", in_features), ("out_features", out_features),
                            ("whitening_dim", whitening_dim)):  # fmt: skip
             check_number("IncSFA", name, size, at_least=1, integer=True)
         check_number("IncSFA", "eps", eps, above=0)
-        self.sync_every = sync_every
-        self.sync_group = sync_group
         if not 1 <= out_features <= whitening_dim <= in_features:
             raise ValueError(
                 "IncSFA: need 1 <= out_features <= whitening_dim <= in_features, got "
                 f"out_features={out_features}, whitening_dim={whitening_dim}, "
                 f"in_features={in_features}"
             )
-        if rule not in RULES:
-            raise ValueError(f"IncSFA: rule must be one of {RULES}, got {rule!r}")
-        cimca_knobs = {
-            "lr": lr,
-            "gamma": gamma,
-            "gamma_margin": gamma_margin,
-            "lr_feature_decay": lr_feature_decay,
-            "lr_half_life": lr_half_life,
-        }
-        if rule == "eigen":
-            given = [name for name, value in cimca_knobs.items() if value is not None]
-            if given:
-                raise ValueError(
-                    f"IncSFA: {', '.join(given)} only appl{'ies' if len(given) == 1 else 'y'} "
-                    "to rule='cimca' (the default rule='eigen' has no learning rate: it "
-                    "solves for the slow features of its running statistics)"
-                )
-        else:
-            lr = _CIMCA_DEFAULTS["lr"] if lr is None else lr
-            gamma_margin = _CIMCA_DEFAULTS["gamma_margin"] if gamma_margin is None else gamma_margin
-            if lr_feature_decay is None:
-                lr_feature_decay = _CIMCA_DEFAULTS["lr_feature_decay"]
-            check_number("IncSFA", "lr", lr, above=0)
-            check_number("IncSFA", "lr_feature_decay", lr_feature_decay, at_least=0)
-            check_number("IncSFA", "lr_half_life", lr_half_life, above=0, optional=True)
-            check_number("IncSFA", "gamma", gamma, above=0, optional=True)
-            check_number("IncSFA", "gamma_margin", gamma_margin, above=0)
+        # None was each knob's default: given as None it is not given.
+        knobs = {k: old[k] for k in CIMCA_KNOBS if old.get(k) is not None}
+        cimca = rule_record(rule, knobs)
+        rule = "eigen" if cimca is None else "cimca"
         check_number("IncSFA", "mca_start", mca_start, at_least=0, integer=True)
         if orthonormalize_every == "auto":
             # CIMCA needs a nearly orthonormal whitening at every step. The eigen rule
@@ -276,11 +233,12 @@ class IncSFA(StatefulLayer):
         self.out_features = out_features
         self.whitening_dim = whitening_dim
         self.rule = rule
-        self.lr = lr
-        self.gamma = gamma
-        self.gamma_margin = gamma_margin
-        self.lr_feature_decay = lr_feature_decay
-        self.lr_half_life = lr_half_life
+        # The rule's knobs as attributes (None under the eigen rule), read by hyper.
+        self.lr = None if cimca is None else cimca.lr
+        self.gamma = None if cimca is None else cimca.gamma
+        self.gamma_margin = None if cimca is None else cimca.gamma_margin
+        self.lr_feature_decay = None if cimca is None else cimca.lr_feature_decay
+        self.lr_half_life = None if cimca is None else cimca.lr_half_life
         self.mca_start = mca_start
         self.eps = eps
         self.whitening = CCIPCA(
@@ -294,10 +252,9 @@ class IncSFA(StatefulLayer):
             rayleigh_ritz=False,
             track_subspace=rule == "eigen",
             eps=eps,
-            backend=backend,
             **factory_kwargs,
         )
-        self.amnesia = self.whitening.amnesia
+        self.whitening.backend = self.backend
         self.orthonormalize_every = orthonormalize_every
         # The gamma estimator of rule='cimca' (unused by rule='eigen').
         self.derivative_pca = CCIPCA(
@@ -306,9 +263,9 @@ class IncSFA(StatefulLayer):
             center=False,
             amnesia=amnesia,
             orthonormalize_every=None,
-            backend=backend,
             **factory_kwargs,
         )
+        self.derivative_pca.backend = self.backend
         self.register_buffer(
             "mca_weights", torch.empty(out_features, whitening_dim, **factory_kwargs)
         )
@@ -352,9 +309,13 @@ class IncSFA(StatefulLayer):
         input)."""
         return 1 if self.previous_input.dim() == 1 else self.previous_input.shape[0]
 
-    def _set_streams(self, streams: int) -> None:
-        # Called after validation only. The stream buffers keep their single-stream
-        # shapes (I,) and () for one stream, so old checkpoints and code keep working.
+    def set_streams(self, streams: int) -> None:
+        """Keep the previous samples of ``streams`` parallel streams (what a ``(B, T, I)``
+        call with ``B = streams`` does first). A change of the number starts a new
+        episode in every stream; the same number changes nothing."""
+        check_number("IncSFA", "streams", streams, at_least=1, integer=True)
+        # The stream buffers keep their single-stream shapes (I,) and () for one
+        # stream, so old checkpoints and code keep working.
         if streams == self.n_streams:
             return
         shape = () if streams == 1 else (streams,)
@@ -398,7 +359,7 @@ class IncSFA(StatefulLayer):
         self._check_checkpoint(state_dict, prefix, strict and not self._non_strict_load)
         previous = state_dict.get(prefix + "previous_input")
         if isinstance(previous, Tensor):
-            self._set_streams(1 if previous.dim() == 1 else previous.shape[0])
+            self.set_streams(1 if previous.dim() == 1 else previous.shape[0])
         super()._load_from_state_dict(state_dict, prefix, local_metadata, strict, *args)
 
     # --- learned quantities --------------------------------------------------------
@@ -428,6 +389,15 @@ class IncSFA(StatefulLayer):
         cimca = self.hyper.cimca
         return None if cimca is None else functional.current_gamma(self.state, cimca)
 
+    @property
+    def amnesia(self) -> Amnesia:
+        """The amnesic parameters of every running statistic (set on both stages)."""
+        return self.whitening.amnesia
+
+    @amnesia.setter
+    def amnesia(self, value: Amnesia | tuple[float, float, float, float] | None) -> None:
+        self.whitening.amnesia = self.derivative_pca.amnesia = as_amnesia(value)
+
     # --- the named state and hyperparameters -------------------------------------------
     @property
     def state(self) -> IncSFAState:
@@ -452,7 +422,7 @@ class IncSFA(StatefulLayer):
                 lr_feature_decay=self.lr_feature_decay,
                 lr_half_life=self.lr_half_life,
             )
-        return IncSFAHyper(self.whitening.hyper, cimca, self.mca_start)
+        return IncSFAHyper(self.whitening.hyper, self.derivative_pca.hyper, cimca, self.mca_start)
 
     def learning_rates(self) -> Tensor:
         """``(out_features,)`` CIMCA's rates before the schedule (zeros under
@@ -487,9 +457,11 @@ class IncSFA(StatefulLayer):
     def _learn_checked(
         self, x: Tensor, streams: int, starts: Tensor | None, collect: bool
     ) -> Tensor | None:
-        self._set_streams(streams)
+        self.set_streams(streams)
         native = _native.select("IncSFA", self.backend, self._device)
-        if native is not None and not self._native_compatible():
+        # The compiled loop assumes the stages as the constructor sets them up (one
+        # amnesic function for all statistics); a layer edited apart runs in PyTorch.
+        if native is not None and not self.hyper.as_constructed:
             native = None
         # x is in the statistics dtype already (checked_samples).
         if streams == 1:
@@ -541,18 +513,6 @@ class IncSFA(StatefulLayer):
         an initialised process group of more than one rank. See :doc:`distributed`."""
         distributed.sync_incsfa(self, self.sync_group if group is None else group)
         return self
-
-    def _native_compatible(self) -> bool:
-        # The compiled loop shares one amnesic function between its statistics, as
-        # the constructor sets them up; anything edited afterwards runs in PyTorch.
-        return (
-            self.derivative_pca.amnesia == self.whitening.amnesia == self.amnesia
-            and self.whitening.center
-            and not self.whitening.rayleigh_ritz
-            and self.whitening.track_subspace == (self.rule == "eigen")
-            and not self.derivative_pca.center
-            and self.derivative_pca.orthonormalize_every is None
-        )
 
     def _hyper(self) -> list[float]:
         """The hyperparameters of the compiled loop (``csrc/stream.cpp``: ``Hyper``)."""

@@ -317,23 +317,22 @@ class ReceptiveFields(StatefulLayer):
             return None
 
         def config_of(layer: IncSFA) -> tuple:
-            # _hyper() holds the rule and its settings; lr and lr_feature_decay are what
-            # _learning_rates() reads (None under rule='eigen', whose rates are zeros):
-            # plain attributes, cheaper than building every field's rate tensor per call.
-            # The sizes too: the loop takes the first layer's rates and output width.
-            return (layer._hyper(), layer.lr, layer.lr_feature_decay, layer.out_features,
-                    layer.whitening_dim, layer.training, layer._stats_dtype,
-                    layer.backend)  # fmt: skip
+            # The hyperparameter record holds the rule and its settings (the rates too):
+            # the loop takes the first layer's, with its sizes and dtype.
+            return (layer.hyper, layer.out_features, layer.whitening_dim, layer.training,
+                    layer.mca_weights.dtype, layer.backend)  # fmt: skip
 
+        if not isinstance(first, IncSFA):
+            return None
         config = config_of(first)
+        if not config[0].as_constructed:
+            return None
         for layer in self.layers:
             if not isinstance(layer, IncSFA):
                 return None
             if collect and not layer.training:  # a frozen layer only maps
                 return None
-            if layer.sync_every is not None or not layer._native_compatible():
-                return None
-            if config_of(layer) != config:
+            if layer.sync_every is not None or config_of(layer) != config:
                 return None
         return native
 
@@ -345,10 +344,10 @@ class ReceptiveFields(StatefulLayer):
         first = self.layers[0]
         lead = fields.shape[:-2]
         # (T, F, d) as gathered (no copy): the loop reads field f's rows F d apart.
-        x = fields.reshape(-1, self.n_fields, self.field_dim).to(first._stats_dtype)
+        x = fields.reshape(-1, self.n_fields, self.field_dim).to(first.mca_weights.dtype)
         x = x.contiguous()
         for layer in self.layers:
-            layer._set_streams(1)
+            layer.set_streams(1)
         out_shape = (x.shape[0], self.n_fields, first.out_features)
         out = x.new_empty(out_shape if collect else (0,))
         no_starts = torch.empty(0, dtype=torch.bool)
@@ -356,7 +355,7 @@ class ReceptiveFields(StatefulLayer):
             x,
             no_starts if starts is None else starts.reshape(-1).contiguous(),
             [layer._native_state() for layer in self.layers],
-            [first._learning_rates()] * self.n_fields,
+            [first.learning_rates()] * self.n_fields,
             first._hyper(),
             out,
         )

@@ -24,8 +24,10 @@ from sklearn.utils import check_random_state
 from sklearn.utils.validation import check_array, check_is_fitted, validate_data
 from torch import Tensor, nn
 
+from . import backends
 from .amnesic import Amnesia
 from .ccipca import CCIPCA
+from .hyper import CIMCA_KNOBS, rule_record
 from .incsfa import IncSFA
 
 __all__ = ["CCIPCATransformer", "IncSFATransformer"]
@@ -365,12 +367,12 @@ class CCIPCATransformer(_LayerTransformer):
             orthonormalize_every=self.orthonormalize_every,
             rayleigh_ritz=self.rayleigh_ritz,
             eps=self.eps,
-            backend=self.backend,
             dtype=dtype,
         )
 
     def _learn(self, layer: nn.Module, x: Tensor, starts: Tensor | None) -> None:
-        layer.update(x)
+        with backends.native.using(self.backend):
+            layer.update(x)
 
     def _principal_subspace(self) -> CCIPCA:
         return self.layer_
@@ -584,28 +586,27 @@ class IncSFATransformer(_LayerTransformer):
         # The layer draws its initial slow features from the global torch RNG: seed it
         # from random_state inside a fork, which leaves the caller's RNG as it was.
         seed = int(check_random_state(self.random_state).randint(np.iinfo(np.int32).max))
+        # The rule's knobs are estimator parameters (scikit-learn's get_params/set_params
+        # need flat ones): None is each one's default.
+        knobs = {name: getattr(self, name) for name in CIMCA_KNOBS}
+        knobs = {name: value for name, value in knobs.items() if value is not None}
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(seed)
             return IncSFA(
                 n_features,
                 j,
                 whitening_dim=k,
-                rule=self.rule,
-                lr=self.lr,
-                gamma=self.gamma,
-                gamma_margin=self.gamma_margin,
-                lr_feature_decay=self.lr_feature_decay,
-                lr_half_life=self.lr_half_life,
+                rule=rule_record(self.rule, knobs),
                 mca_start=self.mca_start,
                 amnesia=self.amnesia,
                 orthonormalize_every=self.orthonormalize_every,
                 eps=self.eps,
-                backend=self.backend,
                 dtype=dtype,
             )
 
     def _learn(self, layer: nn.Module, x: Tensor, starts: Tensor | None) -> None:
-        layer.update(x, is_init=starts)
+        with backends.native.using(self.backend):
+            layer.update(x, is_init=starts)
 
     def _principal_subspace(self) -> CCIPCA:
         return self.layer_.whitening
