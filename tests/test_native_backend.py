@@ -244,7 +244,7 @@ def test_edited_layer_runs_the_reference_path(monkeypatch) -> None:
     sfa = IncSFA(IN, 2, whitening_dim=4, backend="native")
     sfa.derivative_pca.amnesia = FAST_AMNESIA
     assert not sfa.hyper.as_constructed
-    monkeypatch.setattr(IncSFA, "_learn_native", None)  # would raise if called
+    monkeypatch.setattr(_native, "run_incsfa", None)  # would raise if called
     sfa(_stream(torch.float32)[:30])
 
 

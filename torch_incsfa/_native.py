@@ -27,6 +27,7 @@ deprecation warning.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import importlib.util
 import os
@@ -39,8 +40,12 @@ from pathlib import Path
 from types import ModuleType
 
 import torch
+from torch import Tensor
 
 from . import backends
+from .hyper import CCIPCAHyper, IncSFAHyper
+from .linalg import TINY, whitening_scale
+from .state import CCIPCAState, IncSFAState
 
 BACKENDS = backends.MODES
 _SOURCE = Path(__file__).resolve().parent / "csrc" / "stream.cpp"
@@ -66,6 +71,12 @@ def check_backend(layer: str, backend: str | None) -> str | None:
         stacklevel=4,
     )
     return backend
+
+
+def override(backend: str | None) -> contextlib.AbstractContextManager:
+    """The block in which a layer with the deprecated per-layer ``backend`` learns (a
+    no-op for ``None``, the setting of :mod:`torch_incsfa.backends`)."""
+    return contextlib.nullcontext() if backend is None else backends.native.using(backend)
 
 
 def _cpu_tag() -> str:
@@ -242,3 +253,66 @@ def select(layer: str, backend: str | None, device: torch.device) -> ModuleType 
             f"PyTorch path. Cause: {_error}",
         )
     return module
+
+
+# --- calling the loops with the named records ---------------------------------------------
+def _ccipca_hyper(hyper: CCIPCAHyper) -> list[float]:
+    """The ``Hyper`` list of ``csrc/stream.cpp`` (``parse_hyper``) for a CCIPCA stage."""
+    every = hyper.orthonormalize_every
+    return [*hyper.amnesia, hyper.init_tolerance, float(hyper.center), float(every or 0),
+            hyper.eps, float(hyper.rayleigh_ritz), float(hyper.track_subspace)]  # fmt: skip
+
+
+def run_ccipca(
+    native: ModuleType, samples: Tensor, state: CCIPCAState, hyper: CCIPCAHyper,
+    whiten: bool, collect: bool,
+) -> Tensor | None:  # fmt: skip
+    """The compiled CCIPCA loop over validated ``(T, I)`` samples, then the outputs of
+    every row (sorted by eigenvalue, scaled like the map they use)."""
+    rows = len(samples) if collect else 0
+    k = state.vectors.shape[0]
+    proj = samples.new_empty(rows, k)  # (T, K) V u, unsorted
+    norms = samples.new_empty(rows, k)  # (T, K) |v_j| after each step
+    hyper_list = [*_ccipca_hyper(hyper), 0.0, 0.0, 0.0, 0.0, 0.0]
+    native.ccipca_loop(samples.contiguous(), list(state), hyper_list, proj, norms)
+    if not collect:
+        return None
+    order = torch.sort(norms, dim=1, descending=True, stable=True).indices  # (T, K)
+    scale = whitening_scale(norms, hyper.eps) if whiten else 1.0 / norms.clamp_min(TINY)
+    return torch.gather(proj * scale, 1, order)
+
+
+def incsfa_hyper(hyper: IncSFAHyper) -> list[float]:
+    """The ``Hyper`` list of ``csrc/stream.cpp`` for an IncSFA layer."""
+    cimca = hyper.cimca
+    return [
+        *_ccipca_hyper(hyper.whitening),
+        float(hyper.eigen),
+        float(cimca.gamma or 0.0) if cimca else 0.0,
+        float(cimca.gamma_margin) if cimca else 0.0,
+        float(cimca.lr_half_life or 0.0) if cimca else 0.0,
+        float(hyper.mca_start),
+    ]
+
+
+def incsfa_state(state: IncSFAState) -> list[Tensor]:
+    """The tensors the compiled IncSFA loops update in place, in their order."""
+    d = state.derivative_pca
+    return [*state.whitening, d.vectors, d.counts, d.n_samples, *state[2:]]
+
+
+def run_incsfa(
+    native: ModuleType, samples: Tensor, starts: Tensor | None, state: IncSFAState,
+    lrs: Tensor, hyper: IncSFAHyper, collect: bool,
+) -> Tensor | None:  # fmt: skip
+    """The compiled IncSFA loop over validated ``(B, T, I)`` samples (the single-stream
+    loop for ``B = 1``)."""
+    no_starts = torch.empty(0, dtype=torch.bool)
+    single = samples.shape[0] == 1
+    x = samples[0] if single else samples
+    flags = no_starts if starts is None else (starts[0] if single else starts).contiguous()
+    out = samples.new_empty((*samples.shape[:-1], state.mca_weights.shape[0]) if collect else (0,))
+    loop = native.incsfa_loop if single else native.incsfa_streams_loop
+    loop(x.contiguous(), flags, incsfa_state(state), lrs, incsfa_hyper(hyper),
+         out[0] if single and collect else out)  # fmt: skip
+    return out if collect else None

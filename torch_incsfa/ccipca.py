@@ -7,7 +7,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from . import _native, distributed, functional
+from . import _native, distributed, functional, ops
 from ._deprecation import EXECUTION_POLICY, deprecated_arguments
 from ._layer import StatefulLayer
 from ._validation import (
@@ -20,7 +20,6 @@ from ._validation import (
 from .amnesic import Amnesia, as_amnesia
 from .ccipca_rules import ccipca_batch_update, ccipca_update
 from .hyper import CCIPCAHyper
-from .linalg import TINY as _TINY
 from .linalg import orthonormalize, whitening_scale
 from .state import CCIPCAState
 
@@ -300,40 +299,10 @@ class CCIPCA(StatefulLayer):
 
     def _learn_samples(self, samples: Tensor, collect: bool) -> Tensor | None:
         """Learn from validated ``(T, I)`` samples of the statistics dtype."""
-        native = _native.select("CCIPCA", self.backend, self._device)
-        if native is not None:
-            return self._learn_native(native, samples, collect)
-        return functional.ccipca_learn(
-            self.state, self.hyper, samples, whiten=self.whiten, collect=collect
-        )
-
-    def _learn_native(self, native, samples: Tensor, collect: bool) -> Tensor | None:
-        """The compiled loop (``csrc/stream.cpp``), then the outputs of every row."""
-        hyper = [*self.amnesia, 1e-3, float(self.center), float(self.orthonormalize_every or 0)]
-        hyper += [self.eps, float(self.rayleigh_ritz), float(self.track_subspace)]
-        hyper += [0.0, 0.0, 0.0, 0.0, 0.0]
-        rows = len(samples) if collect else 0
-        proj = samples.new_empty(rows, self.n_components)  # (T, K) V u, unsorted
-        norms = samples.new_empty(rows, self.n_components)  # (T, K) |v_j| after each step
-        state = [
-            self.running_mean,
-            self.vectors,
-            self.counts,
-            self.n_samples,
-            self.frame,
-            self.frame_covariance,
-            self.frame_count,
-        ]
-        native.ccipca_loop(samples.contiguous(), state, hyper, proj, norms)
-        if not collect:
-            return None
-        # _project row by row: sort by eigenvalue, scale like the basis it uses.
-        order = torch.sort(norms, dim=1, descending=True, stable=True).indices  # (T, K)
-        if self.whiten:
-            scale = 1.0 / (norms.clamp_min(_TINY) * norms.clamp_min(self.eps).sqrt())
-        else:
-            scale = 1.0 / norms.clamp_min(_TINY)
-        return torch.gather(proj * scale, 1, order)
+        with _native.override(self.backend):
+            return ops.ccipca_learn(
+                self.state, self.hyper, samples, whiten=self.whiten, collect=collect
+            )
 
     def _project(self, x: Tensor) -> Tensor:
         return (x - self.running_mean) @ self.weight.T  # (..., I) @ (I, K) -> (..., K)

@@ -7,7 +7,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from . import _native, distributed, functional
+from . import _native, distributed, functional, ops
 from ._deprecation import EXECUTION_POLICY, deprecated_arguments
 from ._layer import StatefulLayer
 from ._validation import (
@@ -458,51 +458,37 @@ class IncSFA(StatefulLayer):
         self, x: Tensor, streams: int, starts: Tensor | None, collect: bool
     ) -> Tensor | None:
         self.set_streams(streams)
-        native = _native.select("IncSFA", self.backend, self._device)
-        # The compiled loop assumes the stages as the constructor sets them up (one
-        # amnesic function for all statistics); a layer edited apart runs in PyTorch.
-        if native is not None and not self.hyper.as_constructed:
-            native = None
-        # x is in the statistics dtype already (checked_samples).
-        if streams == 1:
-            samples = x.reshape(-1, self.in_features)
-            starts = None if starts is None else starts.reshape(-1)
-            y = self._learn_synced(native, samples, starts, collect)
-            if y is not None and x.dim() == 3:
-                y = y.unsqueeze(0)  # (T, J) -> (1, T, J)
+        # x is in the statistics dtype already (checked_samples); the op takes (B, T, I).
+        samples = x.reshape(streams, -1, self.in_features)
+        if starts is not None:
+            starts = starts.reshape(streams, -1)
+        with _native.override(self.backend):
+            y = self._learn_synced(samples, starts, collect)
+        if y is None or x.dim() == 3:
             return y
-        return self._learn_synced(native, x, starts, collect)
+        return y[0]  # one stream: (1, T, J) -> (T, J)
 
     def _learn_synced(
-        self, native: Any, samples: Tensor, starts: Tensor | None, collect: bool
+        self, samples: Tensor, starts: Tensor | None, collect: bool
     ) -> Tensor | None:
-        """Learn ``(T, I)`` or ``(B, T, I)`` validated samples, merging with the other
-        ranks whenever the time-step count reaches a multiple of ``sync_every``."""
+        """Learn ``(B, T, I)`` validated samples, merging with the other ranks whenever
+        the time-step count reaches a multiple of ``sync_every``."""
         every = self.sync_every
         if every is None or not distributed.is_active(self.sync_group):
-            return self._learn_chunk(native, samples, starts, collect)
+            return self._learn_chunk(samples, starts, collect)
         done, steps = int(self.whitening.n_samples), samples.shape[-2]
         outputs = []
         for start, stop, sync in distributed.sync_segments(done, steps, every):
             part = None if starts is None else starts[..., start:stop]
-            outputs.append(self._learn_chunk(native, samples[..., start:stop, :], part, collect))
+            outputs.append(self._learn_chunk(samples[..., start:stop, :], part, collect))
             if sync:
                 self.sync_()
         return torch.cat(outputs, dim=-2) if collect else None
 
     def _learn_chunk(
-        self, native: Any, samples: Tensor, starts: Tensor | None, collect: bool
+        self, samples: Tensor, starts: Tensor | None, collect: bool
     ) -> Tensor | None:
-        if native is not None:
-            return self._learn_native(native, samples, starts, collect)
-        if samples.dim() == 2:  # one stream: B = 1
-            starts = None if starts is None else starts[None]
-            y = functional.incsfa_learn(
-                self.state, self.hyper, samples[None], starts, self.learning_rates(),
-                collect=collect,
-            )  # fmt: skip
-            return None if y is None else y[0]
-        return functional.incsfa_learn(
+        return ops.incsfa_learn(
             self.state, self.hyper, samples, starts, self.learning_rates(), collect=collect
         )
 
@@ -513,68 +499,6 @@ class IncSFA(StatefulLayer):
         an initialised process group of more than one rank. See :doc:`distributed`."""
         distributed.sync_incsfa(self, self.sync_group if group is None else group)
         return self
-
-    def _hyper(self) -> list[float]:
-        """The hyperparameters of the compiled loop (``csrc/stream.cpp``: ``Hyper``)."""
-        every = self.whitening.orthonormalize_every
-        return [
-            *self.amnesia,
-            1e-3,  # ccipca_update's default init_tolerance
-            1.0,
-            float(every or 0),
-            self.whitening.eps,  # what CCIPCA.whitening_scale floors the eigenvalues with
-            float(self.whitening.rayleigh_ritz),
-            float(self.whitening.track_subspace),
-            float(self.rule == "eigen"),
-            float(self.gamma or 0.0),
-            float(self.gamma_margin or 0.0),
-            float(self.lr_half_life or 0.0),
-            float(self.mca_start),
-        ]
-
-    def _learn_native(
-        self, native: Any, samples: Tensor, starts: Tensor | None, collect: bool
-    ) -> Tensor | None:
-        """The compiled loop: ``samples`` is ``(T, I)`` or ``(B, T, I)``."""
-        no_starts = torch.empty(0, dtype=torch.bool)
-        starts = no_starts if starts is None else starts.contiguous()
-        shape = (*samples.shape[:-1], self.out_features)
-        out = samples.new_empty(shape if collect else (0,))
-        loop = native.incsfa_loop if samples.dim() == 2 else native.incsfa_streams_loop
-        loop(
-            samples.contiguous(),
-            starts,
-            self._native_state(),
-            self.learning_rates(),
-            self._hyper(),
-            out,
-        )
-        return out if collect else None
-
-    def _native_state(self) -> list[Tensor]:
-        """The buffers the compiled loops update in place, in their order."""
-        # Straight from the buffer dicts: nn.Module attribute lookup is slow, and
-        # ReceptiveFields asks every field's layer for this on every call.
-        w, d, own = self.whitening._buffers, self.derivative_pca._buffers, self._buffers
-        return [
-            w["running_mean"],
-            w["vectors"],
-            w["counts"],
-            w["n_samples"],
-            w["frame"],
-            w["frame_covariance"],
-            w["frame_count"],
-            d["vectors"],
-            d["counts"],
-            d["n_samples"],
-            own["mca_weights"],
-            own["previous_input"],
-            own["has_previous"],
-            own["running_slowness"],
-            own["n_derivatives"],
-            own["derivative_covariance"],
-            own["derivative_count"],
-        ]
 
     def forward(self, x: Tensor, is_init: Tensor | None = None) -> Tensor:
         """Slow features of ``x``; in training mode learn from ``x`` first, in order.

@@ -354,9 +354,9 @@ class ReceptiveFields(StatefulLayer):
         native.incsfa_fields_loop(
             x,
             no_starts if starts is None else starts.reshape(-1).contiguous(),
-            [layer._native_state() for layer in self.layers],
+            [_native.incsfa_state(layer.state) for layer in self.layers],
             [first.learning_rates()] * self.n_fields,
-            first._hyper(),
+            _native.incsfa_hyper(first.hyper),
             out,
         )
         if not collect:
