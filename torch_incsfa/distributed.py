@@ -54,6 +54,7 @@ from torch import Tensor
 
 from .functional import solve_slow_features
 from .linalg import orthonormalize, unit_rows
+from .state import CCIPCAState
 from .subspace import carry, frame_change
 
 try:  # builds without distributed support have the module but not its functions
@@ -110,6 +111,11 @@ def all_reduce_sum(tensors: list[Tensor], group: Any = None) -> list[Tensor]:
     for work in works:
         work.wait()
     return _unflatten(tensors, flat)
+
+
+def all_reduce_named(tensors: dict[str, Tensor], group: Any = None) -> dict[str, Tensor]:
+    """:func:`all_reduce_sum` of named tensors: the sums under the same names."""
+    return dict(zip(tensors, all_reduce_sum(list(tensors.values()), group), strict=True))
 
 
 def broadcast_first(tensors: list[Tensor], group: Any = None) -> list[Tensor]:
@@ -206,84 +212,92 @@ def sync_every(module: Any, every: int | None, group: Any = None) -> Any:
 
 # --- layer states --------------------------------------------------------------------
 class _CCIPCAState:
-    """One CCIPCA layer's part of a merge: its contributions to the first ``all_reduce``
-    (``floats``, ``ints``), then, once the merged vectors are known (:meth:`merge`), to
-    the second (``carried``: its ``K x K`` statistics carried into the merged frame),
-    and the merged values, written by :meth:`write` once every collective is done."""
+    """One CCIPCA stage's part of a merge: its named contributions to the first
+    ``all_reduce`` (:attr:`sums`, keyed ``prefix + name``), then, once the merged vectors
+    are known (:meth:`merge`), to the second (:attr:`carried`: its ``K x K`` statistics
+    carried into the merged frame), and the merged values, written by :meth:`write`
+    once every collective is done."""
 
-    def __init__(self, layer: Any, signs: Tensor, followers: tuple = ()) -> None:
-        """``followers``: ``(statistic, count)`` buffer pairs of an owning layer that live
-        in this layer's frame (IncSFA's derivative covariance), merged like its own
-        ``(frame_covariance, frame_count)``, which comes first."""
-        self.layer = layer
-        dtype = layer.vectors.dtype
-        n, counts = layer.n_samples, layer.counts
-        vectors = signs[:, None] * layer.vectors  # (K, I) aligned with the first rank
+    def __init__(
+        self, state: CCIPCAState, signs: Tensor, prefix: str, followers: dict | None = None
+    ) -> None:
+        """``followers``: ``{name: (statistic, count)}`` buffer pairs of an owning layer
+        that live in this stage's frame (IncSFA's derivative covariance), merged like its
+        own ``frame_covariance`` / ``frame_count``."""
+        self.state, self.prefix = state, prefix
+        dtype = state.vectors.dtype
+        n, counts = state.n_samples, state.counts
+        vectors = signs[:, None] * state.vectors  # (K, I) aligned with the first rank
         c = counts.to(dtype)
-        self.floats = [layer.running_mean * n.to(dtype), vectors * c[:, None]]
-        self.floats.append(layer.vectors.norm(dim=1) * c)
-        self.pairs = [(layer.frame_covariance, layer.frame_count), *followers]
-        self.ints = [n.reshape(1), counts, *(count.reshape(1) for _, count in self.pairs)]
+        self.pairs = {"frame_covariance": (state.frame_covariance, state.frame_count)}
+        self.pairs.update(followers or {})
+        self.sums = {
+            prefix + "running_mean": state.running_mean * n.to(dtype),
+            prefix + "vectors": vectors * c[:, None],
+            prefix + "norms": state.vectors.norm(dim=1) * c,
+            prefix + "n_samples": n.reshape(1),
+            prefix + "counts": counts,
+            **{prefix + f"{name}.count": count.reshape(1)
+               for name, (_, count) in self.pairs.items()},
+        }  # fmt: skip
         self.change: Tensor | None = None
-        self.carried: list[Tensor] = []
+        self.carried: dict[str, Tensor] = {}
 
-    def merge(self, floats: list[Tensor], ints: list[Tensor], world: int) -> None:
+    def merge(self, sums: dict[str, Tensor], world: int) -> None:
         """The merged values of the first round; prepares :attr:`carried`."""
-        mean_sum, vector_sum, norm_sum = floats
-        n_sum, count_sum, *self.count_sums = ints
-        self.mean = weighted_average(mean_sum, n_sum)
-        self.vectors = merge_ccipca_vectors(vector_sum, norm_sum, count_sum)
-        self.counts = mean_count(count_sum, world)
+        p, state = self.prefix, self.state
+        n_sum = sums[p + "n_samples"]
+        self.count_sums = {name: sums[p + f"{name}.count"] for name in self.pairs}
+        self.mean = weighted_average(sums[p + "running_mean"], n_sum)
+        self.vectors = merge_ccipca_vectors(
+            sums[p + "vectors"], sums[p + "norms"], sums[p + "counts"]
+        )
+        self.counts = mean_count(sums[p + "counts"], world)
         self.n_samples = mean_count(n_sum, world).reshape(())
-        self.statistic_counts = [mean_count(c, world).reshape(()) for c in self.count_sums]
-        self.frame = torch.zeros_like(self.layer.frame)
+        self.statistic_counts = {
+            name: mean_count(total, world).reshape(()) for name, total in self.count_sums.items()
+        }
+        self.frame = torch.zeros_like(state.frame)
         # Decided on reduced counts, so every rank issues the second round or none does.
-        if int(self.count_sums[0]) > 0:
+        if int(self.count_sums["frame_covariance"]) > 0:
             self.frame = merged_frame(self.vectors)
             # T_r: this rank's frame coordinates -> the merged frame's. A rank without a
             # frame yet has a zero frame (T_r = 0) and zero counts: it adds nothing.
-            self.change = frame_change(self.frame, self.layer.frame)  # (K, K)
-            self.carried = [
-                carry(statistic, self.change) * count.to(statistic.dtype)
-                for statistic, count in self.pairs
-            ]
+            self.change = frame_change(self.frame, state.frame)  # (K, K)
+            self.carried = {
+                p + name: carry(statistic, self.change) * count.to(statistic.dtype)
+                for name, (statistic, count) in self.pairs.items()
+            }
 
-    def finish(self, carried_sums: list[Tensor]) -> None:
+    def finish(self, carried_sums: dict[str, Tensor]) -> None:
         """The count-weighted averages of the ranks' carried statistics."""
         if self.change is None:  # no rank has a frame: nothing to average
-            self.statistics = [torch.zeros_like(statistic) for statistic, _ in self.pairs]
+            self.statistics = {n: torch.zeros_like(s) for n, (s, _) in self.pairs.items()}
         else:
-            self.statistics = [
-                weighted_average(total, count)
-                for total, count in zip(carried_sums, self.count_sums, strict=True)
-            ]
+            self.statistics = {
+                name: weighted_average(carried_sums[self.prefix + name], self.count_sums[name])
+                for name in self.pairs
+            }
 
     def write(self) -> None:
-        layer = self.layer
-        layer.running_mean.copy_(self.mean)
-        layer.vectors.copy_(self.vectors)
-        layer.counts.copy_(self.counts)
-        layer.n_samples.copy_(self.n_samples)
-        layer.frame.copy_(self.frame)
-        merged = zip(self.pairs, self.statistics, self.statistic_counts, strict=True)
-        for (statistic, count), value, merged_count in merged:
-            statistic.copy_(value)
-            count.copy_(merged_count)
-
-
-def _split(sums: list[Tensor], sizes: list[int]) -> list[list[Tensor]]:
-    """``sums`` cut into consecutive lists of the given ``sizes``."""
-    bounds = list(itertools.accumulate(sizes, initial=0))
-    return [sums[a:b] for a, b in itertools.pairwise(bounds)]
+        state = self.state
+        state.running_mean.copy_(self.mean)
+        state.vectors.copy_(self.vectors)
+        state.counts.copy_(self.counts)
+        state.n_samples.copy_(self.n_samples)
+        state.frame.copy_(self.frame)
+        for name, (statistic, count) in self.pairs.items():
+            statistic.copy_(self.statistics[name])
+            count.copy_(self.statistic_counts[name])
 
 
 def _reduce_frames(states: list[_CCIPCAState], group: Any) -> None:
     """The second round: one ``all_reduce`` of every state's carried statistics (none if
     no rank of the group has a frame, which every rank knows from the first round)."""
-    carried = [t for state in states for t in state.carried]
-    sums = all_reduce_sum(carried, group) if carried else []
-    for state, part in zip(states, _split(sums, [len(s.carried) for s in states]), strict=True):
-        state.finish(part)
+    carried = {name: t for state in states for name, t in state.carried.items()}
+    sums = all_reduce_named(carried, group) if carried else {}
+    for state in states:
+        state.finish(sums)
 
 
 @torch.no_grad()
@@ -297,12 +311,10 @@ def sync_ccipca(layer: Any, group: Any = None) -> None:
     if not is_active(group):
         return
     (reference,) = broadcast_first([layer.vectors], group)
-    state = _CCIPCAState(layer, agreeing_signs(layer.vectors, reference))
-    sums = all_reduce_sum([*state.floats, *state.ints], group)
-    floats, ints = _split(sums, [len(state.floats), len(state.ints)])
-    state.merge(floats, ints, dist.get_world_size(group))
-    _reduce_frames([state], group)
-    state.write()  # only now, with every collective done
+    merge = _CCIPCAState(layer.state, agreeing_signs(layer.vectors, reference), "")
+    merge.merge(all_reduce_named(merge.sums, group), dist.get_world_size(group))
+    _reduce_frames([merge], group)
+    merge.write()  # only now, with every collective done
 
 
 @torch.no_grad()
@@ -318,46 +330,49 @@ def sync_incsfa(layer: Any, group: Any = None) -> None:
     weights are model-averaged. The previous sample of each stream stays local."""
     if not is_active(group):
         return
-    w, d = layer.whitening, layer.derivative_pca
-    first = broadcast_first([w.vectors, d.vectors, layer.mca_weights], group)
+    state, hyper = layer.state, layer.hyper
+    w, d = state.whitening, state.derivative_pca
+    first = broadcast_first([w.vectors, d.vectors, state.mca_weights], group)
     # A flipped whitening row flips that whitened coordinate: the derivative PCA and
     # the slow-feature weights (which live in whitened coordinates) follow it, so every
     # rank's layer computes the same function before the averaging. The frame statistics
     # need no signs: T_r maps each rank's own frame, whatever its signs.
     w_signs = agreeing_signs(w.vectors, first[0])  # (K,)
     d_signs = agreeing_signs(d.vectors * w_signs, first[1])  # (1,)
-    mca = layer.mca_weights * w_signs  # (J, K)
+    mca = state.mca_weights * w_signs  # (J, K)
     mca = mca * agreeing_signs(mca, first[2])[:, None]
-    derivatives = (layer.derivative_covariance, layer.derivative_count)
-    whitening = _CCIPCAState(w, w_signs, followers=(derivatives,))
-    derivative = _CCIPCAState(d, d_signs)
-    derivative.floats[1] = derivative.floats[1] * w_signs  # (1, K) coordinates
-    n_derivatives = layer.n_derivatives
-    slowness = layer.running_slowness * n_derivatives.to(mca.dtype)
-    floats = [*whitening.floats, *derivative.floats, mca, slowness]
-    ints = [*whitening.ints, *derivative.ints, n_derivatives.reshape(1)]
-    sums = all_reduce_sum([*floats, *ints], group)  # one all_reduce per dtype
-    f_w, f_d, (mca_sum, slowness_sum), i_w, i_d, (n_sum,) = _split(
-        sums, [3, 3, 2, len(whitening.ints), len(derivative.ints), 1]
+    derivatives = {"derivative_covariance": (state.derivative_covariance, state.derivative_count)}
+    whitening = _CCIPCAState(w, w_signs, "whitening.", followers=derivatives)
+    derivative = _CCIPCAState(d, d_signs, "derivative_pca.")
+    derivative.sums["derivative_pca.vectors"] *= w_signs  # (1, K) whitened coordinates
+    n_derivatives = state.n_derivatives
+    sums = all_reduce_named(  # one all_reduce per dtype
+        {
+            **whitening.sums,
+            **derivative.sums,
+            "mca_weights": mca,
+            "running_slowness": state.running_slowness * n_derivatives.to(mca.dtype),
+            "n_derivatives": n_derivatives.reshape(1),
+        },
+        group,
     )
     world = dist.get_world_size(group)
-    whitening.merge(f_w, i_w, world)
-    derivative.merge(f_d, i_d, world)
+    whitening.merge(sums, world)
+    derivative.merge(sums, world)
     _reduce_frames([whitening, derivative], group)
-    if layer.rule == "cimca":
-        merged_mca = merge_unit_rows(mca_sum)
-    else:  # the solve's sign reference below (and the weights until a solve is possible)
-        merged_mca = mca_sum / world
-    merged_slowness = weighted_average(slowness_sum, n_sum)
+    if hyper.eigen:  # the solve's sign reference below (and the weights until a solve)
+        merged_mca = sums["mca_weights"] / world
+    else:
+        merged_mca = merge_unit_rows(sums["mca_weights"])
+    merged_slowness = weighted_average(sums["running_slowness"], sums["n_derivatives"])
     # Only now, with every collective done, is any buffer written.
     whitening.write()
     derivative.write()
-    layer.mca_weights.copy_(merged_mca)
-    layer.running_slowness.copy_(merged_slowness)
-    layer.n_derivatives.copy_(mean_count(n_sum, world).reshape(()))
-    if layer.rule == "eigen" and whitening.change is not None:
+    state.mca_weights.copy_(merged_mca)
+    state.running_slowness.copy_(merged_slowness)
+    state.n_derivatives.copy_(mean_count(sums["n_derivatives"], world).reshape(()))
+    if hyper.eigen and whitening.change is not None and int(w.n_samples) > hyper.mca_start:
         # The merge moved the whitening's frame as a re-orthonormalisation does (by this
         # rank's T_r): solve there, as the layer does, from the merged buffers alone, so
         # every rank gets the same features.
-        if int(w.n_samples) > layer.mca_start:
-            solve_slow_features(layer.state, layer.hyper)
+        solve_slow_features(state, hyper)

@@ -468,9 +468,7 @@ class IncSFA(StatefulLayer):
             return y
         return y[0]  # one stream: (1, T, J) -> (T, J)
 
-    def _learn_synced(
-        self, samples: Tensor, starts: Tensor | None, collect: bool
-    ) -> Tensor | None:
+    def _learn_synced(self, samples: Tensor, starts: Tensor | None, collect: bool) -> Tensor | None:
         """Learn ``(B, T, I)`` validated samples, merging with the other ranks whenever
         the time-step count reaches a multiple of ``sync_every``."""
         every = self.sync_every
@@ -485,9 +483,7 @@ class IncSFA(StatefulLayer):
                 self.sync_()
         return torch.cat(outputs, dim=-2) if collect else None
 
-    def _learn_chunk(
-        self, samples: Tensor, starts: Tensor | None, collect: bool
-    ) -> Tensor | None:
+    def _learn_chunk(self, samples: Tensor, starts: Tensor | None, collect: bool) -> Tensor | None:
         return ops.incsfa_learn(
             self.state, self.hyper, samples, starts, self.learning_rates(), collect=collect
         )
