@@ -7,6 +7,7 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
+from . import _checkpoint
 from ._validation import is_reduced_precision
 
 
@@ -31,7 +32,11 @@ class StatefulLayer(nn.Module):
       leave floating buffers in float32 (inputs of reduced precision are upcast).
     * ``load_state_dict`` checks every buffer of the checkpoint (shape, finiteness)
       before copying any of them, so a mismatched checkpoint raises with a message
-      naming the buffer and the layer's hyperparameters, and changes nothing.
+      naming the buffer and the layer's hyperparameters, and changes nothing. The check
+      runs once per load, at the top-most layer, also inside a plain module (e.g.
+      ``nn.Sequential``), and honours the caller's ``strict``.
+    * Checkpoints record a format version; older ones are migrated on load
+      (:mod:`torch_incsfa._checkpoint`), newer ones refused.
     """
 
     # --- the finiteness guard of a learning call ----------------------------------------
@@ -137,41 +142,40 @@ class StatefulLayer(nn.Module):
                     module._buffers[name] = buf.float()
         return self
 
-    # nn.Module.load_state_dict calls _load_from_state_dict with strict=True whatever the
-    # caller asked for (it applies strict afterwards): remember the real flag here.
-    _non_strict_load: bool = False
-
-    def load_state_dict(self, state_dict: Any, strict: bool = True, assign: bool = False) -> Any:
-        layers = [m for m in self.modules() if isinstance(m, StatefulLayer)]
-        for layer in layers:
-            layer._non_strict_load = not strict
-        try:
-            return super().load_state_dict(state_dict, strict=strict, assign=assign)
-        finally:
-            for layer in layers:
-                layer._non_strict_load = False
-
-    _version = 2
-    """Checkpoint format. 2: the subspace statistics (CCIPCA ``frame``,
-    ``frame_covariance``, ``frame_count``; IncSFA ``derivative_covariance``,
-    ``derivative_count``). Version-1 checkpoints load with those at their initial
-    values (no frame yet: the statistics restart from the next samples)."""
+    # --- checkpoints ------------------------------------------------------------------
+    # One check per load_state_dict call: the top-most StatefulLayer of the load (the
+    # first of its subtree that torch reaches; children load after their parent) migrates
+    # and validates its whole subtree before any buffer of it is overwritten, with the
+    # caller's strict flag; the layers nested in it only copy their buffers.
+    _version = _checkpoint.VERSION
+    """Checkpoint format (recorded by ``state_dict`` in ``_metadata``); older ones are
+    migrated on load, see :mod:`torch_incsfa._checkpoint`."""
     _added_in_version_2: tuple[str, ...] = ()
 
-    def _upgrade_checkpoint(self, state_dict: dict[str, Any], prefix: str) -> None:
-        """Fill in what older checkpoints of this subtree's layers do not have, from the
-        format versions their metadata records (``state_dict._metadata``)."""
-        metadata = getattr(state_dict, "_metadata", None)
+    def _upgrade_checkpoint(self, state_dict: dict[str, Any], prefix: str, metadata: Any) -> None:
+        """Migrate the entries of this subtree's layers, each from the format version its
+        metadata records, to the current one (:data:`torch_incsfa._checkpoint.MIGRATIONS`).
+        Without metadata (e.g. a plain ``dict`` copy of a state dict) the checkpoint is
+        judged to be of the current format."""
         if metadata is None:
-            return  # no record of a version: judged as the current format
+            return
         for path, module in self.named_modules():
-            if not isinstance(module, StatefulLayer):
-                continue
-            key = prefix + path if path else prefix[:-1]
-            version = metadata.get(key, {}).get("version", 1)
-            for name in module._added_in_version_2 if version < 2 else ():
-                full = f"{prefix}{path}.{name}" if path else prefix + name
-                state_dict.setdefault(full, torch.zeros_like(module._buffers[name]))
+            if isinstance(module, StatefulLayer):
+                key = prefix + path if path else prefix[:-1]
+                version = _checkpoint.recorded_version(metadata, key)
+                _checkpoint.migrate(module, state_dict, f"{key}." if key else "", version)
+
+    def _is_topmost(self, root: nn.Module, prefix: str) -> bool:
+        """Whether no module between ``root`` (of the load) and this layer, at ``prefix``,
+        is a StatefulLayer (which would have checked this one already)."""
+        module: nn.Module | None = root
+        for name in prefix.split(".")[:-1]:
+            if isinstance(module, StatefulLayer):
+                return False
+            module = module._modules.get(name)
+            if module is None:  # not a load we understand: check here
+                return True
+        return True
 
     def _load_from_state_dict(
         self,
@@ -183,13 +187,22 @@ class StatefulLayer(nn.Module):
         unexpected_keys: list[str],
         error_msgs: list[str],
     ) -> None:
-        self._upgrade_checkpoint(state_dict, prefix)
-        # Children load after their parent: validating the whole subtree here means a
-        # bad checkpoint is refused before the first buffer is overwritten.
-        self._check_checkpoint(state_dict, prefix, strict and not self._non_strict_load)
+        call = _checkpoint.enclosing_load()
+        if call is None:  # called on its own, not by load_state_dict: trust what it says
+            metadata = getattr(state_dict, "_metadata", None)
+            self._upgrade_checkpoint(state_dict, prefix, metadata)
+            self._check_checkpoint(state_dict, prefix, strict)
+        elif self._is_topmost(call.root, prefix):
+            self._upgrade_checkpoint(state_dict, prefix, call.metadata)
+            self._check_checkpoint(state_dict, prefix, call.strict)
+        self._fit_to_checkpoint(state_dict, prefix)
         super()._load_from_state_dict(
             state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs
         )
+
+    def _fit_to_checkpoint(self, state_dict: dict[str, Any], prefix: str) -> None:
+        """Resize this layer's buffers to a (checked) checkpoint's, for buffers whose shape
+        may differ (see :meth:`_checkpoint_shape_ok`); nothing by default."""
 
     def _persistent_buffers(self) -> list[tuple[str, Tensor, StatefulLayer, str]]:
         """``(name, buffer, owning layer, name in the owner)`` of every buffer that goes
@@ -211,6 +224,11 @@ class StatefulLayer(nn.Module):
         return value.shape == buf.shape
 
     def _check_checkpoint(self, state_dict: dict[str, Any], prefix: str, strict: bool) -> None:
+        """Refuse a checkpoint that does not fit this layer and the layers nested in it:
+        one pass over every buffer of the subtree (shape by its owner's rules, finiteness,
+        dtype kind, counts >= 0), each nested layer's own rules across its buffers
+        (:meth:`_check_checkpoint_rules`), and with ``strict`` missing and unexpected keys.
+        Runs once per load, before anything is copied, so a refused load changes nothing."""
         layer = type(self).__name__
         for name, buf, owner, local in self._persistent_buffers():
             key = prefix + name
@@ -250,6 +268,9 @@ class StatefulLayer(nn.Module):
                         f"{layer}: checkpoint buffer '{key}' holds a negative count "
                         f"({int(value.min())}); counts of samples are >= 0"
                     )
+        for path, module in self.named_modules():
+            if isinstance(module, StatefulLayer):
+                module._check_checkpoint_rules(state_dict, f"{prefix}{path}." if path else prefix)
         if strict:
             # nn.Module reports unexpected keys only after copying every other entry.
             expected = self.state_dict(prefix=prefix, keep_vars=True).keys()
@@ -259,3 +280,8 @@ class StatefulLayer(nn.Module):
                     f"{layer}: checkpoint does not match this layer: unexpected key(s) "
                     f"{unexpected} (layer: {self._hyperparameters()})"
                 )
+
+    def _check_checkpoint_rules(self, state_dict: dict[str, Any], prefix: str) -> None:
+        """This layer's own rules across its checkpoint entries (``prefix + name``), beyond
+        what each buffer alone must satisfy; raise ``RuntimeError`` naming the buffer.
+        Called by the top-most layer's :meth:`_check_checkpoint`; nothing by default."""

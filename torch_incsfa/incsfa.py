@@ -373,8 +373,7 @@ class IncSFA(StatefulLayer):
             return value.dim() <= 1
         return super()._checkpoint_shape_ok(name, value, buf)
 
-    def _check_checkpoint(self, state_dict: dict[str, Any], prefix: str, strict: bool) -> None:
-        super()._check_checkpoint(state_dict, prefix, strict)
+    def _check_checkpoint_rules(self, state_dict: dict[str, Any], prefix: str) -> None:
         previous = state_dict.get(prefix + "previous_input")
         has_previous = state_dict.get(prefix + "has_previous")
         if not isinstance(previous, Tensor):
@@ -394,13 +393,10 @@ class IncSFA(StatefulLayer):
                     f"(layer: {self._hyperparameters()})"
                 )
 
-    def _load_from_state_dict(self, state_dict, prefix, local_metadata, strict, *args) -> None:
-        self._upgrade_checkpoint(state_dict, prefix)
-        self._check_checkpoint(state_dict, prefix, strict and not self._non_strict_load)
+    def _fit_to_checkpoint(self, state_dict: dict[str, Any], prefix: str) -> None:
         previous = state_dict.get(prefix + "previous_input")
         if isinstance(previous, Tensor):
             self._set_streams(1 if previous.dim() == 1 else previous.shape[0])
-        super()._load_from_state_dict(state_dict, prefix, local_metadata, strict, *args)
 
     # --- learned quantities --------------------------------------------------------
     @property

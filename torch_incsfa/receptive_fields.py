@@ -441,11 +441,3 @@ class ReceptiveFields(StatefulLayer):
             f"field_size={self.field_size}, stride={self.stride}, n_fields={self.n_fields}, "
             f"share_weights={self.share_weights}"
         )
-
-    # Children load after their parent: check each layer's own rules (e.g. IncSFA's
-    # stream buffers) up front too, so that no layer loads before a later one refuses.
-    def _check_checkpoint(self, state_dict: dict[str, Any], prefix: str, strict: bool) -> None:
-        super()._check_checkpoint(state_dict, prefix, strict)
-        for i, layer in enumerate(self.layers):
-            if isinstance(layer, StatefulLayer):
-                layer._check_checkpoint(state_dict, f"{prefix}layers.{i}.", strict)
