@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-_TINY = 1e-30
+from .linalg import TINY as _TINY
 
 
 def cimca_update(weights: Tensor, derivative: Tensor, lr: Tensor, gamma: Tensor) -> Tensor:
@@ -36,17 +36,8 @@ def cimca_update(weights: Tensor, derivative: Tensor, lr: Tensor, gamma: Tensor)
     Returns:
         ``(J, K)`` updated unit vectors.
     """
-    new_weights = torch.empty_like(weights)
     responses = weights @ derivative  # (J, K) @ (K,) -> (J,)
-    for i in range(weights.shape[0]):
-        w = weights[i]
-        step = responses[i] * derivative
-        if i > 0:
-            done = new_weights[:i]  # (i, K), already updated this step
-            step = step + gamma * ((done @ w) @ done)  # (i,) @ (i, K) -> (K,)
-        w = (1 - lr[i]) * w - lr[i] * step
-        new_weights[i] = w / w.norm().clamp_min(_TINY)
-    return new_weights
+    return _sequential_addition(weights, responses[:, None] * derivative, lr, gamma)
 
 
 def cimca_batch_update(weights: Tensor, derivatives: Tensor, lr: Tensor, gamma: Tensor) -> Tensor:
@@ -74,11 +65,18 @@ def cimca_batch_update(weights: Tensor, derivatives: Tensor, lr: Tensor, gamma: 
     Returns:
         ``(J, K)`` updated unit vectors.
     """
-    new_weights = torch.empty_like(weights)
     responses = (weights @ derivatives.T) @ derivatives / derivatives.shape[0]  # (J, K)
+    return _sequential_addition(weights, responses, lr, gamma)
+
+
+def _sequential_addition(weights: Tensor, steps: Tensor, lr: Tensor, gamma: Tensor) -> Tensor:
+    """CIMCA's step for each feature in turn, given the data term ``steps[i]`` (the
+    derivative covariance times the old :math:`w_i`): the lateral term of the features
+    already updated, the decay, the normalisation."""
+    new_weights = torch.empty_like(weights)
     for i in range(weights.shape[0]):
         w = weights[i]
-        step = responses[i]
+        step = steps[i]
         if i > 0:
             done = new_weights[:i]  # (i, K), already updated this step
             step = step + gamma * ((done @ w) @ done)  # (i,) @ (i, K) -> (K,)

@@ -165,20 +165,26 @@ _INCSFA_NAMES = [
 ]  # fmt: skip
 
 
-def _no_output(samples: Tensor) -> Tensor:
-    return samples.new_empty(0)
+def _output(samples: Tensor, y: Tensor | None) -> Tensor:
+    """What a kernel returns: the outputs, or an empty tensor without ``collect``."""
+    return samples.new_empty(0) if y is None else y
+
+
+def _reference_on(layer: str, samples: Tensor) -> None:
+    """The reference kernel off the CPU: the backend setting's one-time warning (or its
+    refusal under ``strict``), as the CPU kernel gives when it cannot run natively."""
+    if samples.device.type != "meta":
+        _native.select(layer, None, samples.device)
 
 
 # --- CCIPCA kernels ---------------------------------------------------------------------
 def _ccipca_reference(*args: Any, **kwargs: Any) -> Tensor:
     a = _named(_CCIPCA_NAMES, args, kwargs)
+    _reference_on("CCIPCA", a["samples"])
     state, hyper = _ccipca_records(a)
-    if a["samples"].device.type != "meta":
-        _native.select("CCIPCA", None, a["samples"].device)  # warns / refuses off the CPU
-    y = functional.ccipca_learn(
-        state, hyper, a["samples"], whiten=a["whiten"], collect=a["collect"]
-    )
-    return _no_output(a["samples"]) if y is None else y
+    y = functional.ccipca_learn(state, hyper, a["samples"], whiten=a["whiten"],
+                                collect=a["collect"])  # fmt: skip
+    return _output(a["samples"], y)
 
 
 def _ccipca_cpu(*args: Any, **kwargs: Any) -> Tensor:
@@ -188,15 +194,7 @@ def _ccipca_cpu(*args: Any, **kwargs: Any) -> Tensor:
         return _ccipca_reference(*args, **kwargs)
     state, hyper = _ccipca_records(a)
     y = _native.run_ccipca(native, a["samples"], state, hyper, a["whiten"], a["collect"])
-    return _no_output(a["samples"]) if y is None else y
-
-
-def _ccipca_fake(*args: Any, **kwargs: Any) -> Tensor:
-    a = _named(_CCIPCA_NAMES, args, kwargs)
-    samples = a["samples"]
-    if not a["collect"]:
-        return samples.new_empty(0)
-    return samples.new_empty(samples.shape[0], a["vectors"].shape[0])
+    return _output(a["samples"], y)
 
 
 # --- IncSFA kernels ---------------------------------------------------------------------
@@ -206,13 +204,11 @@ def _starts(starts: Tensor) -> Tensor | None:
 
 def _incsfa_reference(*args: Any, **kwargs: Any) -> Tensor:
     a = _named(_INCSFA_NAMES, args, kwargs)
+    _reference_on("IncSFA", a["samples"])
     state, hyper = _incsfa_records(a)
-    if a["samples"].device.type != "meta":
-        _native.select("IncSFA", None, a["samples"].device)  # warns / refuses off the CPU
-    y = functional.incsfa_learn(
-        state, hyper, a["samples"], _starts(a["starts"]), a["lrs"], collect=a["collect"]
-    )
-    return _no_output(a["samples"]) if y is None else y
+    y = functional.incsfa_learn(state, hyper, a["samples"], _starts(a["starts"]), a["lrs"],
+                                collect=a["collect"])  # fmt: skip
+    return _output(a["samples"], y)
 
 
 def _incsfa_cpu(*args: Any, **kwargs: Any) -> Tensor:
@@ -224,26 +220,32 @@ def _incsfa_cpu(*args: Any, **kwargs: Any) -> Tensor:
     out = _native.run_incsfa(
         native, a["samples"], _starts(a["starts"]), state, a["lrs"], hyper, a["collect"]
     )
-    return _no_output(a["samples"]) if out is None else out
+    return _output(a["samples"], out)
 
 
-def _incsfa_fake(*args: Any, **kwargs: Any) -> Tensor:
-    a = _named(_INCSFA_NAMES, args, kwargs)
-    samples = a["samples"]
-    if not a["collect"]:
-        return samples.new_empty(0)
-    return samples.new_empty(*samples.shape[:-1], a["mca_weights"].shape[0])
+def _fake(names: list[str], width: str):
+    """The fake kernel of an operator whose output is ``(*samples.shape[:-1], N)`` with
+    ``N`` the rows of buffer ``width`` (or ``(0,)`` without ``collect``)."""
+
+    def kernel(*args: Any, **kwargs: Any) -> Tensor:
+        a = _named(names, args, kwargs)
+        samples = a["samples"]
+        if not a["collect"]:
+            return samples.new_empty(0)
+        return samples.new_empty(*samples.shape[:-1], a[width].shape[0])
+
+    return kernel
 
 
-for _name, _reference, _cpu, _fake in (
-    ("ccipca_learn", _ccipca_reference, _ccipca_cpu, _ccipca_fake),
-    ("incsfa_learn", _incsfa_reference, _incsfa_cpu, _incsfa_fake),
+for _name, _reference, _cpu, _fake_kernel in (
+    ("ccipca_learn", _ccipca_reference, _ccipca_cpu, _fake(_CCIPCA_NAMES, "vectors")),
+    ("incsfa_learn", _incsfa_reference, _incsfa_cpu, _fake(_INCSFA_NAMES, "mca_weights")),
 ):
     torch.library.impl(
         f"{NAMESPACE}::{_name}", "CompositeExplicitAutograd", _reference, lib=_library
     )
     torch.library.impl(f"{NAMESPACE}::{_name}", "CPU", _cpu, lib=_library)
-    torch.library.register_fake(f"{NAMESPACE}::{_name}", _fake, lib=_library)
+    torch.library.register_fake(f"{NAMESPACE}::{_name}", _fake_kernel, lib=_library)
 
 
 # --- what the modules call --------------------------------------------------------------
@@ -258,15 +260,9 @@ def ccipca_learn(
     return y if collect else None
 
 
-def incsfa_learn(
-    state: IncSFAState,
-    hyper: IncSFAHyper,
-    samples: Tensor,
-    starts: Tensor | None,
-    lrs: Tensor,
-    *,
-    collect: bool,
-) -> Tensor | None:
+def incsfa_learn(state: IncSFAState, hyper: IncSFAHyper, samples: Tensor,
+                 starts: Tensor | None, lrs: Tensor, *,
+                 collect: bool) -> Tensor | None:  # fmt: skip
     """:func:`torch_incsfa.functional.incsfa_learn` through the registered operator
     (the native kernel on the CPU where it can run). ``samples`` is ``(B, T, I)``."""
     no_starts = samples.new_empty(0, dtype=torch.bool)
