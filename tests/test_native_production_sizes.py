@@ -14,6 +14,9 @@ the I inputs, plus small isotropic noise. Each of the K components has its own
 eigenvalue (no degenerate subspace in which CCIPCA's vectors would rotate freely and
 turn rounding into O(1) differences), and the first K samples span K directions well,
 so both backends follow the same trajectory and their float rounding stays small.
+(With the slow sinusoids alone, or a spectrum that continues past the K-th component,
+float32 rounding grew to O(1) differences in the last components, in the float32
+reference against the float64 one just as much as in native against reference.)
 Measured on this stream (seeds fixed), native against reference, relative to the
 largest entry of each buffer: IncSFA, its parallel streams and ReceptiveFields <= 1.4e-12
 in float64 and <= 1.9e-4 in float32; CCIPCA (Rayleigh-Ritz, rows up to sign) <= 4.6e-10
@@ -40,15 +43,15 @@ PRODUCTION = (900, 40, 8, 1400)
 ODD = (130, 12, 4, 1500)
 SIZES = {"I900-K40": PRODUCTION, "I130-K12": ODD}
 DTYPES = [torch.float64, torch.float32]
-# Relative to the largest entry of each buffer (see the module docstring for what was
-# measured): float64 rounding grows to ~1e-11 over the stream, float32 to a few 1e-3.
+# Relative to the largest entry of each buffer, 20 and 10 times what was measured (the
+# module docstring): a rounding difference grows over the stream, a bug is O(1).
 TOLERANCE = {torch.float64: 1e-8, torch.float32: 2e-3}
 CIMCA = {"rule": "cimca", "lr": 0.002}
 RULES = {"eigen": {}, "cimca": CIMCA}
 
 
 def _mixture(steps: int, in_features: int, *, streams: int | None = None, seed: int = 0) -> Tensor:
-    """``(T, I)`` (or ``(B, T, I)``) float64: 6 slow sinusoids (variances 8 .. 2.9) and
+    """``(T, I)`` (or ``(B, T, I)``) float64: 6 slow sinusoids (variances 4 .. 1.44) and
     48 white sources (standard deviations 1 .. 0.05, geometric) along orthonormal
     directions, an offset, and noise of standard deviation 0.01 in every input."""
     g = torch.Generator().manual_seed(seed)
@@ -180,7 +183,9 @@ def _row_signs(native: Tensor, reference: Tensor) -> Tensor:
 # 1.2e-3; the native loop's by 1.1e-2 and 1.7e-2, its vectors by 3.7e-5 (6.5e-6),
 # its frame covariance by 1.3e-5 (1.1e-6). The native float32 Rayleigh-Ritz path loses
 # about 40 times more in the frame's last rows (eigenvalue 8.6e-3 of 4.3) than the
-# PyTorch path does. At I = 130, K = 12 both are equally accurate.
+# PyTorch path does. At I = 130, K = 12 both are equally accurate. (Not the float32
+# Gram of the Cholesky QR: formed in float64 in a scratch build, the frame's deviation
+# only went from 1.1e-2 to 8.4e-3.)
 FLOAT32_CCIPCA_GAP = pytest.mark.xfail(
     strict=True,
     reason="native float32 CCIPCA (Rayleigh-Ritz) at K = 40 is ~40x less accurate than "
