@@ -20,13 +20,13 @@ Laplacian (the constant first), plus an ``info`` dict of what the method wants r
 
 :data:`METHODS` maps a name to a :class:`Method` (the function and the observations it
 runs on, with the reason for those it skips). ``incsfa``, ``batch-sfa`` and
-``empirical`` are defined here; ``allo`` is registered by :func:`method` from
-:mod:`experiments.allo` on first use (that module defines ALLO without the benchmark, and
-its ``METHOD`` adapts it to this protocol).
+``empirical`` are defined here, and ``allo``: :func:`run_allo` adapts ALLO (defined
+without the benchmark in :mod:`experiments.laplacian_allo`) to this protocol.
 """
 
 from __future__ import annotations
 
+import sys
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
@@ -39,6 +39,7 @@ from torch_incsfa import IncSFA
 
 from .cli import checked
 from .envs.gridworld import OBSERVATIONS, Layout, observe, random_walk
+from .laplacian_allo import AlloConfig, AlloEncoder, train_allo
 from .laplacian_metrics import D, with_constant
 
 __all__ = [
@@ -48,6 +49,7 @@ __all__ = [
     "MethodResult",
     "StreamData",
     "method",
+    "run_allo",
     "stream_data",
 ]
 
@@ -324,6 +326,87 @@ def run_empirical(
     return MethodResult(vectors, {"eigenvalues": values.flip(0)[:D].tolist()})
 
 
+PIXEL_MAX_AREA = 200
+"""ALLO runs on ``pixels`` only for layouts whose grid has at most this many cells (the
+image's pixels at one pixel a cell). Measured CPU time per step, one thread: 0.044 s on
+``xy`` for every layout; on ``pixels`` 0.075 s (GridMaze-7, 7 x 9), 0.12 s (GridRoom-4,
+13 x 13), 0.18 s (GridMaze-19, 19 x 19), 0.50 s (GridRoom-32, 41 x 21): 20,000 steps take
+41 CPU-minutes on GridRoom-4 and 166 on GridRoom-32 (``docs/laplacian_allo.md``)."""
+
+_ONEHOT = (
+    "ALLO is run on the paper's observations, xy and pixels (a one-hot input would add a "
+    "run of 20,000 steps per layout and seed)"
+)
+
+
+def _pixel_limit(layout: Layout, obs: str) -> str | None:
+    area = layout.height * layout.width
+    if obs == "pixels" and area > PIXEL_MAX_AREA:
+        return (
+            f"ALLO on pixels is run only for grids of at most {PIXEL_MAX_AREA} cells "
+            f"({layout.name} is {layout.height} x {layout.width}): its convolutional network "
+            "costs too much on two CPU cores"
+        )
+    return None
+
+
+def run_allo(
+    layout: Layout,
+    data: StreamData,
+    obs: str,
+    seed: int,
+    budget: Budget,
+    *,
+    config: AlloConfig | None = None,
+    evaluate: Callable[[AlloEncoder], dict[str, float]] | None = None,
+):
+    """ALLO (:mod:`experiments.laplacian_allo`) as a method of the benchmark: trained on
+    the stream ``data`` in encoding ``obs``, then applied to every free cell.
+
+    Args:
+        layout: the :class:`~experiments.envs.gridworld.Layout`.
+        data: the shared :class:`~experiments.laplacian_methods.StreamData`.
+        obs: ``"onehot"``, ``"xy"`` or ``"pixels"`` (pixels go through the convolutions).
+        seed: seeds the initialisation and the minibatches.
+        budget: the benchmark's :class:`~experiments.laplacian_methods.Budget` (the
+            stream is already drawn with it; the images' size follows its ``tile_px``).
+        config: hyperparameters (default :class:`AlloConfig`).
+        evaluate: passed to :func:`train_allo`.
+
+    Returns:
+        :class:`~experiments.laplacian_methods.MethodResult`: the ``(n_cells, d)``
+        features and an ``info`` dict (wall time, seconds per step, final barrier,
+        eigenvalue estimates, the training history).
+    """
+    config = AlloConfig() if config is None else config
+    states = data.observations(obs)
+    image_shape = None
+    if obs == "pixels":
+        image_shape = (layout.height * budget.tile_px, layout.width * budget.tile_px)
+    result = train_allo(
+        states,
+        data.is_init,
+        config=config,
+        seed=seed,
+        image_shape=image_shape,
+        progress=sys.stderr.isatty(),
+        evaluate=evaluate,
+    )
+    del states
+    features = result.features(data.cell_observations(obs))
+    info = {
+        "train_steps": config.train_steps,
+        "batch_size": config.batch_size,
+        "learn_seconds": round(result.wall_time, 1),
+        "seconds_per_step": round(result.wall_time / config.train_steps, 4),
+        "threads": torch.get_num_threads(),
+        "barrier": round(result.barrier, 4),
+        "eigenvalue_estimates": [round(float(v), 6) for v in result.eigenvalues],
+        "history": result.history,
+    }
+    return MethodResult(features.double(), info)
+
+
 METHODS: dict[str, Method] = {
     "incsfa": Method("incsfa", run_incsfa, {"xy": _LINEAR_XY}),
     "batch-sfa": Method("batch-sfa", run_batch_sfa, {"xy": _LINEAR_XY}),
@@ -332,21 +415,17 @@ METHODS: dict[str, Method] = {
         run_empirical,
         dict.fromkeys(("xy", "pixels"), "counts the transitions between cells: onehot only"),
     ),
+    "allo": Method("allo", run_allo, skips={"onehot": _ONEHOT}, skip_layout=_pixel_limit),
 }
-"""The registry: name -> :class:`Method`. ``allo`` joins it through :func:`method`."""
+"""The registry: name -> :class:`Method`."""
 
 
 def method(name: str) -> Method:
-    """The method ``name``; ``allo`` is imported from :mod:`experiments.allo` on first use
-    (importing it here would make the two modules import each other).
+    """The method ``name``.
 
     Raises:
         ValueError: an unknown name.
     """
-    if name == "allo" and name not in METHODS:
-        from .allo import METHOD
-
-        METHODS["allo"] = METHOD
     if name not in METHODS:
-        raise ValueError(f"unknown method {name!r}; known: {', '.join([*METHODS, 'allo'])}")
+        raise ValueError(f"unknown method {name!r}; known: {', '.join(METHODS)}")
     return METHODS[name]

@@ -55,6 +55,7 @@ from torch_incsfa.reference import subspace_similarity
 from .envs.gridworld import Layout, load_layout
 
 __all__ = [
+    "PUBLISHED_ALLO",
     "GroundTruth",
     "allo_cosine_similarity",
     "canonical_correlations",
@@ -62,6 +63,24 @@ __all__ = [
     "ground_truth",
     "with_constant",
 ]
+
+PUBLISHED_ALLO = {
+    "GridMaze-7": 0.9995,
+    "GridMaze-9": 0.983,
+    "GridMaze-17": 0.9985,
+    "GridMaze-19": 0.963,
+    "GridMaze-26": 0.620,
+    "GridMaze-32": 0.274,
+    "GridRoom-1": 0.998,
+    "GridRoom-4": 0.993,
+    "GridRoom-16": 0.996,
+    "GridRoom-32": 0.884,
+    "GridRoom-64": 0.300,
+    "GridRoomSym-4": 0.979,
+}
+"""ALLO at its default configuration, mean over 10 runs of ALLO's metric (the
+independent reproduction in samueltzhou/laplacian_dual_dynamics_omm,
+``results/summary/allo_5_12_25_summary.json``, as issue 15 quotes it)."""
 
 D = 11
 """ALLO's number of eigenvectors (the constant included)."""

@@ -41,6 +41,7 @@ import torch
 
 from .cli import add_config_flags, build_config, flag_name, flag_type, given_values
 from .envs.gridworld import LAYOUT_NAMES, OBSERVATIONS, load_layout, observe, random_walk
+from .laplacian_allo import AlloConfig
 from .laplacian_methods import (
     METHODS,
     N_SLOW,
@@ -49,6 +50,7 @@ from .laplacian_methods import (
     StreamData,
     _cell_slow_features,
     method,
+    run_allo,
     run_batch_sfa,
     run_incsfa,
     stream_data,
@@ -56,6 +58,7 @@ from .laplacian_methods import (
     whitening_dim,
 )
 from .laplacian_metrics import (
+    PUBLISHED_ALLO,
     D,
     allo_cosine_similarity,
     canonical_correlations,
@@ -69,24 +72,6 @@ COMMAND = "python -m experiments.laplacian_suite"
 RUN_FILES = RunFiles(
     COMMAND, ("config.json", "cells", "diagnostics", "results.json", "tensorboard"), resumable=True
 )
-
-PUBLISHED_ALLO = {
-    "GridMaze-7": 0.9995,
-    "GridMaze-9": 0.983,
-    "GridMaze-17": 0.9985,
-    "GridMaze-19": 0.963,
-    "GridMaze-26": 0.620,
-    "GridMaze-32": 0.274,
-    "GridRoom-1": 0.998,
-    "GridRoom-4": 0.993,
-    "GridRoom-16": 0.996,
-    "GridRoom-32": 0.884,
-    "GridRoom-64": 0.300,
-    "GridRoomSym-4": 0.979,
-}
-"""ALLO at its default configuration, mean over 10 runs of ALLO's metric (the
-independent reproduction in samueltzhou/laplacian_dual_dynamics_omm,
-``results/summary/allo_5_12_25_summary.json``, as issue 15 quotes it)."""
 
 TARGET = 0.95
 """Issue 15's target: IncSFA's mean cosine, minimum over the seeds, on every layout."""
@@ -301,9 +286,8 @@ def diagnose_cost(layout_name: str, budget: Budget, rounds: int = 3, allo_steps:
     """The wall time of IncSFA's whole run (one-hot, seed 0) against ALLO's at its budget,
     side by side in one process and alternating, ``rounds`` times: ALLO's time per
     gradient step is measured on ``allo_steps`` steps (on ``xy``, its cost does not depend
-    on the layout) and scaled to its budget of :class:`~experiments.allo.AlloConfig`
+    on the layout) and scaled to its budget of :class:`~experiments.laplacian_allo.AlloConfig`
     steps. Medians over the rounds; one thread (``--threads``)."""
-    from .allo import AlloConfig, run_allo
 
     layout = load_layout(layout_name)
     data = stream_data(layout, 0, budget)
@@ -908,7 +892,7 @@ def parse_args(argv: list[str]) -> tuple[argparse.Namespace, argparse.ArgumentPa
     parser.add_argument(
         "--methods",
         default="incsfa,batch-sfa",
-        help=f"comma-separated, of {', '.join([*METHODS, 'allo'])}",
+        help=f"comma-separated, of {', '.join(METHODS)}",
     )
     parser.add_argument(
         "--obs", default="onehot,pixels", help="comma-separated, of onehot, xy, pixels"
@@ -980,7 +964,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         layouts = parse_list(args.layouts, ORDER, "layout")
         observations = parse_list(args.obs, OBSERVATIONS, "observation")
-        names = parse_list(args.methods, (*METHODS, "allo"), "method")
+        names = parse_list(args.methods, tuple(METHODS), "method")
     except ValueError as exc:
         parser.error(str(exc))
     methods = [method(name) for name in names]

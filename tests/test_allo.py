@@ -1,6 +1,7 @@
-"""ALLO (experiments/allo.py): the objective against closed forms, its stop-gradient
-structure and dual sign by autograd, the pair sampler against the truncated geometric law,
-and a short run on a chain whose eigenvectors numpy gives."""
+"""ALLO (experiments/laplacian_allo.py; its command experiments/allo.py): the objective
+against closed forms, its stop-gradient structure and dual sign by autograd, the pair
+sampler against the truncated geometric law, and a short run on a chain whose
+eigenvectors numpy gives."""
 
 from __future__ import annotations
 
@@ -11,7 +12,7 @@ import numpy as np
 import pytest
 import torch
 
-from experiments.allo import (
+from experiments.laplacian_allo import (
     AlloConfig,
     AlloEncoder,
     EpisodeSampler,
@@ -292,17 +293,15 @@ def test_train_allo_rejects_bad_input():
 
 
 def test_method_entry_runs_on_xy_and_small_pixel_layouts_only():
-    from experiments import allo
+    from experiments import laplacian_methods
     from experiments.envs.gridworld import load_layout
 
-    method = allo.METHOD
-    assert method.name == "allo" and method.fn is allo.run_allo
+    method = laplacian_methods.method("allo")
+    assert method.name == "allo" and method.fn is laplacian_methods.run_allo
     assert method.skip_reason(load_layout("GridRoom-4"), "xy") is None
     assert method.skip_reason(load_layout("GridRoom-4"), "pixels") is None
     assert "GridMaze-19 is 19 x 19" in method.skip_reason(load_layout("GridMaze-19"), "pixels")
     assert method.skip_reason(load_layout("GridMaze-7"), "onehot") is not None
-    with pytest.raises(AttributeError, match="no attribute 'NOPE'"):
-        allo.NOPE  # noqa: B018
 
 
 def test_reproduction_command_records_the_metric_and_resumes(tmp_path, one_thread, capsys):
