@@ -33,7 +33,6 @@ import argparse
 import copy
 import dataclasses
 import itertools
-import json
 import resource
 import sys
 import time
@@ -44,13 +43,20 @@ import torch
 from torch import Tensor, nn
 
 from .analysis import pvf_similarity
-from .cli import add_config_flags, build_config, checked, flag_type, given_values, positive_int_list
+from .cli import (
+    add_config_flags,
+    build_config,
+    checked,
+    flag_type,
+    given_values,
+    positive_int_list,
+    redefault,
+)
 from .envs import VisualRoom
-from .envs.visual_room import REWARD_PRESETS
-from .protocol import RoomProtocol
-from .run_folder import RunFiles, RunFolderError, add_out_flags, out_folder
+from .envs.visual_room import IMAGE_PIXELS
+from .protocol import PLACES, RewardPlaces, RoomProtocol
+from .run_folder import RunFiles, RunFolderError, Runner, add_out_flags, out_folder, write_results
 
-PLACES = tuple(REWARD_PRESETS)
 PROG = "python -m experiments.ae_nfq"
 RUN_FILES = RunFiles(
     PROG,
@@ -61,11 +67,9 @@ RUN_FILES = RunFiles(
 
 
 @dataclass
-class Config(RoomProtocol):
+class Config(RoomProtocol, RewardPlaces):
     """One AE + NFQ run (defaults: the tuned configuration)."""
 
-    places: tuple[str, ...] = PLACES
-    """Reward places run after the shared exploration phase."""
     code_dim: int = checked(2, ge=1)
     """Bottleneck units (2 in Lange & Riedmiller 2010)."""
     hidden: str = checked("256,64", parse=positive_int_list)
@@ -80,7 +84,7 @@ class Config(RoomProtocol):
     """Width of the two hidden layers of the Q network."""
     q_lr: float = checked(0.003, gt=0)
     """Q network learning rate (Adam)."""
-    discount: float = checked(0.9, ge=0, lt=1)
+    discount: float = redefault(RoomProtocol, "discount", 0.9)
     """Discount factor of Q."""
     nfq_iterations: int = checked(20, ge=1)
     """NFQ iterations (frozen targets, fit) after the value phase."""
@@ -94,10 +98,6 @@ class Config(RoomProtocol):
     """Back-propagate the Q-error into the encoder during NFQ."""
     recon_weight: float = checked(1.0, ge=0)
     """Weight of the reconstruction loss kept while fine-tuning the encoder."""
-    epsilon: float = checked(0.05, ge=0, le=1)
-    """Probability of a random action in the exploitation phase."""
-    log_every: int = checked(500, ge=1)
-    """Steps between TensorBoard scalars."""
 
 
 def mlp(sizes: list[int], *, out_activation: bool = False) -> nn.Sequential:
@@ -182,22 +182,22 @@ class AENFQ:
         self.out = out
         torch.manual_seed(config.seed)
         hidden = [int(h) for h in config.hidden.split(",") if h.strip()]
-        self.ae = AutoEncoder(900, hidden, config.code_dim)
+        self.ae = AutoEncoder(IMAGE_PIXELS, hidden, config.code_dim)
         self.env = VisualRoom(None, noise=config.noise, seed=config.seed)
         self.rng = torch.Generator().manual_seed(config.seed + 1)
         self.batch_rng = torch.Generator().manual_seed(config.seed + 2)
         self.gradient_steps = 0
         self.results: dict[str, dict] = {}
         self.writer = None
-        self.progress = None
+        self.runner: Runner | None = None
 
     # --- pieces --------------------------------------------------------------------------
     def _random_action(self) -> int:
         return int(torch.randint(4, (), generator=self.rng))
 
     def _tick(self) -> None:
-        if self.progress is not None:
-            self.progress.update(1)
+        if self.runner is not None:
+            self.runner.advance()
 
     def _codes(self, images: Tensor) -> Tensor:
         """Standardised codes (the Q network's input)."""
@@ -210,7 +210,7 @@ class AENFQ:
 
     def _fit(self, data: dict[str, list], iterations: int, tag: str) -> None:
         cfg = self.config
-        images = torch.stack(data["images"])  # (N, 900)
+        images = torch.stack(data["images"])  # (N, I)
         next_images = torch.stack(data["next_images"])
         actions = torch.tensor(data["actions"])
         rewards = torch.tensor(data["rewards"])
@@ -273,7 +273,7 @@ class AENFQ:
     # --- phases --------------------------------------------------------------------------
     def _explore(self) -> None:
         cfg = self.config
-        images = torch.empty(cfg.explore_steps, 900)  # float32, 144 MB at 40,000 steps
+        images = torch.empty(cfg.explore_steps, IMAGE_PIXELS)  # float32, 144 MB at 40,000 steps
         for t in range(cfg.explore_steps):
             obs, _, _ = self.env.step_model(self._random_action())
             images[t] = obs.reshape(-1)
@@ -368,7 +368,7 @@ class AENFQ:
             "gradient_steps_place": self.gradient_steps - started_steps,
             "pvf_similarity_final": pvf_similarity(codes, self.env, ks=(cfg.code_dim,)),
             "greedy_actions": [
-                self._greedy_action(img) for img in self.env.clean_images.reshape(-1, 900)
+                self._greedy_action(img) for img in self.env.clean_images.reshape(-1, IMAGE_PIXELS)
             ],
             "rewards": rewards,
             "features": codes.tolist(),
@@ -381,32 +381,14 @@ class AENFQ:
     # --- driver ------------------------------------------------------------------------------
     def run(self, *, progress: bool = True, tensorboard: bool = True) -> dict:
         cfg = self.config
-        self.out.mkdir(parents=True, exist_ok=True)
         total = cfg.explore_steps + len(cfg.places) * (cfg.value_steps + cfg.exploit_steps)
-        if progress:
-            from tqdm import tqdm
-
-            self.progress = tqdm(
-                total=total,
-                unit="step",
-                dynamic_ncols=True,
-                mininterval=0.5 if sys.stderr.isatty() else 10.0,
-                desc="AE+NFQ",
-            )
-        if tensorboard:
-            from torch.utils.tensorboard import SummaryWriter
-
-            self.writer = SummaryWriter(str(self.out / "tensorboard"))
-        started = time.perf_counter()
-        try:
+        with Runner(self.out, desc="AE+NFQ") as self.runner:
+            self.runner.start(total, progress=progress, tensorboard=tensorboard)
+            self.writer = self.runner.writer
+            started = time.perf_counter()
             self._explore()
             for place in cfg.places:
                 self._run_place(place)
-        finally:
-            if self.progress is not None:
-                self.progress.close()
-            if self.writer is not None:
-                self.writer.close()
         wall = time.perf_counter() - started
         return self._write_outputs(wall, total)
 
@@ -424,9 +406,9 @@ class AENFQ:
             "steps_per_second": total / wall,
             "gradient_steps": self.gradient_steps,
             "peak_memory_mb": peak,
-            "places": {},
         }
         env = VisualRoom(None, noise=cfg.noise)
+        places = {}
         for place in cfg.places:
             r = self.results[place]
             place_summary = {
@@ -439,31 +421,22 @@ class AENFQ:
                 "gradient_steps": self.gradient_steps,
                 "config": summary["config"],
             }
-            summary["places"][place] = place_summary
-            place_dir = self.out / place
-            place_dir.mkdir(exist_ok=True)
-            (place_dir / "results.json").write_text(json.dumps(place_summary, indent=2))
-            torch.save(
+            places[place] = (
+                place_summary,
                 {
                     "cells": env.free_cells,
                     "features": torch.tensor(r["features"]),
                     "state_dict": r["state_dict"],
                     "rewards": torch.tensor(r["rewards"]),
                 },
-                place_dir / "features.pt",
             )
-        if len(cfg.places) == 1:
-            summary |= summary["places"][cfg.places[0]]
-        (self.out / "results.json").write_text(json.dumps(summary, indent=2))
-        torch.save(
-            {
-                "cells": env.free_cells,
-                "features": torch.tensor(explore["features"]),
-                "ae_state_dict": self.snapshot["ae"],
-                "config": dataclasses.asdict(cfg),
-            },
-            self.out / "features.pt",
-        )
+        features = {
+            "cells": env.free_cells,
+            "features": torch.tensor(explore["features"]),
+            "ae_state_dict": self.snapshot["ae"],
+            "config": dataclasses.asdict(cfg),
+        }
+        write_results(self.out, summary, features, places)
         from .figures import plot_code_embedding, plot_rewards
 
         plot_code_embedding(

@@ -1,5 +1,5 @@
-"""Measurements shared by the experiments: per-cell features, PVF similarity and the
-exact reward rate of a greedy policy."""
+"""Measurements shared by the experiments: per-cell features, PVF similarity, the
+exact reward rate of a greedy policy, and the bars the reports judge runs by."""
 
 from __future__ import annotations
 
@@ -9,6 +9,10 @@ from torch import Tensor
 from torch_incsfa import reference
 
 from .envs import VisualRoom
+
+FEATURE_BAR, REWARD_BAR, MEDIAN_BAR = 0.95, 0.85, 0.93
+"""The issue's bars: each canonical correlation, each run's reward, the median reward
+(:mod:`experiments.robustness` and :mod:`experiments.summarize` report against them)."""
 
 
 def room_stream(seed: int, steps: int, noise: float = 0.05) -> tuple[VisualRoom, Tensor]:

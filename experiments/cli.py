@@ -13,11 +13,13 @@ from __future__ import annotations
 import argparse
 import ast
 import dataclasses
+import importlib
 import inspect
 import itertools
 import math
 import operator
 from collections.abc import Callable, Iterable
+from types import ModuleType
 from typing import Any
 
 
@@ -104,6 +106,17 @@ def checked(default: Any, **limits: Any) -> Any:
     return dataclasses.field(default=default, metadata={"limits": Limits(**limits)})
 
 
+def redefault(cls: type, name: str, default: Any = dataclasses.MISSING) -> Any:
+    """The field ``name`` of the dataclass ``cls`` again, with its limits (and, unless a
+    docstring is written under it, its docstring) but ``default`` (if given): a config
+    that shares a field with another one, with its own default, declares it only once:
+    ``discount: float = redefault(RoomProtocol, "discount", 0.9)``."""
+    f = next(f for f in dataclasses.fields(cls) if f.name == name)
+    if default is dataclasses.MISSING:
+        default = _default(f)
+    return dataclasses.field(default=default, metadata=f.metadata)
+
+
 def limits_of(f: dataclasses.Field) -> Limits | None:
     """The :class:`Limits` declared on a field, ``None`` if none."""
     return f.metadata.get("limits")
@@ -144,6 +157,38 @@ def int_list(text: str, *, minimum: int = 0) -> list[int]:
     if any(v < minimum for v in values):
         raise ValueError(f"every value must be at least {minimum}, got {text!r}")
     return values
+
+
+def parse_amnesia(text: str) -> tuple[float, ...] | None:
+    """``"none"`` or ``"n1,n2,c,r"`` -> the ``amnesia`` argument of IncSFA and CCIPCA; the
+    flag keeps the text, so that a configuration stays plain data (JSON, checkpoints)."""
+    if text.strip().lower() == "none":
+        return None
+    try:
+        values = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        values = ()
+    if len(values) != 4 or not all(math.isfinite(v) for v in values):
+        raise ValueError(f"must be 'none' or four finite numbers 'n1,n2,c,r', got {text!r}")
+    return values
+
+
+def parse_seeds(text: str) -> list[int]:
+    """``"0-19"``, ``"0,3,7"`` or ``"5"`` (seeds are non-negative)."""
+    seeds: list[int] = []
+    for part in text.split(","):
+        bounds = part.strip().split("-")
+        if len(bounds) > 2 or not all(b.strip().isdigit() for b in bounds):
+            raise ValueError(f"expected seeds like 0-19, 0,3,7 or 5, got {text!r}")
+        lo, hi = int(bounds[0]), int(bounds[-1])
+        if hi < lo:
+            raise ValueError(f"seed range {part.strip()!r} is empty (write low-high)")
+        seeds += range(lo, hi + 1)
+    return seeds
+
+
+SEEDS = flag_type(str, parse=parse_seeds)
+"""The argparse type of a ``--seeds``-style flag (:func:`parse_seeds` checks it)."""
 
 
 def nonempty(text: str) -> str:
@@ -263,3 +308,11 @@ def build_config(parser: argparse.ArgumentParser, cls: type, values: dict[str, A
     if problems:
         parser.error("; ".join(f"argument {flag_name(n)}: {p}" for n, p in problems))
     return config
+
+
+def command_module(name: str) -> ModuleType:
+    """The module of the command ``python -m name``: a command that runs other commands
+    in-process (:mod:`experiments.robustness` pays the imports once per worker, not per
+    run) reaches them by the name in their command line, so that commands depend on each
+    other only through their command lines, as they would through a subprocess."""
+    return importlib.import_module(name)

@@ -25,9 +25,10 @@ from pathlib import Path
 
 import torch
 
+from .agents.incsfa_td import Config
 from .cli import flag_type
 from .figures import moving_average
-from .incsfa_td import PLACES, Config
+from .protocol import PLACES
 from .run_folder import RunFolderError, load_checkpoint
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -38,8 +38,18 @@ from torch_incsfa import IncSFA
 from torch_incsfa.incsfa import RULES
 
 from .analysis import cell_features, pvf_similarity
-from .cli import add_config_flags, build_config, checked, given_values, int_list, nonempty
+from .cli import (
+    add_config_flags,
+    build_config,
+    checked,
+    given_values,
+    int_list,
+    nonempty,
+    redefault,
+)
 from .envs import VisualRoom
+from .envs.visual_room import IMAGE_PIXELS
+from .protocol import LayerSize, RoomProtocol
 from .run_folder import RunFiles, RunFolderError
 
 PROG = "python -m experiments.distributed_room"
@@ -48,8 +58,8 @@ RUN_FILES = RunFiles(PROG, ("results.json",))
 
 
 @dataclass
-class Config:
-    """One data-parallel exploration run."""
+class Config(LayerSize):
+    """One data-parallel exploration run (the layer's sizes: :class:`LayerSize`)."""
 
     total_steps: int = checked(40_000, ge=1)
     """Random-walk steps over all ranks (each rank takes total_steps / world_size)."""
@@ -58,12 +68,10 @@ class Config:
     seeds: str = checked("0,1,2,3,4", parse=int_list)
     """Comma-separated seeds, one run each. A seed sets IncSFA's initial weights (the
     same on every rank); rank r's room and walk use seed + 1000 r."""
-    noise: float = checked(0.05, ge=0)
+    noise: float = redefault(RoomProtocol, "noise")
     """Standard deviation of the rooms' pixel noise."""
-    out_features: int = checked(8, ge=1, le="whitening_dim")
+    out_features: int = redefault(LayerSize, "out_features", 8)
     """Slow features J."""
-    whitening_dim: int = checked(40, ge=1, le=900)
-    """Whitening dimension K."""
     rule: str | None = checked(None, choices=RULES)
     """IncSFA's slow-feature rule, ``eigen`` or ``cimca`` (the paper's); unset: the
     library's default (``eigen``)."""
@@ -106,7 +114,7 @@ def make_layer(config: Config, seed: int, world: int, sync_every: int | None = N
         knobs["lr_half_life"] = config.lr_half_life / world
     torch.manual_seed(seed)
     return IncSFA(
-        900,
+        IMAGE_PIXELS,
         config.out_features,
         whitening_dim=config.whitening_dim,
         sync_every=sync_every,

@@ -23,7 +23,8 @@ import torch
 
 from torch_incsfa import NO_AMNESIA
 
-from .incsfa_td import PLACES, Config, IncSFATD, read_checkpoint
+from .agents.incsfa_td import Config, IncSFATD, read_checkpoint
+from .protocol import PLACES
 from .run_folder import RunFolderError
 
 VARIANTS = ("as-run", "frozen-features", "frozen-slow-features", "plain-averages")
@@ -34,11 +35,10 @@ def replay(run: Path, place: str, variant: str) -> dict:
     config = Config(**{**checkpoint["config"], "places": (place,)})
     agent = IncSFATD(config, run / f"ablation-{variant}")
     agent.explore_snapshot = checkpoint["explore_snapshot"]
-    agent.progress = None
     agent.config.checkpoint_every = 10**12
     agent._started = time.perf_counter()
     agent._enter_place(place, fresh=True)
-    sfa = agent.sfa
+    sfa = agent.sfa.layer  # the run's IncSFA (drift ablations are of IncSFA runs)
     if variant == "frozen-features":
         sfa.eval()
         pure_map = sfa.forward

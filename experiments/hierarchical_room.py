@@ -4,7 +4,8 @@ The room of :mod:`experiments.incsfa_td` rendered ``--scale`` times finer (defau
 120x120 pixels, cells of 20 pixels, the same 6x6 lattice, walls and per-pixel noise), and
 two feature learners run through the *same* IncSFA-TD protocol (exploration, then value
 learning and exploitation for each reward place; the code is
-:class:`experiments.incsfa_td.IncSFATD`, only the feature source and the room differ):
+:class:`experiments.agents.incsfa_td.IncSFATD`, only the feature source and the room
+differ):
 
 * ``hierarchy``: :class:`~torch_incsfa.ReceptiveFields` of IncSFA (overlapping fields of
   ``--field-size`` pixels, ``--stride`` apart, ``--field-features`` slow features each),
@@ -21,7 +22,7 @@ Every IncSFA (fields, top, flat) has the library's defaults but for its sizes; t
 flags ``--rule``, ``--lr``, ``--lr-half-life``, ... override them for all of them (e.g.
 ``--rule cimca --lr 0.002 --lr-half-life 5000``, the paper's rule at the rates this
 experiment used before ``rule='eigen'``). The value learner, discount and the other
-protocol settings are those of :class:`experiments.incsfa_td.Config`.
+protocol settings are those of :class:`experiments.agents.incsfa_td.Config`.
 
 Measured for each: the PVF similarity (canonical correlations of the first 3 and 5
 features with the Laplacian eigenmap of the true transition graph), exploitation reward
@@ -46,9 +47,12 @@ from torch import Tensor, nn
 
 from torch_incsfa import IncSFA, QuadraticExpansion, ReceptiveFields
 
+from .agents.incsfa_td import Config, IncSFATD
 from .cli import add_config_flags, build_config, checked, flag_type, given_values
 from .envs import VisualRoom
-from .incsfa_td import LAYER_OVERRIDES, PLACES, Config, IncSFATD
+from .envs.visual_room import IMAGE_SIZE
+from .feature_sources import CellTableFeatures, IncSFAFeatures
+from .protocol import LAYER_OVERRIDES, PLACES
 from .run_folder import RunFiles, RunFolderError, add_out_flags, out_folder
 
 MODELS = ("hierarchy", "flat")
@@ -88,7 +92,7 @@ class HierConfig(Config):
     @property
     def image_size(self) -> int:
         """Side of the room's images in pixels."""
-        return 30 * self.scale
+        return IMAGE_SIZE * self.scale
 
     @property
     def in_features(self) -> int:
@@ -130,9 +134,11 @@ def state_bytes(module: nn.Module) -> int:
     return sum(t.numel() * t.element_size() for t in module.state_dict().values())
 
 
-class HierarchyFeatures:
-    """An ``nn.Sequential`` stack behind the feature-source interface of
-    :mod:`experiments.feature_sources` (one noisy image in, the top features out)."""
+class HierarchyFeatures(CellTableFeatures):
+    """An ``nn.Sequential`` stack behind :class:`experiments.feature_sources.FeatureSource`
+    (one noisy image in, the top features out)."""
+
+    weight = None  # no single linear map to show
 
     def __init__(self, config: HierConfig) -> None:
         self.stack = build_hierarchy(config)
@@ -204,9 +210,6 @@ class HierarchyFeatures:
             for module, flag in zip(self.stack.modules(), flags, strict=True):
                 module.training = flag
 
-    def end_exploration(self) -> None:
-        pass
-
     def reset_stream(self) -> None:
         for module in self.stack:
             if isinstance(module, IncSFA | ReceptiveFields):
@@ -230,10 +233,10 @@ class HierarchicalRoomTD(IncSFATD):
         self.model = model
         super().__init__(config, out)
 
-    def _make_features(self):
+    def _make_features(self) -> HierarchyFeatures | IncSFAFeatures:
         if self.model == "hierarchy":
             return HierarchyFeatures(self.config)
-        return IncSFA(**self.config.incsfa_config())
+        return IncSFAFeatures(IncSFA(**self.config.incsfa_config()))
 
     def _make_env(self, reward: str | None) -> VisualRoom:
         cfg = self.config
@@ -251,24 +254,20 @@ class HierarchicalRoomTD(IncSFATD):
                 frames.append(obs.reshape(-1))
                 starts.append(teleported)
             x, is_init = torch.stack(frames), torch.tensor(starts)  # (n, I), (n,)
-            if self.model == "hierarchy":
-                self.sfa.learn(x, is_init)
-            else:
-                self.sfa(x, is_init=is_init)
+            self.sfa.learn(x, is_init)
             for _ in range(n):
                 self._tick()
         self.explore_seconds = time.perf_counter() - started
         self._finish_exploration()
 
     def learner_state_bytes(self) -> int:
-        module = self.sfa.stack if self.model == "hierarchy" else self.sfa
+        module = self.sfa.stack if self.model == "hierarchy" else self.sfa.layer
         return state_bytes(module)
 
 
 def run_model(config: HierConfig, model: str, out: Path, progress: bool) -> dict:
     """One model through the whole protocol; its IncSFA-TD outputs go to ``out/model``."""
-    # The flat model goes through IncSFATD's own IncSFA path ("incsfa"); the stack
-    # through its feature-source path.
+    # The results' configuration names the model's feature source.
     cfg = dataclasses.replace(config, features="incsfa" if model == "flat" else "hierarchy")
     agent = HierarchicalRoomTD(cfg, out / model, model)
     summary = agent.run(progress=progress, tensorboard=False)

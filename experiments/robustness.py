@@ -37,16 +37,22 @@ from pathlib import Path
 
 import torch
 
-from . import incsfa_td
-from .analysis import cell_features, pvf_similarity, room_stream
-from .cli import flag_type
-from .incsfa_td import PLACES, Config
+from .agents.incsfa_td import Config
+from .analysis import (
+    FEATURE_BAR,
+    MEDIAN_BAR,
+    REWARD_BAR,
+    cell_features,
+    pvf_similarity,
+    room_stream,
+)
+from .cli import SEEDS, command_module, flag_type, parse_seeds
+from .envs.visual_room import IMAGE_PIXELS
+from .protocol import PLACES
 from .run_folder import RunFiles, RunFolderError
 
 ROOT = Path(__file__).resolve().parents[1]
 SOURCES = ("incsfa", "pvf", "batch-sfa")
-FEATURE_BAR, REWARD_BAR, MEDIAN_BAR = 0.95, 0.85, 0.93
-"""The issue's bars: each canonical correlation, each run's reward, the median reward."""
 
 PAPER_CHANGES: dict[str, list[str]] = {
     "paper": [],
@@ -107,22 +113,6 @@ class Run:
     meta: dict = field(default_factory=dict)
 
 
-def parse_seeds(text: str) -> list[int]:
-    """``"0-19"``, ``"0,3,7"`` or ``"5"`` (seeds are non-negative)."""
-    seeds: list[int] = []
-    for part in text.split(","):
-        bounds = part.strip().split("-")
-        if len(bounds) > 2 or not all(b.strip().isdigit() for b in bounds):
-            raise ValueError(f"expected seeds like 0-19, 0,3,7 or 5, got {text!r}")
-        lo, hi = int(bounds[0]), int(bounds[-1])
-        if hi < lo:
-            raise ValueError(f"seed range {part.strip()!r} is empty (write low-high)")
-        seeds += range(lo, hi + 1)
-    return seeds
-
-
-SEEDS = flag_type(str, parse=parse_seeds)
-"""The argparse type of a ``--seeds``-style flag (:func:`parse_seeds` checks it)."""
 FEATURE_RUN_FILES = RunFiles("python -m experiments.robustness feature-run", ("results.json",))
 """What ``feature-run`` writes into its ``--out``."""
 
@@ -303,14 +293,9 @@ def _launch(args: list[str], out: Path) -> None:
     """One run in a worker process (the imports are paid once per worker, not per run)."""
     import contextlib
 
-    from . import incsfa_td
-
     out.mkdir(parents=True, exist_ok=True)
     with open(out / "log.txt", "w") as log, contextlib.redirect_stdout(log):
-        if args[1] == "experiments.incsfa_td":
-            code = incsfa_td.main(args[2:])
-        else:
-            code = main(args[2:])
+        code = command_module(args[1]).main(args[2:])  # args: ["-m", module, *flags]
     if code != 0:
         raise RuntimeError(f"run {out} exited with {code}; see {out / 'log.txt'}")
 
@@ -345,7 +330,7 @@ def feature_run(seed: int, out: Path, layer: dict, steps: int = 40_000) -> dict:
     torch.manual_seed(seed)
     config = Config()
     kwargs = {"out_features": config.out_features, "whitening_dim": config.whitening_dim}
-    sfa = IncSFA(900, **(kwargs | layer))
+    sfa = IncSFA(IMAGE_PIXELS, **(kwargs | layer))
     sfa.update(x)
     result = {
         "seed": seed,
@@ -711,7 +696,7 @@ def main(argv: list[str] | None = None) -> int:
         "--feature-steps", type=flag_type(int, ge=1), default=40_000, help=argparse.SUPPRESS
     )
     args, extra = parser.parse_known_args(argv)  # the rest goes to every experiment run
-    incsfa_td.parse_args(extra)  # checked now, not in the first run
+    command_module("experiments.incsfa_td").parse_args(extra)  # checked now, not in the first run
     seeds, sensitivity = parse_seeds(args.seeds), parse_seeds(args.sensitivity_seeds)
     feature_seeds = parse_seeds(args.feature_seeds)
     runs = plan(args.root, seeds, sensitivity, feature_seeds, extra, args.feature_steps)

@@ -1,5 +1,6 @@
-"""Run folders: which files a run owns, when a folder may be (re)used, and checkpoints
-written atomically and read without running anything.
+"""Run folders: which files a run owns, when a folder may be (re)used, checkpoints
+written atomically and read without running anything, and the :class:`Runner` that
+every experiment command runs in (progress bar, TensorBoard writer, stop requests).
 
 * A command refuses an ``--out`` folder that already holds a run (any of the files the
   command writes, :class:`RunFiles`): it names ``--resume`` (where the command has it)
@@ -11,20 +12,29 @@ written atomically and read without running anything.
   call a function) is refused before any of it runs, and a damaged file (truncated,
   empty, garbage, not a checkpoint) gives one :class:`RunFolderError` naming the file and
   what to do.
+* :class:`Runner` is the one place that opens the progress bar and the TensorBoard
+  writer of a run and, for a resumable command, turns Ctrl-C / SIGTERM into a request
+  to stop at the next step boundary (where the command checkpoints).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import pickle
 import shutil
+import signal
+import sys
 from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import torch
+
+CHECKPOINT = "checkpoint.pt"
+"""The file name of a resumable run's checkpoint in its folder."""
 
 
 class RunFolderError(Exception):
@@ -115,6 +125,30 @@ def out_folder(parser: argparse.ArgumentParser, args: argparse.Namespace) -> Pat
     return args._out_default if args.out is None else args.out
 
 
+def write_results(
+    out: Path, summary: dict, features: dict, places: dict[str, tuple[dict, dict]]
+) -> None:
+    """The files of a finished room run: for each reward place ``place/results.json``
+    (its summary) and ``place/features.pt`` (its tensors), then ``results.json``
+    (``summary``, to which this adds ``places``: place -> its summary; a one-place run's
+    also holds that place's entries at the top, where the single-place readers look) and
+    ``features.pt`` (``features``, the exploration's).
+
+    Args:
+        places: place -> ``(summary, tensors)``.
+    """
+    summary["places"] = {place: place_summary for place, (place_summary, _) in places.items()}
+    for place, (place_summary, tensors) in places.items():
+        place_dir = out / place
+        place_dir.mkdir(exist_ok=True)
+        (place_dir / "results.json").write_text(json.dumps(place_summary, indent=2))
+        torch.save(tensors, place_dir / "features.pt")
+    if len(places) == 1:
+        summary |= next(iter(places.values()))[0]
+    (out / "results.json").write_text(json.dumps(summary, indent=2))
+    torch.save(features, out / "features.pt")
+
+
 def save_checkpoint(state: dict, path: Path) -> None:
     """``torch.save(state)`` to ``path`` atomically: to ``path.tmp``, flushed to disk,
     then renamed over ``path`` (a kill at any point leaves the old file or the new)."""
@@ -171,3 +205,79 @@ def _damaged(path: Path, exc: BaseException, remedy: str) -> str:
         f"{detail}); it was not written completely by this code (checkpoints are replaced "
         f"atomically), e.g. a copy that broke off or a full disk: {remedy}"
     )
+
+
+class Runner:
+    """The infrastructure around one run in its folder ``out``, as a context manager:
+    ``with Runner(out, desc="IncSFA-TD") as runner: runner.start(total); ...``.
+
+    Entering it creates the folder and, with ``catch_stop``, replaces the SIGINT and
+    SIGTERM handlers by one that sets :attr:`stop_requested` (the command checkpoints
+    at its next step boundary and stops); leaving it puts the handlers back and closes
+    the progress bar and the writer, also on an exception.
+
+    Args:
+        out: the run folder.
+        desc: the progress bar's label.
+        unit: what the bar counts (``step``, ``frame``).
+        catch_stop: handle Ctrl-C / SIGTERM as a stop request (resumable commands).
+    """
+
+    def __init__(self, out: Path, *, desc: str, unit: str = "step", catch_stop: bool = False):
+        self.out = out
+        self.desc = desc
+        self.unit = unit
+        self.catch_stop = catch_stop
+        self.stop_requested = False
+        self.bar = None
+        self.writer = None
+        self._handlers: dict = {}
+
+    def __enter__(self) -> Runner:
+        # The handlers go in first, so that a signal from here on (even during the slow
+        # tensorboard import) ends in a checkpoint rather than a KeyboardInterrupt.
+        if self.catch_stop:
+            self._handlers = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+            for s in self._handlers:
+                signal.signal(s, self._request_stop)
+        self.out.mkdir(parents=True, exist_ok=True)
+        return self
+
+    def _request_stop(self, signum, frame) -> None:
+        self.stop_requested = True
+
+    def start(
+        self, total: int, *, done: int = 0, progress: bool = True, tensorboard: bool = True
+    ) -> None:
+        """Open the progress bar (``done`` of ``total`` already done, for a resumed run)
+        and the TensorBoard writer of ``out/tensorboard`` (a resumed run's events after
+        step ``done`` are dropped: they are written again)."""
+        if progress:
+            from tqdm import tqdm
+
+            self.bar = tqdm(
+                total=total,
+                initial=done,
+                unit=self.unit,
+                dynamic_ncols=True,
+                mininterval=0.5 if sys.stderr.isatty() else 10.0,
+                desc=self.desc,
+            )
+        if tensorboard:
+            from torch.utils.tensorboard import SummaryWriter
+
+            self.writer = SummaryWriter(str(self.out / "tensorboard"), purge_step=done or None)
+
+    def advance(self, n: int = 1) -> None:
+        """``n`` more steps done (the progress bar moves)."""
+        if self.bar is not None:
+            self.bar.update(n)
+
+    def __exit__(self, *exc_info) -> None:
+        for s, handler in self._handlers.items():
+            signal.signal(s, handler)
+        self._handlers = {}
+        if self.bar is not None:
+            self.bar.close()
+        if self.writer is not None:
+            self.writer.close()

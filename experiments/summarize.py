@@ -20,11 +20,11 @@ import sys
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-from . import incsfa_td
-from .cli import flag_type
+from .agents.incsfa_td import CONFIGS
+from .analysis import FEATURE_BAR, MEDIAN_BAR, REWARD_BAR
+from .cli import SEEDS, command_module, flag_type, parse_seeds
 from .figures import FIGURES
-from .incsfa_td import CONFIGS, PLACES
-from .robustness import FEATURE_BAR, MEDIAN_BAR, REWARD_BAR, SEEDS, parse_seeds
+from .protocol import PLACES
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -165,7 +165,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--jobs", type=flag_type(int, ge=1), default=2, help="runs in parallel")
     parser.add_argument("--out", type=Path, default=ROOT / "docs" / "results.md")
     args, extra = parser.parse_known_args(argv)
-    incsfa_td.parse_args(extra)  # the flags for every run, checked now
+    command_module("experiments.incsfa_td").parse_args(
+        extra
+    )  # the flags for every run, checked now
 
     seeds = parse_seeds(args.seeds)
     jobs = [(c, s) for c in args.configs for s in seeds]

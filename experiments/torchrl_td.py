@@ -55,22 +55,19 @@ from torchrl.objectives.value import TD0Estimator
 from torch_incsfa import IncSFA
 from torch_incsfa.contrib.torchrl import IncSFATransform
 
-from . import incsfa_td
 from .analysis import cell_features, pvf_similarity
-from .cli import add_config_flags, build_config, checked, flag_type, given_values
+from .cli import add_config_flags, build_config, checked, flag_type, given_values, redefault
 from .envs import VisualRoom
-from .envs.visual_room import REWARD_PRESETS
-from .protocol import RoomProtocol
-from .run_folder import RunFiles, RunFolderError, add_out_flags, out_folder
+from .protocol import PLACES, ModelLookAhead, RoomProtocol, SlowFeatureLayer
+from .run_folder import RunFiles, RunFolderError, Runner, add_out_flags, out_folder
 
-PLACES = tuple(REWARD_PRESETS)
 PROG = "python -m experiments.torchrl_td"
 RUN_FILES = RunFiles(PROG, ("results.json", "reward_per_step.png", "tensorboard"))
 """What a run writes into its folder: ``--overwrite`` removes these."""
 
 
 @dataclass
-class Config(RoomProtocol, incsfa_td.LayerOverrides):
+class Config(RoomProtocol, ModelLookAhead, SlowFeatureLayer):
     """One run. IncSFA has the library's defaults but for J and K, and takes the same
     optional overrides as :mod:`experiments.incsfa_td` (``LayerOverrides``); the value
     learner is this module's own (an SGD step of a linear head on TD(0) targets per
@@ -84,17 +81,15 @@ class Config(RoomProtocol, incsfa_td.LayerOverrides):
     steps each (IncSFA learns every step in the environment). Small, because TD(0) on a
     batch of consecutive steps with the value head frozen is a step ``frames_per_batch``
     times larger along the (highly correlated) features than online TD(0)."""
-    out_features: int = checked(8, ge=1, le="whitening_dim")
+    out_features: int = redefault(SlowFeatureLayer, "out_features", 8)
     """Slow features J (experiments.incsfa_td uses 12 with its LSTD learner; with this
     TD(0) head 12 features and discount 0.99 did worse: docs/torchrl.md)."""
-    whitening_dim: int = checked(40, ge=1, le="in_features")
-    """IncSFA's whitening dimension K."""
     zero_init: bool = True
     """Start the value head at zero, as the paper's TD(0) does (else nn.Linear's init)."""
     learn_features: bool = True
     """Keep updating IncSFA during the reward phases (as the paper's agent does); false
     freezes its transform there."""
-    discount: float = checked(0.97, ge=0, lt=1)
+    discount: float = redefault(RoomProtocol, "discount", 0.97)
     """Discount gamma of the TD(0) targets and of the look-ahead (see out_features)."""
     optimizer: str = checked("sgd", choices=("sgd", "adam"))
     """Optimizer of the linear value head: ``sgd`` or ``adam``."""
@@ -108,24 +103,10 @@ class Config(RoomProtocol, incsfa_td.LayerOverrides):
     """Minibatch size of the value-head updates sampled from the replay buffer."""
     updates_per_batch: int = checked(1, ge=1)
     """Value-head gradient steps per collected batch."""
-    epsilon: float = checked(0.05, ge=0, le=1)
-    """Probability of a random action while exploiting."""
-    skip_no_ops: bool = True
-    """Let the look-ahead ignore actions that the model says leave the agent in place
-    (moves into a wall or off the grid; the paper's agent scores them too). Bumping into
-    a wall is never optimal, yet a linear V with its maximum at the agent's own cell
-    makes it the greedy choice until TD lowers that value."""
-
-    @property
-    def in_features(self) -> int:
-        """Pixels of an observation, IncSFA's input size."""
-        return 900
 
     def incsfa(self) -> IncSFA:
         """The feature layer: J, K and whatever library setting the run overrides."""
-        # experiments.incsfa_td builds its layer from the same fields: one place says
-        # how they become IncSFA's arguments (it reads only fields this class has too).
-        return IncSFA(**incsfa_td.Config.incsfa_config(self))
+        return IncSFA(**self.incsfa_config())
 
 
 def make_env(place: str | None, config: Config, features: IncSFATransform) -> TransformedEnv:
@@ -210,16 +191,12 @@ class Run:
         self.progress = progress
         self.tensorboard = tensorboard
         self.writer = None
-        self.bar = None
+        self.runner: Runner | None = None
 
     @staticmethod
     def _collector(env, policy, frames: int, frames_per_batch: int) -> Collector:
         # Collector: torchrl 0.14's single-process collector (the former SyncDataCollector).
         return Collector(env, policy, frames_per_batch=frames_per_batch, total_frames=frames)
-
-    def _tick(self, frames: int) -> None:
-        if self.bar is not None:
-            self.bar.update(frames)
 
     def explore(self, sfa: IncSFA) -> dict:
         cfg = self.config
@@ -231,7 +208,7 @@ class Run:
         frames = 0
         for batch in collector:  # IncSFA has learned the batch's frames as they came
             frames += batch.numel()
-            self._tick(batch.numel())
+            self.runner.advance(batch.numel())
             if self.writer is not None and frames % 1_000 < per_batch:
                 for j, s in enumerate(sfa.slowness.tolist()):
                     self.writer.add_scalar(f"explore/features/slowness_{j + 1}", s, frames)
@@ -276,7 +253,7 @@ class Run:
                 losses.append(self._value_step(sample, estimator, optimizer))
             # The next batch is collected with this epsilon: random walk, then exploit.
             egreedy.eps.fill_(1.0 if len(rewards) < cfg.value_steps else cfg.epsilon)
-            self._tick(batch.numel())
+            self.runner.advance(batch.numel())
             self._log(place, rewards, losses)
         collector.shutdown()
         return self._place_results(place, room, sfa, head, rewards)
@@ -328,19 +305,12 @@ class Run:
 
     def run(self) -> dict:
         cfg = self.config
-        self.out.mkdir(parents=True, exist_ok=True)
-        torch.manual_seed(cfg.seed)
-        started = time.perf_counter()
-        if self.tensorboard:
-            from torch.utils.tensorboard import SummaryWriter
-
-            self.writer = SummaryWriter(str(self.out / "tensorboard"))
-        if self.progress:
-            from tqdm import tqdm
-
-            total = cfg.explore_steps + len(PLACES) * (cfg.value_steps + cfg.exploit_steps)
-            self.bar = tqdm(total=total, unit="frame", dynamic_ncols=True, desc="torchrl TD")
-        try:
+        frames = cfg.explore_steps + len(PLACES) * (cfg.value_steps + cfg.exploit_steps)
+        with Runner(self.out, desc="torchrl TD", unit="frame") as self.runner:
+            torch.manual_seed(cfg.seed)
+            started = time.perf_counter()
+            self.runner.start(frames, progress=self.progress, tensorboard=self.tensorboard)
+            self.writer = self.runner.writer
             sfa = cfg.incsfa().eval()  # a pure map; the env's transform learns it
             results: dict = {"pvf_similarity": self.explore(sfa), "places": {}}
             snapshot = copy.deepcopy(sfa.state_dict())
@@ -348,13 +318,7 @@ class Run:
                 sfa.load_state_dict(snapshot)  # same features, different reward functions
                 torch.manual_seed(cfg.seed + 1 + i)
                 results["places"][place] = self.place(place, sfa)
-        finally:
-            if self.bar is not None:
-                self.bar.close()
-            if self.writer is not None:
-                self.writer.close()
         wall = time.perf_counter() - started
-        frames = cfg.explore_steps + len(PLACES) * (cfg.value_steps + cfg.exploit_steps)
         results |= {
             "config": dataclasses.asdict(cfg),
             "wall_time_s": wall,

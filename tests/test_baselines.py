@@ -13,6 +13,7 @@ import torch
 from experiments import ae_nfq, incsfa_td
 from experiments.analysis import pvfs
 from experiments.envs import VisualRoom
+from experiments.protocol import PLACES
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY_AE = [
@@ -72,8 +73,8 @@ def test_ae_nfq_cli_smoke_writes_every_output(tmp_path: Path, load_place_results
         assert key in summary
     # 20 AE steps, then per place (2 + 1 refit at exploit step 50) x 5 epochs.
     assert summary["gradient_steps"] == 20 + 2 * (2 + 1) * 5
-    load_place_results(out, ae_nfq.PLACES, extra_keys=("fraction_of_optimal",))
-    for place in ae_nfq.PLACES:
+    load_place_results(out, PLACES, extra_keys=("fraction_of_optimal",))
+    for place in PLACES:
         saved = torch.load(out / place / "features.pt", weights_only=True)
         assert saved["rewards"].shape == (200,)
     saved = torch.load(out / "features.pt", weights_only=True)
@@ -159,7 +160,7 @@ def test_each_feature_source_runs_the_protocol(tmp_path: Path, features: str) ->
     assert incsfa_td.main(["--out", str(out), "--features", features, *TINY_TD, *extra]) == 0
     summary = json.loads((out / "results.json").read_text())
     assert summary["config"]["features"] == features
-    for place in incsfa_td.PLACES:
+    for place in PLACES:
         assert 0.0 <= summary["places"][place]["fraction_of_optimal"] <= 1.5
     saved = torch.load(out / "features.pt", weights_only=True)
     final = torch.load(out / "inner-room" / "features.pt", weights_only=True)

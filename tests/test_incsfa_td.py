@@ -13,6 +13,7 @@ import torch
 from experiments import incsfa_td
 from experiments.analysis import cell_features
 from experiments.envs import VisualRoom
+from experiments.protocol import PLACES
 from torch_incsfa import IncSFA
 
 TINY = [
@@ -51,7 +52,7 @@ def test_cli_smoke_writes_every_output(tmp_path: Path, load_place_results) -> No
     assert len(summary["lem_similarity"]["first3"]) == 3
     assert len(summary["lem_similarity"]["first5"]) == 5
     env = VisualRoom("inner-room")
-    load_place_results(out, incsfa_td.PLACES, extra_keys=("lem_similarity",))
+    load_place_results(out, PLACES, extra_keys=("lem_similarity",))
     for name in ("features.png", "embedding.png", "reward_per_step.png"):
         assert (out / name).stat().st_size > 10_000
     assert any((out / "tensorboard").iterdir())
@@ -83,7 +84,7 @@ def test_resume_gives_the_uninterrupted_results(tmp_path: Path, stop_after: int)
     a = json.loads((straight / "results.json").read_text())
     b = json.loads((broken / "results.json").read_text())
     assert a["lem_similarity"] == b["lem_similarity"]
-    for place in incsfa_td.PLACES:
+    for place in PLACES:
         for key in ("reward_per_step_exploit", "theta", "lem_similarity_final"):
             assert a["places"][place][key] == b["places"][place][key], (place, key)
     fa = torch.load(straight / "features.pt", weights_only=True)
@@ -154,5 +155,5 @@ def test_ctrl_c_then_resume_gives_the_uninterrupted_results(tmp_path: Path) -> N
     a = json.loads((straight / "results.json").read_text())
     b = json.loads((broken / "results.json").read_text())
     assert a["lem_similarity"] == b["lem_similarity"]
-    for place in incsfa_td.PLACES:
+    for place in PLACES:
         assert a["places"][place]["theta"] == b["places"][place]["theta"]

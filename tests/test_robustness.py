@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 from experiments import robustness
+from experiments.cli import parse_seeds
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = ["--explore-steps", "300", "--value-steps", "60", "--exploit-steps", "80",
@@ -15,8 +16,8 @@ TINY = ["--explore-steps", "300", "--value-steps", "60", "--exploit-steps", "80"
 
 
 def test_parse_seeds() -> None:
-    assert robustness.parse_seeds("0-3") == [0, 1, 2, 3]
-    assert robustness.parse_seeds("1,5-6,9") == [1, 5, 6, 9]
+    assert parse_seeds("0-3") == [0, 1, 2, 3]
+    assert parse_seeds("1,5-6,9") == [1, 5, 6, 9]
 
 
 def test_report_from_tiny_runs_and_resume(tmp_path: Path) -> None:

@@ -20,7 +20,9 @@ import pytest
 import torch
 
 from experiments import drift_ablation, incsfa_td
-from experiments.run_folder import RunFolderError, load_checkpoint, save_checkpoint
+from experiments.agents.incsfa_td import read_checkpoint
+from experiments.protocol import PLACES
+from experiments.run_folder import RunFolderError, Runner, load_checkpoint, save_checkpoint
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = ["--explore-steps", "300", "--value-steps", "120", "--exploit-steps", "120",
@@ -61,7 +63,7 @@ def interrupted(tmp_path: Path) -> Path:
 def _same_results(a: Path, b: Path) -> None:
     ra, rb = (json.loads((d / "results.json").read_text()) for d in (a, b))
     assert ra["lem_similarity"] == rb["lem_similarity"]
-    for place in incsfa_td.PLACES:
+    for place in PLACES:
         for key in ("reward_per_step_exploit", "theta", "lem_similarity_final"):
             assert ra["places"][place][key] == rb["places"][place][key], (place, key)
 
@@ -283,7 +285,7 @@ def test_kill_during_the_checkpoint_write_then_resume(straight, tmp_path, mode) 
     tmp = out / "checkpoint.pt.tmp"
     assert tmp.exists()  # the write that was killed
     # The previous checkpoint (end of exploration) is intact.
-    state = incsfa_td.read_checkpoint(out)
+    state = read_checkpoint(out)
     assert state["stage"] == "explore" and "explore" in state["results"]
     assert not (out / "results.json").exists()
     assert _run(["--resume", str(out), "--no-progress", "--no-tensorboard"]) == 0
@@ -297,3 +299,17 @@ def test_save_checkpoint_replaces_atomically(tmp_path: Path) -> None:
     save_checkpoint({"config": {"a": 2}}, path)
     assert load_checkpoint(path, keys=("config",), remedy="")["config"] == {"a": 2}
     assert sorted(p.name for p in tmp_path.iterdir()) == ["checkpoint.pt"]
+
+
+def test_the_runner_turns_a_signal_into_a_stop_request_and_restores_the_handlers(tmp_path):
+    # A resumable command checkpoints on Ctrl-C: the runner only records the request.
+    before = signal.getsignal(signal.SIGINT)
+    with Runner(tmp_path / "run", desc="test", catch_stop=True) as runner:
+        runner.start(10, progress=False, tensorboard=True)
+        os.kill(os.getpid(), signal.SIGINT)
+        assert runner.stop_requested
+        runner.advance(3)  # no progress bar: nothing to move, no error
+    assert signal.getsignal(signal.SIGINT) is before
+    assert (tmp_path / "run" / "tensorboard").is_dir()
+    with Runner(tmp_path / "plain", desc="test") as runner:  # no catch_stop: untouched
+        assert signal.getsignal(signal.SIGINT) is before

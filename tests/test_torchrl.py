@@ -199,11 +199,12 @@ def test_core_library_does_not_import_torchrl() -> None:
 def test_torchrl_td_layer_uses_the_library_defaults() -> None:
     import dataclasses
 
-    from experiments import incsfa_td, torchrl_td
+    from experiments import torchrl_td
+    from experiments.protocol import LAYER_OVERRIDES
 
-    # incsfa() builds the layer with incsfa_td's code, which reads these fields.
+    # incsfa() builds the layer with the protocol's code, which reads these fields.
     fields = {f.name for f in dataclasses.fields(torchrl_td.Config)}
-    assert set(incsfa_td.LAYER_OVERRIDES) <= fields
+    assert set(LAYER_OVERRIDES) <= fields
     config = torchrl_td.Config()
     layer = config.incsfa()
     library = IncSFA(900, config.out_features, whitening_dim=config.whitening_dim)

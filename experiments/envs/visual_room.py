@@ -46,6 +46,7 @@ __all__ = [
     "DEFAULT_WALLS",
     "DOORWAY",
     "GRID_SIZE",
+    "IMAGE_PIXELS",
     "IMAGE_SIZE",
     "INNER_ROOM",
     "N_ACTIONS",
@@ -61,6 +62,8 @@ CELL_PX: int = 5
 """Side length of one cell (and of the agent) in pixels."""
 IMAGE_SIZE: int = GRID_SIZE * CELL_PX
 """Side length of the observation image in pixels (30)."""
+IMAGE_PIXELS: int = IMAGE_SIZE * IMAGE_SIZE
+"""Pixels of a flattened observation (900): the input size of every learner of the room."""
 
 DEFAULT_WALLS: tuple[Cell, ...] = ((0, 3), (1, 3), (2, 3), (2, 4))
 """Wall cells of the default L-shaped wall, as ``(row, col)`` with row 0 at the top."""
