@@ -2,9 +2,10 @@
 one set of slow features is learned from all of them.
 
 Each rank walks the room at random with its own seed (its own start cell, actions and
-pixel noise) and feeds its images to its copy of ``IncSFA(900, 8, whitening_dim=40,
-sync_every=...)`` (the library's defaults otherwise: ``rule="eigen"``, plain averages);
-every ``sync_every`` steps the copies are merged over ``torch.distributed``
+pixel noise) and feeds its images to its copy of ``IncSFA(900, 8, whitening_dim=40)``
+(the library's defaults otherwise: ``rule="eigen"``, plain averages); every
+``sync_every`` steps (:func:`torch_incsfa.distributed.sync_every`) the copies are merged
+over ``torch.distributed``
 (:mod:`torch_incsfa.distributed`). ``total_steps`` is split between the ranks, so R
 ranks take ``total_steps / R`` sequential steps each. With ``--rule cimca`` the rate and
 half-life given are those of one stream: as for R parallel streams, R ranks use an R
@@ -34,7 +35,7 @@ from pathlib import Path
 import torch
 import torch.distributed as dist
 
-from torch_incsfa import IncSFA
+from torch_incsfa import IncSFA, distributed
 from torch_incsfa.incsfa import RULES
 
 from .analysis import cell_features, pvf_similarity
@@ -49,7 +50,7 @@ from .cli import (
 )
 from .envs import VisualRoom
 from .envs.visual_room import IMAGE_PIXELS
-from .protocol import LayerSize, RoomProtocol
+from .protocol import LayerSize, RoomProtocol, incsfa_arguments
 from .run_folder import RunFiles, RunFolderError
 
 PROG = "python -m experiments.distributed_room"
@@ -105,21 +106,19 @@ def make_layer(config: Config, seed: int, world: int, sync_every: int | None = N
     """The layer of an R-rank run (R = world): the library's defaults but for J, K and
     the settings the run gives (rule cimca's single-stream rates scaled to R); seeded,
     so that every rank starts from the same weights."""
-    knobs: dict = {}
-    if config.rule is not None:
-        knobs["rule"] = config.rule
+    settings: dict = {"rule": config.rule}
     if config.lr is not None:
-        knobs["lr"] = config.lr * world
+        settings["lr"] = config.lr * world
     if config.lr_half_life is not None:
-        knobs["lr_half_life"] = config.lr_half_life / world
+        settings["lr_half_life"] = config.lr_half_life / world
     torch.manual_seed(seed)
-    return IncSFA(
+    sfa = IncSFA(
         IMAGE_PIXELS,
         config.out_features,
         whitening_dim=config.whitening_dim,
-        sync_every=sync_every,
-        **knobs,
+        **incsfa_arguments(settings),
     )
+    return distributed.sync_every(sfa, sync_every)
 
 
 def explore(

@@ -31,7 +31,7 @@ from .analysis import cell_features, pvfs
 from .cli import parse_amnesia
 from .envs import VisualRoom
 from .envs.visual_room import IMAGE_PIXELS
-from .protocol import SlowFeatureLayer
+from .protocol import SlowFeatureLayer, incsfa_arguments
 
 FEATURE_SOURCES = ("incsfa", "ccipca", "batch-sfa", "pvf")
 
@@ -277,7 +277,7 @@ def make_feature_source(kind: str, config: SlowFeatureLayer) -> FeatureSource:
     the layer overrides and (batch SFA stores the exploration) ``explore_steps`` of
     :class:`experiments.protocol.RoomProtocol`."""
     if kind == "incsfa":
-        return IncSFAFeatures(IncSFA(**config.incsfa_config()))
+        return IncSFAFeatures(IncSFA(**incsfa_arguments(config.incsfa_config())))
     if kind == "ccipca":
         # Plain averages unless the run asks for amnesia (as IncSFA's default).
         amnesia = None if config.amnesia is None else parse_amnesia(config.amnesia)

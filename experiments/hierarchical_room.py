@@ -52,7 +52,7 @@ from .cli import add_config_flags, build_config, checked, flag_type, given_value
 from .envs import VisualRoom
 from .envs.visual_room import IMAGE_SIZE
 from .feature_sources import CellTableFeatures, IncSFAFeatures
-from .protocol import LAYER_OVERRIDES, PLACES
+from .protocol import LAYER_OVERRIDES, PLACES, incsfa_arguments
 from .run_folder import RunFiles, RunFolderError, add_out_flags, out_folder
 
 MODELS = ("hierarchy", "flat")
@@ -117,15 +117,14 @@ def build_hierarchy(config: HierConfig) -> nn.Sequential:
         field_size=config.field_size,
         stride=config.stride,
         share_weights=config.share_weights,
-        **config.field_config(),
+        **incsfa_arguments(config.field_config()),
     )
     expanded = QuadraticExpansion.out_features_for(fields.out_features)
-    top = IncSFA(
-        **(
-            config.incsfa_config()
-            | {"in_features": expanded, "whitening_dim": config.top_whitening}
-        )
-    )
+    top_settings = config.incsfa_config() | {
+        "in_features": expanded,
+        "whitening_dim": config.top_whitening,
+    }
+    top = IncSFA(**incsfa_arguments(top_settings))
     return nn.Sequential(fields, QuadraticExpansion(fields.out_features), top)
 
 
@@ -236,7 +235,7 @@ class HierarchicalRoomTD(IncSFATD):
     def _make_features(self) -> HierarchyFeatures | IncSFAFeatures:
         if self.model == "hierarchy":
             return HierarchyFeatures(self.config)
-        return IncSFAFeatures(IncSFA(**self.config.incsfa_config()))
+        return IncSFAFeatures(IncSFA(**incsfa_arguments(self.config.incsfa_config())))
 
     def _make_env(self, reward: str | None) -> VisualRoom:
         cfg = self.config

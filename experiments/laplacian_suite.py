@@ -39,6 +39,8 @@ from typing import Any
 
 import torch
 
+from torch_incsfa import backends
+
 from .cli import add_config_flags, build_config, flag_name, flag_type, given_values
 from .envs.gridworld import LAYOUT_NAMES, OBSERVATIONS, load_layout, observe, random_walk
 from .laplacian_allo import AlloConfig
@@ -173,16 +175,11 @@ def diagnose_frames(layout_name: str, steps: int = 2_000) -> dict:
     out: dict[str, Any] = {"layout": layout_name, "steps": steps}
     for backend in ("native", "torch"):
         torch.manual_seed(0)
-        sfa = IncSFA(
-            layout.n_cells,
-            10,
-            whitening_dim=layout.n_cells - 1,
-            backend=backend,
-            dtype=torch.float64,
-        )
+        sfa = IncSFA(layout.n_cells, 10, whitening_dim=layout.n_cells - 1, dtype=torch.float64)
         errors, started = [], None
         for t in range(steps):
-            sfa.update(x[t : t + 1], is_init[t : t + 1])
+            with backends.native.using(backend):
+                sfa.update(x[t : t + 1], is_init[t : t + 1])
             frame = sfa.whitening.frame
             if started is None and bool(frame.abs().sum() > 0):
                 started = t + 1
@@ -322,7 +319,8 @@ def diagnose_backends(layout_name: str, budget: Budget) -> dict:
     out: dict[str, Any] = {"layout": layout_name}
     for backend in ("native", "torch"):
         start = time.perf_counter()
-        result = run_incsfa(layout, data, "onehot", 0, budget, backend=backend)
+        with backends.native.using(backend):
+            result = run_incsfa(layout, data, "onehot", 0, budget)
         out[backend] = {
             "cosine": round(allo_cosine_similarity(result.features, truth)[0], 6),
             "wall_seconds": round(time.perf_counter() - start, 3),

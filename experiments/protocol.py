@@ -13,7 +13,7 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 
-from torch_incsfa.incsfa import RULES
+from torch_incsfa.hyper import CIMCA_KNOBS, RULES, rule_record
 
 from .cli import checked, parse_amnesia
 from .envs.visual_room import IMAGE_PIXELS, REWARD_PRESETS
@@ -108,6 +108,15 @@ LAYER_OVERRIDES = tuple(f.name for f in dataclasses.fields(LayerOverrides))
 """Config fields that override one of IncSFA's defaults when set."""
 CIMCA_ONLY = ("lr", "lr_half_life", "lr_feature_decay")
 """Overrides that only ``rule='cimca'`` accepts."""
+
+
+def incsfa_arguments(settings: dict) -> dict:
+    """IncSFA's constructor arguments for a run's recorded layer settings. The settings
+    spell the CIMCA knobs flat beside ``rule`` (as the command line, ``results.json``
+    and the checkpoints do); the constructor takes them as one ``rule=CIMCA(...)``."""
+    knobs = {k: settings[k] for k in CIMCA_KNOBS if settings.get(k) is not None}
+    rest = {k: v for k, v in settings.items() if k not in CIMCA_KNOBS and k != "rule"}
+    return rest | {"rule": rule_record(settings.get("rule") or "eigen", knobs)}
 
 
 @dataclass

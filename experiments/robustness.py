@@ -48,7 +48,7 @@ from .analysis import (
 )
 from .cli import SEEDS, command_module, flag_type, parse_seeds
 from .envs.visual_room import IMAGE_PIXELS
-from .protocol import PLACES
+from .protocol import PLACES, incsfa_arguments
 from .run_folder import RunFiles, RunFolderError
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -330,7 +330,7 @@ def feature_run(seed: int, out: Path, layer: dict, steps: int = 40_000) -> dict:
     torch.manual_seed(seed)
     config = Config()
     kwargs = {"out_features": config.out_features, "whitening_dim": config.whitening_dim}
-    sfa = IncSFA(IMAGE_PIXELS, **(kwargs | layer))
+    sfa = IncSFA(IMAGE_PIXELS, **incsfa_arguments(kwargs | layer))
     sfa.update(x)
     result = {
         "seed": seed,

@@ -58,7 +58,7 @@ from torch_incsfa.contrib.torchrl import IncSFATransform
 from .analysis import cell_features, pvf_similarity
 from .cli import add_config_flags, build_config, checked, flag_type, given_values, redefault
 from .envs import VisualRoom
-from .protocol import PLACES, ModelLookAhead, RoomProtocol, SlowFeatureLayer
+from .protocol import PLACES, ModelLookAhead, RoomProtocol, SlowFeatureLayer, incsfa_arguments
 from .run_folder import RunFiles, RunFolderError, Runner, add_out_flags, out_folder
 
 PROG = "python -m experiments.torchrl_td"
@@ -106,7 +106,7 @@ class Config(RoomProtocol, ModelLookAhead, SlowFeatureLayer):
 
     def incsfa(self) -> IncSFA:
         """The feature layer: J, K and whatever library setting the run overrides."""
-        return IncSFA(**self.incsfa_config())
+        return IncSFA(**incsfa_arguments(self.incsfa_config()))
 
 
 def make_env(place: str | None, config: Config, features: IncSFATransform) -> TransformedEnv:
