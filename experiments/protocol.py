@@ -116,7 +116,8 @@ def incsfa_arguments(settings: dict) -> dict:
     and the checkpoints do); the constructor takes them as one ``rule=CIMCA(...)``."""
     knobs = {k: settings[k] for k in CIMCA_KNOBS if settings.get(k) is not None}
     rest = {k: v for k, v in settings.items() if k not in CIMCA_KNOBS and k != "rule"}
-    return rest | {"rule": rule_record(settings.get("rule") or "eigen", knobs)}
+    cimca = rule_record(settings.get("rule") or "eigen", knobs)
+    return rest | {"rule": "eigen" if cimca is None else cimca}
 
 
 @dataclass

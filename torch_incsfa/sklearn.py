@@ -596,7 +596,7 @@ class IncSFATransformer(_LayerTransformer):
                 n_features,
                 j,
                 whitening_dim=k,
-                rule=rule_record(self.rule, knobs),
+                rule=rule_record(self.rule, knobs) or "eigen",
                 mca_start=self.mca_start,
                 amnesia=self.amnesia,
                 orthonormalize_every=self.orthonormalize_every,
