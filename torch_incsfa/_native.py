@@ -57,19 +57,12 @@ _warned: set[str] = set()
 
 
 def check_backend(layer: str, backend: str | None) -> str | None:
-    """Validate a (deprecated) per-layer ``backend=`` argument; ``None``: the setting of
-    :mod:`torch_incsfa.backends`."""
+    """Validate a (deprecated: the constructor warns) per-layer ``backend=`` argument;
+    ``None``: the setting of :mod:`torch_incsfa.backends`."""
     if backend is None:
         return None
     if backend not in BACKENDS:
         raise ValueError(f"{layer}: backend must be one of {BACKENDS}, got {backend!r}")
-    warnings.warn(
-        f"{layer}(backend={backend!r}) is deprecated: the implementation is a process-wide "
-        "setting, torch_incsfa.backends.native (e.g. `with torch_incsfa.backends.native."
-        "using('torch'):`); the argument will be removed in the next version",
-        FutureWarning,
-        stacklevel=4,
-    )
     return backend
 
 
