@@ -17,7 +17,7 @@ import pytest
 import torch
 from torch import Tensor, nn
 
-from torch_incsfa import CCIPCA, IncSFA, ReceptiveFields
+from torch_incsfa import CCIPCA, CIMCA, IncSFA, ReceptiveFields, backends
 
 # Angular frequencies of the sinusoid sources, slowest first (per sample step).
 SOURCE_FREQUENCIES = (0.03, 0.07, 0.13, 0.9, 1.3, 1.7, 2.1, 2.6)
@@ -90,7 +90,7 @@ def small_incsfa(**kwargs) -> IncSFA:
 
 def small_incsfa_cimca(**kwargs) -> IncSFA:
     """The paper's rule (CIMCA), with a rate that moves visibly in 200 samples."""
-    return IncSFA(SMALL_IN, 2, whitening_dim=4, rule="cimca", lr=0.02, **kwargs)
+    return IncSFA(SMALL_IN, 2, whitening_dim=4, rule=CIMCA(lr=0.02), **kwargs)
 
 
 def small_fields(share_weights: bool = False, **kwargs) -> ReceptiveFields:
@@ -153,6 +153,23 @@ def trained_layer(make_layer, small_stream, _trained_states) -> nn.Module:
     else:
         layer.load_state_dict(_trained_states[name])
     return layer
+
+
+# --- which implementation learns -------------------------------------------------------
+def _learn_with(mode: str, call: Callable[..., object], *args, **kwargs):
+    """``call(*args, **kwargs)`` (a layer, its ``update``, ...) with the learning loops of
+    ``mode`` (``"torch"``, ``"native"`` or ``"auto"``, :mod:`torch_incsfa.backends`): the
+    setting applies when a layer learns, not when it is built, so two layers compared
+    across implementations each learn inside their own mode."""
+    with backends.native.using(mode):
+        return call(*args, **kwargs)
+
+
+@pytest.fixture(scope="session")
+def learn_with() -> Callable[..., object]:
+    """``learn_with(mode, layer, x, ...)``: ``layer(x, ...)`` under
+    ``torch_incsfa.backends.native.using(mode)`` (see ``_learn_with``)."""
+    return _learn_with
 
 
 # --- state helpers (exposed as fixtures returning functions) ---------------------------

@@ -1,4 +1,5 @@
-"""The compiled loops (backend="native") against the per-sample reference (backend="torch").
+"""The compiled loops (``backends.native.using("native")``) against the per-sample
+reference (``using("torch")``).
 
 Both run the same per-sample rules; the native loop reorders some arithmetic (closed-form
 norms, fused passes, Cholesky-QR orthonormalisation), so they agree to float rounding,
@@ -15,7 +16,7 @@ import pytest
 import torch
 from torch import Tensor
 
-from torch_incsfa import CCIPCA, IncSFA, _native
+from torch_incsfa import CCIPCA, CIMCA, IncSFA, _native, backends
 from torch_incsfa.amnesic import Amnesia
 
 pytestmark = pytest.mark.skipif(
@@ -67,34 +68,40 @@ def _assert_same_state(a: torch.nn.Module, b: torch.nn.Module, dtype: torch.dtyp
 
 
 def _pair(factory, **kwargs):
+    """Two identical layers: the first to learn on the PyTorch reference, the second on
+    the native loops (each inside its own ``learn_with`` mode)."""
     layers = []
-    for backend in ("torch", "native"):
+    for _ in range(2):
         torch.manual_seed(0)
-        layers.append(factory(backend=backend, **kwargs))
+        layers.append(factory(**kwargs))
     return layers
 
 
-CIMCA = {"rule": "cimca", "lr": 0.05}
+RATE = CIMCA(lr=0.05)
 INCSFA_CASES = {
     "default": {},
     "eigen-warm-up": {"mca_start": 150},
     "eigen-amnesic": {"amnesia": FAST_AMNESIA, "orthonormalize_every": 3},
-    "cimca": CIMCA,
-    "cimca-fixed-gamma-warm-up": {**CIMCA, "gamma": 4.0, "mca_start": 150},
-    "cimca-schedule": {**CIMCA, "lr_half_life": 50.0, "lr_feature_decay": 1.2},
-    "cimca-amnesic": {**CIMCA, "amnesia": FAST_AMNESIA, "orthonormalize_every": 3},
-    "cimca-plain-average-no-gram-schmidt": {**CIMCA, "amnesia": None, "orthonormalize_every": None},
+    "cimca": {"rule": RATE},
+    "cimca-fixed-gamma-warm-up": {"rule": CIMCA(lr=0.05, gamma=4.0), "mca_start": 150},
+    "cimca-schedule": {"rule": CIMCA(lr=0.05, lr_half_life=50.0, lr_feature_decay=1.2)},
+    "cimca-amnesic": {"rule": RATE, "amnesia": FAST_AMNESIA, "orthonormalize_every": 3},
+    "cimca-plain-average-no-gram-schmidt": {
+        "rule": RATE,
+        "amnesia": None,
+        "orthonormalize_every": None,
+    },
 }
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 @pytest.mark.parametrize("case", sorted(INCSFA_CASES))
-def test_incsfa_native_matches_reference(case, dtype) -> None:
+def test_incsfa_native_matches_reference(case, dtype, learn_with) -> None:
     kwargs = {"whitening_dim": 5, "dtype": dtype, **INCSFA_CASES[case]}
     reference, native = _pair(lambda **kw: IncSFA(IN, 3, **kw), **kwargs)
     x, is_init = _stream(dtype), _is_init()
-    y_ref = reference(x, is_init)
-    y_native = native(x, is_init)
+    y_ref = learn_with("torch", reference, x, is_init)
+    y_native = learn_with("native", native, x, is_init)
     _assert_same_state(reference, native, dtype)
     scale = float(y_ref.abs().max())
     torch.testing.assert_close(y_native / scale, y_ref / scale, **_tolerance(dtype))
@@ -104,12 +111,12 @@ def test_incsfa_native_matches_reference(case, dtype) -> None:
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
-def test_incsfa_native_update_and_eval(dtype) -> None:
+def test_incsfa_native_update_and_eval(dtype, learn_with) -> None:
     reference, native = _pair(lambda **kw: IncSFA(IN, 2, whitening_dim=4, **kw))
     reference.to(dtype), native.to(dtype)
     x = _stream(dtype)
-    reference.update(x)
-    native.update(x)  # no outputs collected: the other code path of the loop
+    learn_with("torch", reference.update, x)
+    learn_with("native", native.update, x)  # no outputs collected: the loop's other path
     _assert_same_state(reference, native, dtype)
     reference.eval(), native.eval()
     torch.testing.assert_close(native(x), reference(x), **_tolerance(dtype))
@@ -120,7 +127,7 @@ def test_incsfa_native_update_and_eval(dtype) -> None:
 @pytest.mark.parametrize("whiten", [False, True])
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 def test_ccipca_native_matches_reference(
-    orthonormalize_every, whiten, dtype, rayleigh_ritz
+    orthonormalize_every, whiten, dtype, rayleigh_ritz, learn_with
 ) -> None:
     kwargs = {
         "whiten": whiten,
@@ -131,13 +138,13 @@ def test_ccipca_native_matches_reference(
     }
     reference, native = _pair(lambda **kw: CCIPCA(IN, 4, **kw), **kwargs)
     x = _stream(dtype)
-    y_ref, y_native = reference(x), native(x)
+    y_ref, y_native = learn_with("torch", reference, x), learn_with("native", native, x)
     _assert_same_state(reference, native, dtype)
     scale = float(y_ref.abs().max())
     torch.testing.assert_close(y_native / scale, y_ref / scale, **_tolerance(dtype))
 
 
-def test_uncentred_ccipca_native_matches_reference() -> None:
+def test_uncentred_ccipca_native_matches_reference(learn_with) -> None:
     # Without re-orthonormalisation: on this stream the third component starts from a
     # residual just above the start tolerance, nearly dependent on the first two, and
     # Gram-Schmidt in the native loop (Cholesky QR) and in PyTorch (Householder QR)
@@ -147,11 +154,12 @@ def test_uncentred_ccipca_native_matches_reference() -> None:
     )
     x = _stream(torch.float64)
     reference.double(), native.double()
-    torch.testing.assert_close(native(x), reference(x), rtol=1e-9, atol=1e-9)
+    y_native, y_ref = learn_with("native", native, x), learn_with("torch", reference, x)
+    torch.testing.assert_close(y_native, y_ref, rtol=1e-9, atol=1e-9)
     _assert_same_state(reference, native, torch.float64)
 
 
-RULES = {"eigen": {}, "cimca": CIMCA}
+RULES = {"eigen": {}, "cimca": {"rule": RATE}}
 
 
 @pytest.mark.parametrize("rule", sorted(RULES))
@@ -163,10 +171,12 @@ def test_native_is_chunk_invariant_bit_for_bit(dtype, rule, random_chunks) -> No
     layers = []
     for _ in range(3):
         torch.manual_seed(0)
-        layers.append(IncSFA(IN, 3, whitening_dim=5, backend="native", dtype=dtype, **RULES[rule]))
-    whole = layers[0](x, is_init)
-    chunked = torch.cat([layers[1](x[a:b], is_init[a:b]) for a, b in random_chunks(STEPS, 2)])
-    single = torch.stack([layers[2](x[t], is_init[t : t + 1]) for t in range(STEPS)])
+        layers.append(IncSFA(IN, 3, whitening_dim=5, dtype=dtype, **RULES[rule]))
+    with backends.native.using("native"):
+        whole = layers[0](x, is_init)
+        chunks = random_chunks(STEPS, 2)
+        chunked = torch.cat([layers[1](x[a:b], is_init[a:b]) for a, b in chunks])
+        single = torch.stack([layers[2](x[t], is_init[t : t + 1]) for t in range(STEPS)])
     for other, y in [(layers[1], chunked), (layers[2], single)]:
         assert torch.equal(y, whole)
         for key, value in layers[0].state_dict().items():
@@ -177,43 +187,35 @@ def test_native_is_chunk_invariant_bit_for_bit(dtype, rule, random_chunks) -> No
 def test_native_continues_after_a_checkpoint(tmp_path, rule) -> None:
     # A restored layer recomputes the tracked norms from its vectors: equal to rounding.
     x = _stream(torch.float64)
-    kwargs = {"backend": "native", "dtype": torch.float64, **RULES[rule]}
-    torch.manual_seed(0)
-    straight = IncSFA(IN, 2, whitening_dim=4, **kwargs)
-    straight(x)
-    torch.manual_seed(0)
-    first = IncSFA(IN, 2, whitening_dim=4, **kwargs)
-    first(x[:150])
-    torch.save(first.state_dict(), tmp_path / "sfa.pt")
-    torch.manual_seed(1)
-    resumed = IncSFA(IN, 2, whitening_dim=4, **kwargs)
-    resumed.load_state_dict(torch.load(tmp_path / "sfa.pt", weights_only=True))
-    resumed(x[150:])
+    kwargs = {"dtype": torch.float64, **RULES[rule]}
+    with backends.native.using("native"):
+        torch.manual_seed(0)
+        straight = IncSFA(IN, 2, whitening_dim=4, **kwargs)
+        straight(x)
+        torch.manual_seed(0)
+        first = IncSFA(IN, 2, whitening_dim=4, **kwargs)
+        first(x[:150])
+        torch.save(first.state_dict(), tmp_path / "sfa.pt")
+        torch.manual_seed(1)
+        resumed = IncSFA(IN, 2, whitening_dim=4, **kwargs)
+        resumed.load_state_dict(torch.load(tmp_path / "sfa.pt", weights_only=True))
+        resumed(x[150:])
     _assert_same_state(straight, resumed, torch.float64)
 
 
 @pytest.mark.parametrize("rule", sorted(RULES))
-def test_switching_backends_mid_stream(rule) -> None:
+def test_switching_backends_mid_stream(rule, learn_with) -> None:
     x = _stream(torch.float64)
     reference, mixed = _pair(lambda **kw: IncSFA(IN, 2, whitening_dim=4, **RULES[rule], **kw))
     reference.double(), mixed.double()
-    reference(x)
-    mixed(x[:100])
-    mixed.backend = "torch"
-    mixed(x[100:200])
-    mixed.backend = "native"
-    mixed(x[200:])
+    learn_with("torch", reference, x)
+    learn_with("native", mixed, x[:100])
+    learn_with("torch", mixed, x[100:200])
+    learn_with("native", mixed, x[200:])
     _assert_same_state(reference, mixed, torch.float64)
 
 
 # --- backend selection ------------------------------------------------------------------
-def test_backend_argument_is_validated() -> None:
-    with pytest.raises(ValueError, match="backend must be one of"):
-        IncSFA(IN, 2, whitening_dim=4, backend="fast")
-    with pytest.raises(ValueError, match="backend must be one of"):
-        CCIPCA(IN, 2, backend="cuda")
-
-
 def test_environment_variable_sets_the_auto_backend(monkeypatch) -> None:
     calls = []
     monkeypatch.setattr(_native, "native_module", lambda: calls.append(1))
@@ -235,23 +237,25 @@ def test_unavailable_native_backend_falls_back_with_one_warning(monkeypatch) -> 
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         CCIPCA(IN, 2)(x)  # only once per process
-    with pytest.raises(RuntimeError, match="native backend could not be built"):
-        IncSFA(IN, 2, whitening_dim=4, backend="native")(x)
+    with backends.native.using("native"):
+        with pytest.raises(RuntimeError, match="native backend could not be built"):
+            IncSFA(IN, 2, whitening_dim=4)(x)
 
 
 def test_edited_layer_runs_the_reference_path(monkeypatch) -> None:
     # The compiled loop assumes one amnesic function for all statistics.
-    sfa = IncSFA(IN, 2, whitening_dim=4, backend="native")
+    sfa = IncSFA(IN, 2, whitening_dim=4)
     sfa.derivative_pca.amnesia = FAST_AMNESIA
     assert not sfa.hyper.as_constructed
     monkeypatch.setattr(IncSFA, "_learn_native", None)  # would raise if called
-    sfa(_stream(torch.float32)[:30])
+    with backends.native.using("native"):
+        sfa(_stream(torch.float32)[:30])
 
 
 @pytest.mark.parametrize("backend", ["native", "torch"])
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 def test_frame_stays_orthonormal_when_the_input_spans_fewer_dims_than_components(
-    backend, dtype
+    backend, dtype, learn_with
 ) -> None:
     # One-hot samples of 4 of 12 cells span 3 centred dimensions, fewer than the 8
     # components: the frame must still be an orthonormal basis (Householder QR completes
@@ -261,10 +265,10 @@ def test_frame_stays_orthonormal_when_the_input_spans_fewer_dims_than_components
     x = torch.nn.functional.one_hot(cells, 12).to(dtype)
     torch.manual_seed(0)
     pca = CCIPCA(12, 8, whiten=True, orthonormalize_every=16, rayleigh_ritz=False,
-                 track_subspace=True, backend=backend, dtype=dtype)  # fmt: skip
+                 track_subspace=True, dtype=dtype)  # fmt: skip
     worst = 0.0
     for t in range(x.shape[0]):
-        pca.update(x[t : t + 1])
+        learn_with(backend, pca.update, x[t : t + 1])
         if bool(pca.frame.abs().sum() > 0):
             gram = pca.frame.double() @ pca.frame.double().T
             worst = max(worst, float((gram - torch.eye(8, dtype=torch.float64)).abs().max()))
