@@ -19,7 +19,7 @@ torch.set_num_threads(1)
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from conftest import make_sinusoid_mixture  # noqa: E402
-from torch_incsfa import CCIPCA, Amnesia, IncSFA, _native  # noqa: E402
+from torch_incsfa import CCIPCA, CIMCA, Amnesia, IncSFA, _native, backends, distributed  # noqa: E402
 
 SCENARIOS = {}
 SEPARATED = (0.05, 0.15, 0.3, 0.9, 1.3, 1.7, 2.1, 2.6)  # test_incsfa's second benchmark
@@ -38,14 +38,17 @@ def _backends() -> list[str]:
     return ["torch", "native"] if _native.is_available() else ["torch"]
 
 
-def _make(kind: str, backend: str, **kwargs):
-    """``kind``: ``CCIPCA``, ``IncSFA`` (the default rule) or ``IncSFA-cimca``."""
+def _make(kind: str, sync_every: int | None = None, sync_group=None, **kwargs):
+    """``kind``: ``CCIPCA``, ``IncSFA`` (the default rule) or ``IncSFA-cimca``, merging
+    every ``sync_every`` time steps over ``sync_group``."""
     torch.manual_seed(0)  # the same initial state on every rank, as DDP would broadcast
     if kind == "CCIPCA":
-        return CCIPCA(6, 3, backend=backend, **kwargs)
-    if kind == "IncSFA-cimca":
-        kwargs |= {"rule": "cimca", "lr": 0.02}
-    return IncSFA(6, 2, whitening_dim=4, backend=backend, **kwargs)
+        layer = CCIPCA(6, 3, **kwargs)
+    else:
+        if kind == "IncSFA-cimca":
+            kwargs |= {"rule": CIMCA(lr=0.02)}
+        layer = IncSFA(6, 2, whitening_dim=4, **kwargs)
+    return distributed.sync_every(layer, sync_every, sync_group)
 
 
 def _chunks(n: int, seed: int) -> list[tuple[int, int]]:
@@ -66,25 +69,27 @@ def identical(rank: int, world: int) -> dict:
     out = {}
     for kind in ("CCIPCA", "IncSFA", "IncSFA-cimca"):
         for backend in _backends():
-            chunked = _make(kind, backend, sync_every=40)
-            for a, b in _chunks(240, seed=rank):
+            with backends.native.using(backend):
+                chunked = _make(kind, sync_every=40)
+                for a, b in _chunks(240, seed=rank):
+                    if kind == "CCIPCA":
+                        chunked(x[a:b])
+                    else:
+                        chunked(x[a:b], is_init=starts[a:b])
+                whole = _make(kind, sync_every=40)
                 if kind == "CCIPCA":
-                    chunked(x[a:b])
+                    whole.update(x)
                 else:
-                    chunked(x[a:b], is_init=starts[a:b])
-            whole = _make(kind, backend, sync_every=40)
-            if kind == "CCIPCA":
-                whole.update(x)
-            else:
-                whole.update(x, is_init=starts)
+                    whole.update(x, is_init=starts)
             out[f"{kind}-{backend}-chunked"] = _state(chunked)
             out[f"{kind}-{backend}-whole"] = _state(whole)
         if kind != "CCIPCA":
             # 3 parallel streams per rank, time steps counted once per step.
             for backend in _backends():
-                streams = _make(kind, backend, sync_every=40)
-                streams(x.reshape(3, 80, 6)[:, :50])
-                streams(x.reshape(3, 80, 6)[:, 50:])
+                streams = _make(kind, sync_every=40)
+                with backends.native.using(backend):
+                    streams(x.reshape(3, 80, 6)[:, :50])
+                    streams(x.reshape(3, 80, 6)[:, 50:])
                 out[f"{kind}-{backend}-streams"] = _state(streams)
     return out
 
@@ -94,7 +99,7 @@ def pooled_mean(rank: int, world: int) -> dict:
     """Plain averages: the merged running mean is the mean of every rank's data. Rank
     r learns segment r of one stream."""
     x = make_sinusoid_mixture(1000 * world, 6, noise=0.1).x[1000 * rank : 1000 * (rank + 1)]
-    pca = CCIPCA(6, 3, amnesia=None, sync_every=100, dtype=torch.float64)
+    pca = distributed.sync_every(CCIPCA(6, 3, amnesia=None, dtype=torch.float64), 100)
     pca(x[:370])
     pca(x[370:])
     once = CCIPCA(6, 3, amnesia=None, dtype=torch.float64)  # one merge, at the end
@@ -117,8 +122,8 @@ def quality(rank: int, world: int) -> dict:
         torch.manual_seed(0)
         knobs = {}
         if run == "cimca":  # test_incsfa's setting of the paper's rule
-            knobs = {"rule": "cimca", "lr": 0.02 * world, "amnesia": Amnesia()}
-        sfa = IncSFA(24, 3, whitening_dim=8, sync_every=100, **knobs)
+            knobs = {"rule": CIMCA(lr=0.02 * world), "amnesia": Amnesia()}
+        sfa = distributed.sync_every(IncSFA(24, 3, whitening_dim=8, **knobs), 100)
         sfa(data.x[rank * n : (rank + 1) * n].float())
         out[run] = _state(sfa)
     return out
@@ -173,7 +178,7 @@ def every_step(rank: int, world: int) -> dict:
     x = make_sinusoid_mixture(400, 6, noise=0.1, seed=rank).x
     out = {"x": x}
     for kind in ("IncSFA", "IncSFA-cimca"):
-        sfa = _make(kind, "auto", sync_every=1, dtype=torch.float64)
+        sfa = _make(kind, sync_every=1, dtype=torch.float64)
         sfa(x)
         out[kind] = _state(sfa)
     return out
@@ -185,7 +190,7 @@ def bad_input(rank: int, world: int) -> dict:
     x = make_sinusoid_mixture(210, 6, noise=0.1, seed=rank).x.float()
     out = {}
     for run in ("with-bad-calls", "reference"):
-        sfa = _make("IncSFA", "auto", sync_every=30)
+        sfa = _make("IncSFA", sync_every=30)
         sfa(x[:75])  # syncs at 30 and 60
         if rank == 1 and run == "with-bad-calls":
             before = _state(sfa)
@@ -210,7 +215,7 @@ def timeout(rank: int, world: int) -> dict:
     local state."""
     group = dist.new_group(timeout=timedelta(seconds=3))
     x = make_sinusoid_mixture(100, 6, noise=0.1, seed=rank).x.float()
-    sfa = _make("IncSFA", "auto", sync_every=30, sync_group=group)
+    sfa = _make("IncSFA", sync_every=30, sync_group=group)
     sfa(x[:30])  # one merge, at 30
     out = {"synced": _state(sfa)}
     if rank == 1:
@@ -220,7 +225,7 @@ def timeout(rank: int, world: int) -> dict:
             out["rejected"] = True
         dist.barrier()  # wait (default group) until rank 0 has seen its timeout
         return out
-    local = _make("IncSFA", "auto")  # rank 0's layer without merges after the first one
+    local = _make("IncSFA")  # rank 0's layer without merges after the first one
     local.load_state_dict(out["synced"])
     local(x[30:60])  # up to the merge at 60, which cannot complete
     try:
@@ -240,13 +245,13 @@ def no_sync(rank: int, world: int) -> dict:
     out = {}
     for kind in ("CCIPCA", "IncSFA", "IncSFA-cimca"):
         for sync_every in (None, 7):
-            layer = _make(kind, "auto", sync_every=sync_every)
+            layer = _make(kind, sync_every=sync_every)
             layer(x[:93])
             layer(x[93:])
             if world == 1:
                 layer.sync_()  # an explicit merge is a no-op with a single rank
             out[f"{kind}-{sync_every}"] = _state(layer)
-        plain = _make(kind, "auto")
+        plain = _make(kind)
         plain(x)
         out[f"{kind}-plain"] = _state(plain)
     return out
@@ -262,8 +267,9 @@ def flipped(rank: int, world: int) -> dict:
     for kind in ("IncSFA", "IncSFA-cimca"):
         # A re-orthonormalisation (and, under rule='eigen', a solve) at the last of the
         # 300 samples: the features are those of the statistics the merge starts from.
-        sfa = _make(kind, "torch", dtype=torch.float64, orthonormalize_every=4)
-        sfa(x)
+        sfa = _make(kind, dtype=torch.float64, orthonormalize_every=4)
+        with backends.native.using("torch"):
+            sfa(x)
         before = _state(sfa)
         weight = sfa.weight.clone()
         if rank == 1:

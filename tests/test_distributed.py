@@ -1,4 +1,4 @@
-"""Data-parallel learning (``sync_every``, ``sync_()``): real 2-process gloo runs on
+"""Data-parallel learning (``distributed.sync_every``, ``sync_()``): real 2-process gloo runs on
 localhost (``tests/distributed_worker.py``), plus the pure merge rules in-process."""
 
 from __future__ import annotations
@@ -14,7 +14,16 @@ import pytest
 import torch
 from torch import Tensor
 
-from torch_incsfa import CCIPCA, Amnesia, IncSFA, _native, distributed, reference
+from torch_incsfa import (
+    CCIPCA,
+    CIMCA,
+    Amnesia,
+    IncSFA,
+    ReceptiveFields,
+    _native,
+    distributed,
+    reference,
+)
 
 try:
     import torch.distributed as dist
@@ -277,7 +286,7 @@ def test_sync_every_step_is_close_to_parallel_streams(cosines) -> None:
     # second-order terms only (each rank steps from the shared state with its own
     # sample; the frames differ by O(1/n) between re-orthonormalisations).
     rank0, rank1 = run_ranks("every_step")
-    for kind, knobs in (("IncSFA", {}), ("IncSFA-cimca", {"rule": "cimca", "lr": 0.02})):
+    for kind, knobs in (("IncSFA", {}), ("IncSFA-cimca", {"rule": CIMCA(lr=0.02)})):
         torch.manual_seed(0)
         streams = IncSFA(6, 2, whitening_dim=4, dtype=torch.float64, **knobs)
         streams(torch.stack([rank0["x"], rank1["x"]]))  # (2, 400, 6): B = 2 in one process
@@ -343,7 +352,7 @@ def test_two_ranks_reach_single_process_quality(make_mixture, quality_runs, run,
     data = make_mixture(20_000, 24, **({} if close else {"frequencies": SEPARATED}))
     rank0, rank1 = (ranks[run] for ranks in quality_runs)
     _assert_equal_states(rank0, rank1, _merged_keys(rank0))
-    knobs = {"rule": "cimca", "lr": 0.02, "amnesia": Amnesia()} if run == "cimca" else {}
+    knobs = {"rule": CIMCA(lr=0.02), "amnesia": Amnesia()} if run == "cimca" else {}
     sfa = IncSFA(24, 3, whitening_dim=8, **knobs)
     sfa.load_state_dict(rank0)
     corr, cos = _quality(sfa, data)
@@ -408,12 +417,12 @@ def test_no_merge_is_bit_identical_to_no_sync(world: int) -> None:
                 assert not torch.equal(rank[f"{kind}-7"][mean], rank[f"{kind}-plain"][mean])
 
 
-@pytest.mark.parametrize("knobs", [{}, {"rule": "cimca", "lr": 0.02}], ids=["eigen", "cimca"])
+@pytest.mark.parametrize("knobs", [{}, {"rule": CIMCA(lr=0.02)}], ids=["eigen", "cimca"])
 def test_without_process_group_sync_is_a_no_op(small_stream, knobs) -> None:
     assert not distributed.is_active()
     for sync_every in (None, 1, 5):
         torch.manual_seed(0)
-        sfa = IncSFA(6, 2, whitening_dim=4, sync_every=sync_every, **knobs)
+        sfa = distributed.sync_every(IncSFA(6, 2, whitening_dim=4, **knobs), sync_every)
         sfa(small_stream)
         torch.manual_seed(0)
         plain = IncSFA(6, 2, whitening_dim=4, **knobs)
@@ -457,13 +466,15 @@ def test_merge_aligns_signs_before_averaging(kind) -> None:
 
 @pytest.mark.parametrize("kind", ["CCIPCA", "IncSFA", "IncSFA-cimca"])
 def test_sync_every_is_a_hyperparameter_not_state(kind, small_stream) -> None:
-    def make(**kwargs):
+    def make(sync_every=None):
         torch.manual_seed(0)
         if kind == "CCIPCA":
-            return CCIPCA(6, 3, **kwargs)
-        if kind == "IncSFA-cimca":
-            kwargs |= {"rule": "cimca", "lr": 0.02}
-        return IncSFA(6, 2, whitening_dim=4, **kwargs)
+            layer = CCIPCA(6, 3)
+        else:
+            layer = IncSFA(
+                6, 2, whitening_dim=4, **({"rule": CIMCA(lr=0.02)} if "cimca" in kind else {})
+            )
+        return distributed.sync_every(layer, sync_every)
 
     synced, plain = make(sync_every=10), make()
     synced(small_stream)
@@ -474,8 +485,43 @@ def test_sync_every_is_a_hyperparameter_not_state(kind, small_stream) -> None:
     x = small_stream[:50]
     torch.testing.assert_close(fresh.eval()(x), synced.eval()(x), rtol=0, atol=0)
     assert "sync_every=10" in repr(synced) and "sync_every" not in repr(plain)
-    with pytest.raises(ValueError, match="sync_every must be an int >= 1 or None"):
+    with pytest.raises(ValueError, match="every must be an int >= 1 or None"):
         make(sync_every=0)
+
+
+def test_sync_every_sets_the_schedule_of_top_level_layers_only() -> None:
+    torch.manual_seed(0)
+    pca, sfa = CCIPCA(6, 3), IncSFA(6, 2, whitening_dim=4)
+    model = torch.nn.Sequential(pca, torch.nn.Linear(3, 3), torch.nn.Sequential(sfa))
+    group = object()  # any group object is kept as it is, not used until a merge
+    assert distributed.sync_every(model, 25, group) is model
+    assert (pca.sync_every, pca.sync_group) == (25, group)
+    assert (sfa.sync_every, sfa.sync_group) == (25, group)
+    for inner in (sfa.whitening, sfa.derivative_pca):  # merged by the IncSFA's merge
+        assert (inner.sync_every, inner.sync_group) == (None, None)
+    assert distributed.sync_every(model, None) is model  # stops the merges
+    assert [(m.sync_every, m.sync_group) for m in (pca, sfa)] == [(None, None)] * 2
+    # A single layer is its own top level; the schedule is no state and shows in repr.
+    assert distributed.sync_every(sfa, 10) is sfa
+    assert sfa.sync_every == 10 and sfa.whitening.sync_every is None
+    assert "sync_every=10" in repr(sfa) and "sync_every" not in repr(pca)
+
+
+def test_sync_every_reaches_the_layers_of_receptive_fields() -> None:
+    fields = ReceptiveFields(IncSFA, image_size=(2, 3), field_size=2, stride=1,
+                             out_features=2, whitening_dim=3)  # fmt: skip
+    layers = [m for m in fields.modules() if isinstance(m, IncSFA)]
+    assert distributed.sync_every(fields, 7) is fields
+    assert layers and all(layer.sync_every == 7 for layer in layers)
+    assert all(m.sync_every is None for layer in layers for m in layer.children())
+
+
+@pytest.mark.parametrize("every", [0, -3, 1.5, True, "10", 10.0])
+def test_sync_every_rejects_bad_values(every) -> None:
+    sfa = IncSFA(6, 2, whitening_dim=4)
+    with pytest.raises(ValueError, match="every must be an int >= 1 or None"):
+        distributed.sync_every(sfa, every)
+    assert sfa.sync_every is None  # nothing set
 
 
 def test_sync_segments_split_at_every_multiple() -> None:
