@@ -7,7 +7,7 @@ import pytest
 import torch
 from torch import Tensor, nn
 
-from torch_incsfa import CCIPCA, IncSFA, ReceptiveFields
+from torch_incsfa import CCIPCA, CIMCA, IncSFA, ReceptiveFields, distributed
 
 IN = 6  # in_features of the conftest layers
 
@@ -240,22 +240,22 @@ BAD_CONSTRUCTORS = [
     # NaN passes a plain `lr <= 0` test; each of these gave NaN buffers after a few
     # hundred steps, or (amnesia) silently defaulted a missing value.
     (
-        lambda: IncSFA(6, 2, whitening_dim=4, rule="cimca", lr=float("nan")),
+        lambda: IncSFA(6, 2, whitening_dim=4, rule=CIMCA(lr=float("nan"))),
         ValueError,
         "lr must be a finite number > 0, got nan",
     ),
     (
-        lambda: IncSFA(6, 2, whitening_dim=4, rule="cimca", gamma_margin=float("nan")),
+        lambda: IncSFA(6, 2, whitening_dim=4, rule=CIMCA(gamma_margin=float("nan"))),
         ValueError,
         "gamma_margin must be a finite number > 0",
     ),
     (
-        lambda: IncSFA(6, 2, whitening_dim=4, rule="cimca", lr_feature_decay=float("nan")),
+        lambda: IncSFA(6, 2, whitening_dim=4, rule=CIMCA(lr_feature_decay=float("nan"))),
         ValueError,
         "lr_feature_decay must be a finite number >= 0",
     ),
     (
-        lambda: IncSFA(6, 2, whitening_dim=4, rule="cimca", lr_half_life=float("inf")),
+        lambda: IncSFA(6, 2, whitening_dim=4, rule=CIMCA(lr_half_life=float("inf"))),
         ValueError,
         "lr_half_life must be a finite number > 0 or None",
     ),
@@ -263,7 +263,11 @@ BAD_CONSTRUCTORS = [
     (lambda: IncSFA(6, 2, whitening_dim=4, eps=float("nan")), ValueError, "eps must be"),
     (lambda: CCIPCA(6, 2, eps=float("nan")), ValueError, "CCIPCA: eps must be"),
     (lambda: IncSFA(6, 2, whitening_dim=4, mca_start=1.5), ValueError, "mca_start must be an int"),
-    (lambda: IncSFA(6, 2, whitening_dim=4, sync_every=0), ValueError, "sync_every must be an int"),
+    (
+        lambda: distributed.sync_every(IncSFA(6, 2, whitening_dim=4), 0),
+        ValueError,
+        "sync_every: every must be an int",
+    ),
     (lambda: CCIPCA(6, 2, amnesia=(20, 500, 2)), ValueError, "amnesia needs 4 values"),
     (lambda: CCIPCA(6, 2, amnesia=(20, 500, float("nan"), 1000)), ValueError, "finite c >= 0"),
     (lambda: CCIPCA(6, 2, amnesia=(20, 500, 2, float("nan"))), ValueError, "finite r > 0"),
@@ -276,7 +280,7 @@ BAD_CONSTRUCTORS = [
     (lambda: IncSFA(6, 5, whitening_dim=4), ValueError, "out_features <= whitening_dim"),
     (lambda: IncSFA(6, 2, whitening_dim=7), ValueError, "whitening_dim <= in_features"),
     (
-        lambda: IncSFA(6, 2, whitening_dim=4, rule="cimca", lr=0),
+        lambda: IncSFA(6, 2, whitening_dim=4, rule=CIMCA(lr=0)),
         ValueError,
         "lr must be a finite number > 0",
     ),
@@ -286,11 +290,11 @@ BAD_CONSTRUCTORS = [
         "mca_start must be an int >= 0, got -1",
     ),
     (
-        lambda: IncSFA(6, 2, whitening_dim=4, rule="cimca", gamma=0.0),
+        lambda: IncSFA(6, 2, whitening_dim=4, rule=CIMCA(gamma=0.0)),
         ValueError,
         "gamma must be a finite number > 0 or None",
     ),
-    (lambda: IncSFA(6, 2, whitening_dim=4, lr=0.01), ValueError, "only applies to rule='cimca'"),
+    (lambda: IncSFA(6, 2, whitening_dim=4, rule=0.01), ValueError, "or a CIMCA record"),
     (lambda: IncSFA(6, 2, whitening_dim=4, rule="CIMCA"), ValueError, "rule must be one of"),
     (
         lambda: IncSFA(6, 2, whitening_dim=4, orthonormalize_every=None),

@@ -17,9 +17,11 @@ from torch import Tensor, nn
 
 from torch_incsfa import (
     CCIPCA,
+    CIMCA,
     IncSFA,
     QuadraticExpansion,
     ReceptiveFields,
+    backends,
     quadratic_features,
     reference,
 )
@@ -116,7 +118,7 @@ IMAGE, FIELD, STRIDE = (6, 8), (4, 4), (2, 2)  # 2 x 3 = 6 overlapping fields of
 SFA = {"out_features": 2, "whitening_dim": 4}  # the library's default rule, 'eigen'
 # Each rule's own knobs: the equivalences below must hold for the two slow-feature
 # updates, which the compiled loops implement separately.
-RULES = {"eigen": {}, "cimca": {"rule": "cimca", "lr": 0.02}}
+RULES = {"eigen": {}, "cimca": {"rule": CIMCA(lr=0.02)}}
 
 
 def _image_stream(n: int, seed: int = 0) -> Tensor:
@@ -147,28 +149,31 @@ def _assert_same_buffers(a: nn.Module, b: nn.Module, **tolerance) -> None:
 @pytest.mark.parametrize("rule", RULES)
 @pytest.mark.parametrize("backend", ["auto", "torch"])
 def test_shared_weights_is_one_layer_on_the_stack_of_fields(backend, rule) -> None:
-    images = _image_stream(220)
-    is_init = torch.zeros(len(images), dtype=torch.bool)
-    is_init[100] = True
-    kwargs = SFA | RULES[rule]
-    torch.manual_seed(0)
-    rf = ReceptiveFields(
-        IncSFA, image_size=IMAGE, field_size=FIELD, stride=STRIDE, share_weights=True,
-        backend=backend, **kwargs,
-    )  # fmt: skip
-    torch.manual_seed(0)
-    single = IncSFA(16, backend=backend, **kwargs)
-    stack = _fields_by_slicing(images, FIELD, STRIDE).transpose(0, 1)  # (F, T, 16)
-    for part in _chunks(len(images)):
-        y = rf(images[part], is_init=is_init[part])  # (t, F J)
-        expected = single(stack[:, part], is_init=is_init[part].expand(rf.n_fields, -1))
-        assert torch.equal(y, expected.transpose(0, 1).reshape(y.shape))  # (F, t, J) -> (t, F J)
-    _assert_same_buffers(rf.layers[0], single)
-    # Eval mode: the single layer on each field in turn.
-    rf.eval(), single.eval()
-    probe = _image_stream(30, seed=1)
-    looped = [single(field) for field in _fields_by_slicing(probe, FIELD, STRIDE).unbind(1)]
-    torch.testing.assert_close(rf(probe), torch.cat(looped, dim=1), rtol=1e-5, atol=1e-5)
+    with backends.native.using(backend):
+        images = _image_stream(220)
+        is_init = torch.zeros(len(images), dtype=torch.bool)
+        is_init[100] = True
+        kwargs = SFA | RULES[rule]
+        torch.manual_seed(0)
+        rf = ReceptiveFields(
+            IncSFA, image_size=IMAGE, field_size=FIELD, stride=STRIDE, share_weights=True,
+            **kwargs,
+        )  # fmt: skip
+        torch.manual_seed(0)
+        single = IncSFA(16, **kwargs)
+        stack = _fields_by_slicing(images, FIELD, STRIDE).transpose(0, 1)  # (F, T, 16)
+        for part in _chunks(len(images)):
+            y = rf(images[part], is_init=is_init[part])  # (t, F J)
+            expected = single(stack[:, part], is_init=is_init[part].expand(rf.n_fields, -1))
+            assert torch.equal(
+                y, expected.transpose(0, 1).reshape(y.shape)
+            )  # (F, t, J) -> (t, F J)
+        _assert_same_buffers(rf.layers[0], single)
+        # Eval mode: the single layer on each field in turn.
+        rf.eval(), single.eval()
+        probe = _image_stream(30, seed=1)
+        looped = [single(field) for field in _fields_by_slicing(probe, FIELD, STRIDE).unbind(1)]
+        torch.testing.assert_close(rf(probe), torch.cat(looped, dim=1), rtol=1e-5, atol=1e-5)
 
 
 def test_shared_weights_with_parallel_streams() -> None:
@@ -302,8 +307,8 @@ def test_stack_finds_a_slow_signal_no_single_field_sees(training, rule, snapshot
     if rule == "cimca":
         # Rates for this short stream (the default is the paper's 2e-4); the top layer's
         # decay towards a small steady-state rate.
-        fields_rule = {"rule": "cimca", "lr": 0.01}
-        top_rule = fields_rule | {"lr_half_life": 2000.0}
+        fields_rule = {"rule": CIMCA(lr=0.01)}
+        top_rule = {"rule": CIMCA(lr=0.01, lr_half_life=2000.0)}
     torch.manual_seed(0)
     fields = ReceptiveFields(
         IncSFA, image_size=(2, 8), field_size=(2, 4), stride=(2, 4),

@@ -9,7 +9,7 @@ import pytest
 import torch
 from torch import Tensor
 
-from torch_incsfa import Amnesia, IncSFA, cimca_update, reference
+from torch_incsfa import CIMCA, Amnesia, IncSFA, cimca_update, reference
 
 N_FEATURES = 3
 
@@ -25,7 +25,7 @@ SEEDS = range(10)
 # amnesic averages of CCIPCA (Weng et al.) at a rate that converges in 20,000 samples
 # where the slow frequencies are well separated (lr * gap * T = 0.02 * 0.02 * 20,000 = 8
 # e-folds for the slowest pair).
-RULES = {"eigen": {}, "cimca": {"rule": "cimca", "lr": 0.02, "amnesia": Amnesia()}}
+RULES = {"eigen": {}, "cimca": {"rule": CIMCA(lr=0.02), "amnesia": Amnesia()}}
 
 
 def _per_feature_claim(rule: str, scenario: str) -> bool:
@@ -215,10 +215,11 @@ def rule(request) -> str:
     return request.param
 
 
-def _make(rule: str, **kwargs) -> IncSFA:
+def _make(rule: str, gamma: float | None = None, **kwargs) -> IncSFA:
+    """``RULES[rule]``'s layer; ``gamma``: a fixed gamma for the CIMCA rule."""
     torch.manual_seed(0)  # same random start of the slow features every time
     if rule == "cimca":
-        kwargs = {**RULES["cimca"], **kwargs}
+        kwargs = {**RULES["cimca"], "rule": CIMCA(lr=0.02, gamma=gamma), **kwargs}
     return IncSFA(6, 2, whitening_dim=4, **kwargs)
 
 
@@ -341,10 +342,8 @@ def test_fixed_gamma(small_stream) -> None:
     assert sfa.current_gamma.dtype == torch.float32
 
 
-def test_cimca_knobs_belong_to_the_cimca_rule() -> None:
-    for knob in ("lr", "gamma", "gamma_margin", "lr_feature_decay", "lr_half_life"):
-        with pytest.raises(ValueError, match=f"{knob} only applies to rule='cimca'"):
-            IncSFA(6, 2, whitening_dim=4, **{knob: 0.5})
+def test_bad_rules_are_refused() -> None:
+    # (The deprecated knob arguments under the eigen rule: test_deprecated_arguments.)
     with pytest.raises(ValueError, match="rule must be one of"):
         IncSFA(6, 2, whitening_dim=4, rule="oja")
     with pytest.raises(ValueError, match="needs orthonormalize_every"):

@@ -19,7 +19,7 @@ import torch
 from experiments.envs.gridworld import load_layout, observe, random_walk
 from experiments.laplacian_methods import Budget, run_batch_sfa, run_incsfa, stream_data
 from experiments.laplacian_metrics import allo_cosine_similarity, ground_truth
-from torch_incsfa import CCIPCA, _native
+from torch_incsfa import CCIPCA, _native, backends
 
 needs_native = pytest.mark.skipif(not _native.is_available(), reason="no native kernels")
 
@@ -41,11 +41,11 @@ def _frame_error(backend: str) -> float:
     torch.manual_seed(0)
     k = layout.n_cells - 1
     pca = CCIPCA(layout.n_cells, k, whiten=True, orthonormalize_every=16 * k,
-                 rayleigh_ritz=False, track_subspace=True, backend=backend,
-                 dtype=torch.float64)  # fmt: skip
+                 rayleigh_ritz=False, track_subspace=True, dtype=torch.float64)  # fmt: skip
     worst = 0.0
     for t in range(x.shape[0]):
-        pca.update(x[t : t + 1])
+        with backends.native.using(backend):
+            pca.update(x[t : t + 1])
         if bool(pca.frame.abs().sum() > 0):
             gram = pca.frame @ pca.frame.T
             worst = max(worst, float((gram - torch.eye(k, dtype=gram.dtype)).abs().max()))
@@ -58,14 +58,16 @@ def test_frame_is_orthonormal_on_a_one_hot_walk(backend: str) -> None:
 
 
 def test_incsfa_torch_backend_finds_the_eigenvectors_of_gridmaze7() -> None:
-    assert _cosine("GridMaze-7", 5_000, 0, run_incsfa, backend="torch") > 0.98
+    with backends.native.using("torch"):
+        assert _cosine("GridMaze-7", 5_000, 0, run_incsfa) > 0.98
 
 
 @needs_native
 @pytest.mark.parametrize(("name", "steps", "bar"), [("GridMaze-7", 20_000, 0.99),
                                                     ("GridRoom-4", 100_000, 0.95)])  # fmt: skip
 def test_incsfa_onehot_on_the_smallest_layouts(name: str, steps: int, bar: float) -> None:
-    incsfa = _cosine(name, steps, 1, run_incsfa, backend="native")
+    with backends.native.using("native"):
+        incsfa = _cosine(name, steps, 1, run_incsfa)
     batch = _cosine(name, steps, 1, run_batch_sfa)
     assert incsfa > bar
     assert incsfa > batch - 0.01  # what the data allow, on the same transitions

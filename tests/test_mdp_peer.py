@@ -21,7 +21,7 @@ import pytest
 import torch
 from torch import Tensor
 
-from torch_incsfa import CCIPCA, IncSFA, QuadraticExpansion, reference
+from torch_incsfa import CCIPCA, CIMCA, IncSFA, QuadraticExpansion, reference
 
 PASSES = 30
 
@@ -59,7 +59,7 @@ def test_the_papers_rule_does_not_pass_them(expanded) -> None:
     # Why the default changed: CIMCA at the paper's rate (and at MDP's 0.05) misses the
     # 2-decimal bar on the same data (measured 0.33-0.72 and 0.83-1.0).
     torch.manual_seed(0)
-    sfa = IncSFA(5, 4, whitening_dim=5, rule="cimca", lr=0.05)
+    sfa = IncSFA(5, 4, whitening_dim=5, rule=CIMCA(lr=0.05))
     sfa.update(expanded.float().repeat(PASSES, 1))
     weight, _ = reference.batch_sfa(expanded, 4, whitening_dim=5)
     assert _abs_cosines(sfa.weight, weight).min() < 0.985

@@ -11,7 +11,7 @@ import pytest
 import torch
 from torch import Tensor, nn
 
-from torch_incsfa import CCIPCA, IncSFA, ReceptiveFields
+from torch_incsfa import CCIPCA, CIMCA, IncSFA, ReceptiveFields
 
 N_TRAIN = 200
 
@@ -420,7 +420,7 @@ def test_version_1_incsfa_checkpoint_loads(rule) -> None:
     # 0.1.0 (commit f1248f1) after 300 samples, before the subspace statistics existed.
     old = torch.load(DATA / "incsfa_v1.pt", weights_only=True)
     assert old._metadata[""]["version"] == 1 and "derivative_covariance" not in old
-    kwargs = {"rule": "cimca", "lr": 0.02} if rule == "cimca" else {}
+    kwargs = {"rule": CIMCA(lr=0.02)} if rule == "cimca" else {}
     sfa = IncSFA(6, 2, whitening_dim=4, **kwargs)
     sfa.load_state_dict(old)
     for key, value in old.items():

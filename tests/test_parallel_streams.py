@@ -9,8 +9,10 @@ import torch
 from torch import Tensor
 
 from torch_incsfa import (
+    CIMCA,
     IncSFA,
     _native,
+    backends,
     ccipca_batch_update,
     ccipca_update,
     cimca_batch_update,
@@ -45,14 +47,17 @@ def _starts(streams: int = STREAMS) -> Tensor:
     return flags
 
 
-CIMCA = {"rule": "cimca", "lr": 0.05}
-RULES = {"eigen": {}, "cimca": CIMCA}
+RATE = CIMCA(lr=0.05)
+RULES = {"eigen": {}, "cimca": {"rule": RATE}}
 
 
-def _make(backend: str, dtype: torch.dtype = torch.float64, **kwargs) -> IncSFA:
+def _make(dtype: torch.dtype = torch.float64, **kwargs) -> IncSFA:
+    """The layer of these tests. Which implementation it learns with is the setting of
+    ``backends.native`` when it learns: tests parametrised by ``backend`` learn inside
+    ``backends.native.using(backend)``."""
     torch.manual_seed(0)
     kwargs = {"whitening_dim": 5, "amnesia": AMNESIA, **kwargs}
-    return IncSFA(IN, 3, backend=backend, dtype=dtype, **kwargs)
+    return IncSFA(IN, 3, dtype=dtype, **kwargs)
 
 
 def _assert_states_close(a, b, rtol: float, atol: float) -> None:
@@ -132,41 +137,44 @@ def test_cimca_batch_update_uses_the_batch_covariance() -> None:
 @pytest.mark.parametrize("backend", ["torch", pytest.param("native", marks=needs_native)])
 @pytest.mark.parametrize("rule", sorted(RULES))
 def test_one_stream_of_three_d_input_is_the_single_stream_layer(backend, rule) -> None:
-    x, starts = _streams(streams=1), _starts(streams=1)
-    batched, plain = _make(backend, **RULES[rule]), _make(backend, **RULES[rule])
-    y_batched = batched(x, starts)
-    y_plain = plain(x[0], starts[0])
-    assert y_batched.shape == (1, STEPS, 3)
-    assert torch.equal(y_batched[0], y_plain)
-    _assert_states_close(batched, plain, rtol=0, atol=0)
-    assert batched.n_streams == 1 and batched.previous_input.shape == (IN,)
+    with backends.native.using(backend):
+        x, starts = _streams(streams=1), _starts(streams=1)
+        batched, plain = _make(**RULES[rule]), _make(**RULES[rule])
+        y_batched = batched(x, starts)
+        y_plain = plain(x[0], starts[0])
+        assert y_batched.shape == (1, STEPS, 3)
+        assert torch.equal(y_batched[0], y_plain)
+        _assert_states_close(batched, plain, rtol=0, atol=0)
+        assert batched.n_streams == 1 and batched.previous_input.shape == (IN,)
 
 
 @pytest.mark.parametrize("backend", ["torch", pytest.param("native", marks=needs_native)])
 @pytest.mark.parametrize("rule", sorted(RULES))
 def test_streams_never_difference_across_each_other(backend, rule) -> None:
-    # Every stream is constant: no temporal difference is ever non-zero, whatever the
-    # values of the other streams.
-    x = torch.randn(STREAMS, 1, IN, dtype=torch.float64).expand(STREAMS, 60, IN).contiguous()
-    sfa = _make(backend, **RULES[rule])
-    sfa(x)
-    assert int(sfa.n_derivatives) == 59
-    assert float(sfa.derivative_pca.vectors.abs().max()) == 0.0
-    assert float(sfa.derivative_covariance.abs().max()) == 0.0
-    assert float(sfa.running_slowness.abs().max()) == 0.0
+    with backends.native.using(backend):
+        # Every stream is constant: no temporal difference is ever non-zero, whatever the
+        # values of the other streams.
+        x = torch.randn(STREAMS, 1, IN, dtype=torch.float64).expand(STREAMS, 60, IN).contiguous()
+        sfa = _make(**RULES[rule])
+        sfa(x)
+        assert int(sfa.n_derivatives) == 59
+        assert float(sfa.derivative_pca.vectors.abs().max()) == 0.0
+        assert float(sfa.derivative_covariance.abs().max()) == 0.0
+        assert float(sfa.running_slowness.abs().max()) == 0.0
 
 
 def test_is_init_is_per_stream() -> None:
-    x, starts = _streams(), _starts()
-    sfa = _make("torch")
-    sfa(x, starts)
-    # one derivative per time step after the first; no stream learns when it starts
-    assert int(sfa.n_derivatives) == STEPS - 1
-    everyone_restarts = torch.zeros_like(starts)
-    everyone_restarts[:, 70] = True
-    other = _make("torch")
-    other(x, everyone_restarts)
-    assert int(other.n_derivatives) == STEPS - 2
+    with backends.native.using("torch"):
+        x, starts = _streams(), _starts()
+        sfa = _make()
+        sfa(x, starts)
+        # one derivative per time step after the first; no stream learns when it starts
+        assert int(sfa.n_derivatives) == STEPS - 1
+        everyone_restarts = torch.zeros_like(starts)
+        everyone_restarts[:, 70] = True
+        other = _make()
+        other(x, everyone_restarts)
+        assert int(other.n_derivatives) == STEPS - 2
 
 
 @needs_native
@@ -176,17 +184,17 @@ def test_is_init_is_per_stream() -> None:
     [
         {},
         {"mca_start": 60},
-        CIMCA,
-        {**CIMCA, "gamma": 4.0, "mca_start": 60, "lr_half_life": 30.0},
-        {**CIMCA, "orthonormalize_every": None},
+        {"rule": RATE},
+        {"rule": CIMCA(lr=0.05, gamma=4.0, lr_half_life=30.0), "mca_start": 60},
+        {"rule": RATE, "orthonormalize_every": None},
     ],
     ids=["default", "warm-up", "cimca", "cimca-warm-up-schedule", "cimca-no-gram-schmidt"],
 )
-def test_native_streams_match_reference(dtype, kwargs) -> None:
+def test_native_streams_match_reference(dtype, kwargs, learn_with) -> None:
     x, starts = _streams(dtype), _starts()
-    reference, native = _make("torch", dtype, **kwargs), _make("native", dtype, **kwargs)
-    y_ref = reference(x, starts)
-    y_native = native(x, starts)
+    reference, native = _make(dtype, **kwargs), _make(dtype, **kwargs)
+    y_ref = learn_with("torch", reference, x, starts)
+    y_native = learn_with("native", native, x, starts)
     tol = 1e-9 if dtype == torch.float64 else 2e-4
     scale = float(y_ref.abs().max())
     torch.testing.assert_close(y_native / scale, y_ref / scale, rtol=tol, atol=tol)
@@ -204,78 +212,84 @@ def test_native_streams_match_reference(dtype, kwargs) -> None:
 @pytest.mark.parametrize("backend", ["torch", pytest.param("native", marks=needs_native)])
 @pytest.mark.parametrize("rule", sorted(RULES))
 def test_streams_are_chunk_invariant(backend, random_chunks, rule) -> None:
-    x, starts = _streams(), _starts()
-    whole, chunked = _make(backend, **RULES[rule]), _make(backend, **RULES[rule])
-    y_whole = whole(x, starts)
-    y_chunked = torch.cat(
-        [chunked(x[:, a:b], starts[:, a:b]) for a, b in random_chunks(STEPS, 3)], dim=1
-    )
-    assert torch.equal(y_chunked, y_whole)
-    _assert_states_close(whole, chunked, rtol=0, atol=0)
+    with backends.native.using(backend):
+        x, starts = _streams(), _starts()
+        whole, chunked = _make(**RULES[rule]), _make(**RULES[rule])
+        y_whole = whole(x, starts)
+        y_chunked = torch.cat(
+            [chunked(x[:, a:b], starts[:, a:b]) for a, b in random_chunks(STEPS, 3)], dim=1
+        )
+        assert torch.equal(y_chunked, y_whole)
+        _assert_states_close(whole, chunked, rtol=0, atol=0)
 
 
 @pytest.mark.parametrize("backend", ["torch", pytest.param("native", marks=needs_native)])
 @pytest.mark.parametrize("rule", sorted(RULES))
 def test_update_equals_training_forward_for_streams(backend, rule) -> None:
-    x, starts = _streams(), _starts()
-    trained, updated = _make(backend, **RULES[rule]), _make(backend, **RULES[rule]).eval()
-    trained(x, starts)
-    assert updated.update(x, starts) is None
-    _assert_states_close(trained, updated, rtol=0, atol=0)
+    with backends.native.using(backend):
+        x, starts = _streams(), _starts()
+        trained, updated = _make(**RULES[rule]), _make(**RULES[rule]).eval()
+        trained(x, starts)
+        assert updated.update(x, starts) is None
+        _assert_states_close(trained, updated, rtol=0, atol=0)
 
 
 @pytest.mark.parametrize("backend", ["torch", pytest.param("native", marks=needs_native)])
 def test_changing_the_number_of_streams_starts_new_episodes(backend) -> None:
-    x = _streams()
-    sfa = _make(backend)
-    sfa(x[:, :50])
-    assert sfa.n_streams == STREAMS and sfa.has_previous.tolist() == [True] * STREAMS
-    n = int(sfa.n_derivatives)
-    sfa(x[:2, 50:60])  # two streams now: no difference to the old streams' samples
-    assert sfa.n_streams == 2 and int(sfa.n_derivatives) == n + 9
-    sfa(x[0, 60:70])  # one stream, the usual (T, I) input
-    assert sfa.n_streams == 1 and sfa.previous_input.shape == (IN,)
-    assert int(sfa.n_derivatives) == n + 9 + 9
+    with backends.native.using(backend):
+        x = _streams()
+        sfa = _make()
+        sfa(x[:, :50])
+        assert sfa.n_streams == STREAMS and sfa.has_previous.tolist() == [True] * STREAMS
+        n = int(sfa.n_derivatives)
+        sfa(x[:2, 50:60])  # two streams now: no difference to the old streams' samples
+        assert sfa.n_streams == 2 and int(sfa.n_derivatives) == n + 9
+        sfa(x[0, 60:70])  # one stream, the usual (T, I) input
+        assert sfa.n_streams == 1 and sfa.previous_input.shape == (IN,)
+        assert int(sfa.n_derivatives) == n + 9 + 9
 
 
 @pytest.mark.parametrize("backend", ["torch", pytest.param("native", marks=needs_native)])
 @pytest.mark.parametrize("rule", sorted(RULES))
 def test_stream_state_round_trips_through_a_checkpoint(tmp_path, backend, rule) -> None:
-    x, starts = _streams(), _starts()
-    straight = _make(backend, **RULES[rule])
-    straight(x, starts)
-    first = _make(backend, **RULES[rule])
-    first(x[:, :80], starts[:, :80])
-    torch.save(first.state_dict(), tmp_path / "sfa.pt")
-    resumed = _make(backend, **RULES[rule])  # a fresh layer: single-stream buffers
-    resumed.load_state_dict(torch.load(tmp_path / "sfa.pt", weights_only=True))
-    assert resumed.n_streams == STREAMS
-    resumed(x[:, 80:], starts[:, 80:])
-    _assert_states_close(straight, resumed, rtol=0, atol=0)
+    with backends.native.using(backend):
+        x, starts = _streams(), _starts()
+        straight = _make(**RULES[rule])
+        straight(x, starts)
+        first = _make(**RULES[rule])
+        first(x[:, :80], starts[:, :80])
+        torch.save(first.state_dict(), tmp_path / "sfa.pt")
+        resumed = _make(**RULES[rule])  # a fresh layer: single-stream buffers
+        resumed.load_state_dict(torch.load(tmp_path / "sfa.pt", weights_only=True))
+        assert resumed.n_streams == STREAMS
+        resumed(x[:, 80:], starts[:, 80:])
+        _assert_states_close(straight, resumed, rtol=0, atol=0)
 
 
 def test_inconsistent_stream_buffers_are_refused(unchanged) -> None:
-    sfa = _make("torch")
-    sfa(_streams()[:, :20])
-    checkpoint = dict(sfa.state_dict())
-    checkpoint["has_previous"] = torch.ones(STREAMS + 1, dtype=torch.bool)
-    fresh = _make("torch")
-    with unchanged(fresh), pytest.raises(RuntimeError, match="'has_previous' has shape"):
-        fresh.load_state_dict(checkpoint)
-    checkpoint = dict(sfa.state_dict())
-    checkpoint["previous_input"] = torch.zeros(STREAMS, IN + 1, dtype=torch.float64)
-    with unchanged(fresh), pytest.raises(RuntimeError, match="'previous_input' has shape"):
-        fresh.load_state_dict(checkpoint)
+    with backends.native.using("torch"):
+        sfa = _make()
+        sfa(_streams()[:, :20])
+        checkpoint = dict(sfa.state_dict())
+        checkpoint["has_previous"] = torch.ones(STREAMS + 1, dtype=torch.bool)
+        fresh = _make()
+        with unchanged(fresh), pytest.raises(RuntimeError, match="'has_previous' has shape"):
+            fresh.load_state_dict(checkpoint)
+        checkpoint = dict(sfa.state_dict())
+        checkpoint["previous_input"] = torch.zeros(STREAMS, IN + 1, dtype=torch.float64)
+        with unchanged(fresh), pytest.raises(RuntimeError, match="'previous_input' has shape"):
+            fresh.load_state_dict(checkpoint)
 
 
 def test_eval_mode_maps_every_stream() -> None:
-    x = _streams()
-    sfa = _make("torch")
-    sfa(x)
-    sfa.eval()
-    y = sfa(x)
-    assert y.shape == (STREAMS, STEPS, 3)
-    torch.testing.assert_close(y, (x - sfa.mean) @ sfa.weight.T, rtol=0, atol=0)
+    with backends.native.using("torch"):
+        x = _streams()
+        sfa = _make()
+        sfa(x)
+        sfa.eval()
+        y = sfa(x)
+        assert y.shape == (STREAMS, STEPS, 3)
+        torch.testing.assert_close(y, (x - sfa.mean) @ sfa.weight.T, rtol=0, atol=0)
 
 
 BAD_STREAM_IS_INIT = [
@@ -288,20 +302,22 @@ BAD_STREAM_IS_INIT = [
 @pytest.mark.parametrize("mode", ["forward", "update", "eval"])
 @pytest.mark.parametrize("build", [case[0] for case in BAD_STREAM_IS_INIT])
 def test_bad_stream_is_init_is_rejected(mode, build, unchanged) -> None:
-    pattern = next(p for b, p in BAD_STREAM_IS_INIT if b is build)
-    sfa = _make("torch")
-    sfa(_streams()[:, :30])
-    learn = sfa.update if mode == "update" else sfa
-    if mode == "eval":
-        sfa.eval()
-    with unchanged(sfa), pytest.raises(ValueError, match=pattern):
-        learn(_streams()[:, 30:50], build())
+    with backends.native.using("torch"):
+        pattern = next(p for b, p in BAD_STREAM_IS_INIT if b is build)
+        sfa = _make()
+        sfa(_streams()[:, :30])
+        learn = sfa.update if mode == "update" else sfa
+        if mode == "eval":
+            sfa.eval()
+        with unchanged(sfa), pytest.raises(ValueError, match=pattern):
+            learn(_streams()[:, 30:50], build())
 
 
 def test_nan_in_one_stream_is_rejected_before_any_update(unchanged) -> None:
-    sfa = _make("torch")
-    sfa(_streams()[:, :30])
-    x = _streams()[:, 30:50].clone()
-    x[2, 7, 3] = float("nan")
-    with unchanged(sfa), pytest.raises(ValueError, match="NaN or inf"):
-        sfa(x)
+    with backends.native.using("torch"):
+        sfa = _make()
+        sfa(_streams()[:, :30])
+        x = _streams()[:, 30:50].clone()
+        x[2, 7, 3] = float("nan")
+        with unchanged(sfa), pytest.raises(ValueError, match="NaN or inf"):
+            sfa(x)

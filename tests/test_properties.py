@@ -20,7 +20,7 @@ hypothesis = pytest.importorskip("hypothesis")
 from hypothesis import HealthCheck, example, given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 
-from torch_incsfa import CCIPCA, IncSFA, ReceptiveFields  # noqa: E402
+from torch_incsfa import CCIPCA, CIMCA, IncSFA, ReceptiveFields, backends  # noqa: E402
 
 # CI runs a fixed set of examples (derandomized): a failure there reproduces.
 settings.register_profile(
@@ -41,13 +41,13 @@ SCALES = (0.0, 1e-30, 1e-12, 1e-3, 1.0, 1e3, 1e7, 1e8, 1e9, 1e10, 1e20, 1e39)
 SPECIALS = (None, float("nan"), float("inf"), -float("inf"), 3e38, 1e300)
 
 
-def _layer(kind: str, backend: str, dtype: torch.dtype, amnesia, every) -> nn.Module:
+def _layer(kind: str, dtype: torch.dtype, amnesia, every) -> nn.Module:
     torch.manual_seed(0)
-    common = {"backend": backend, "dtype": dtype, "amnesia": amnesia}
+    common = {"dtype": dtype, "amnesia": amnesia}
     if kind == "CCIPCA":
         return CCIPCA(IN, 3, orthonormalize_every=every, **common)
     if kind.startswith("IncSFA"):
-        rule = {"rule": "cimca", "lr": 0.02} if kind.endswith("cimca") else {}
+        rule = {"rule": CIMCA(lr=0.02)} if kind.endswith("cimca") else {}
         return IncSFA(IN, 2, whitening_dim=4, orthonormalize_every=every, **rule, **common)
     return ReceptiveFields(
         IncSFA, image_size=(2, 3), field_size=2, stride=1, share_weights=kind.endswith("shared"),
@@ -93,28 +93,30 @@ def cases(draw):
 def test_a_call_succeeds_with_finite_buffers_or_raises_and_changes_nothing(case) -> None:
     kind, backend, stats, amnesia, every, lead, steps, dtype, scale, constant, special, warm, \
         seed, starts = case  # fmt: skip
-    layer = _layer(kind, backend, stats, amnesia, every)
-    g = torch.Generator().manual_seed(seed)
-    if warm:
-        layer(torch.randn(warm, IN, generator=g, dtype=torch.float64).to(stats))
-    shape = (*lead, steps, IN)
-    base = torch.ones(shape, dtype=torch.float64) if constant else torch.randn(
-        shape, generator=g, dtype=torch.float64)  # fmt: skip
-    x = base * scale
-    if special is not None and x.numel():
-        x.view(-1)[int(torch.randint(x.numel(), (1,), generator=g))] = special
-    x = x.to(dtype)  # float16: large values become inf, tiny ones 0
-    is_init = None
-    if starts:
-        is_init = torch.rand((*lead, steps), generator=g) < 0.2
-    before = _state(layer)
-    try:
-        y = layer(x, is_init) if is_init is not None else layer(x)
-    except (ValueError, RuntimeError, TypeError):
-        after = layer.state_dict()
-        changed = [k for k in before if not torch.equal(after[k], before[k])]
-        assert not changed, f"a refused call changed {changed}"
-        return
-    assert not _finite(layer), f"non-finite buffers {_finite(layer)} after a successful call"
-    assert y.shape[:-1] == x.shape[:-1]
-    assert bool(torch.isfinite(y).all()), "non-finite outputs of a successful call"
+    layer = _layer(kind, stats, amnesia, every)
+    # The implementation is the process-wide setting, applied when the layer learns.
+    with backends.native.using(backend):
+        g = torch.Generator().manual_seed(seed)
+        if warm:
+            layer(torch.randn(warm, IN, generator=g, dtype=torch.float64).to(stats))
+        shape = (*lead, steps, IN)
+        base = torch.ones(shape, dtype=torch.float64) if constant else torch.randn(
+            shape, generator=g, dtype=torch.float64)  # fmt: skip
+        x = base * scale
+        if special is not None and x.numel():
+            x.view(-1)[int(torch.randint(x.numel(), (1,), generator=g))] = special
+        x = x.to(dtype)  # float16: large values become inf, tiny ones 0
+        is_init = None
+        if starts:
+            is_init = torch.rand((*lead, steps), generator=g) < 0.2
+        before = _state(layer)
+        try:
+            y = layer(x, is_init) if is_init is not None else layer(x)
+        except (ValueError, RuntimeError, TypeError):
+            after = layer.state_dict()
+            changed = [k for k in before if not torch.equal(after[k], before[k])]
+            assert not changed, f"a refused call changed {changed}"
+            return
+        assert not _finite(layer), f"non-finite buffers {_finite(layer)} after a successful call"
+        assert y.shape[:-1] == x.shape[:-1]
+        assert bool(torch.isfinite(y).all()), "non-finite outputs of a successful call"

@@ -20,7 +20,7 @@ from torchrl.modules import ValueOperator
 from torchrl.objectives.value import TD0Estimator, TDLambdaEstimator
 from torchrl_batches import collect, starts_from_done
 
-from torch_incsfa import CCIPCA, IncSFA
+from torch_incsfa import CCIPCA, CIMCA, IncSFA
 from torch_incsfa.contrib.torchrl import update_features
 
 IN, B, T = 6, 3, 7
@@ -136,7 +136,7 @@ def _room(seed: int) -> TransformedEnv:
 
 # Each rule's own knobs: the two rules learn through separate code (per-sample and
 # parallel-stream loops), and update_features must hand both the same calls.
-RULES = {"eigen": {}, "cimca": {"rule": "cimca", "lr": 0.01}}
+RULES = {"eigen": {}, "cimca": {"rule": CIMCA(lr=0.01)}}
 
 
 def _fresh_sfa(rule: str = "eigen") -> IncSFA:

@@ -22,11 +22,11 @@ from torchrl.envs.utils import check_env_specs
 from torchrl_batches import collect, starts_from_done
 
 from experiments.envs import VisualRoom
-from torch_incsfa import CCIPCA, IncSFA
+from torch_incsfa import CCIPCA, CIMCA, IncSFA
 from torch_incsfa.contrib.torchrl import CCIPCATransform, IncSFATransform, update_features
 
 # Each rule learns through its own code (native loops of one and of B streams).
-RULES = {"eigen": {}, "cimca": {"rule": "cimca", "lr": 0.01}}
+RULES = {"eigen": {}, "cimca": {"rule": CIMCA(lr=0.01)}}
 
 
 def _sfa(rule: str = "eigen", seed: int = 0) -> IncSFA:
