@@ -16,8 +16,34 @@ import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import torch
+
+
+class Pinned:
+    """A layer whose learning calls (``update``, the training-mode forward) run with one
+    implementation, ``torch_incsfa.backends.native.using(mode)``: the implementation is a
+    process-wide setting read when a layer learns, not a constructor argument. Every
+    other attribute is the layer's."""
+
+    def __init__(self, layer: Any, mode: str) -> None:
+        self.layer, self.mode = layer, mode
+
+    def update(self, *args: Any, **kwargs: Any) -> Any:
+        from torch_incsfa import backends
+
+        with backends.native.using(self.mode):
+            return self.layer.update(*args, **kwargs)
+
+    def __call__(self, *args: Any, **kwargs: Any) -> Any:
+        from torch_incsfa import backends
+
+        with backends.native.using(self.mode):
+            return self.layer(*args, **kwargs)
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.layer, name)
 
 
 @dataclass

@@ -9,7 +9,7 @@ mixture of slow and fast sources plus noise), ``F`` fields of IncSFA:
   (on the CPU, one run of the compiled loop per field and chunk);
 * ``shared``: ``ReceptiveFields(IncSFA, share_weights=True)``: one layer, the fields as
   its ``F`` parallel streams, one call per chunk;
-* the same three on the PyTorch path (``backend="torch"``), whose shared case is the
+* the same three on the PyTorch path (``backends.native.using("torch")``), whose shared case is the
   per-time-step math batched over the fields: what a vectorised independent state
   (batched matrix products over a leading field dimension) would cost per step.
 
@@ -29,19 +29,19 @@ from pathlib import Path
 import torch
 from torch import Tensor
 
-from torch_incsfa import IncSFA, ReceptiveFields
+from torch_incsfa import CIMCA, IncSFA, ReceptiveFields, backends
 
 from .common import machine, time_alternately
 from .streams import SyntheticStream
 
 # The slow-feature rules' settings: the library's default, or CIMCA at the rate the
 # hierarchy experiment used with it (the rate does not change the cost of a step).
-RULES = {"eigen": {}, "cimca": {"rule": "cimca", "lr": 0.002}}
+RULES = {"eigen": {}, "cimca": {"rule": CIMCA(lr=0.002)}}
 
 
-def _cases(image: int, field: int, stride: int, steps: int, backend: str, chunk: Tensor, rule: str):
+def _cases(image: int, field: int, stride: int, steps: int, chunk: Tensor, rule: str):
     # The fields of experiments.hierarchical_room: 4 slow features, whitening dimension 6.
-    kwargs = {"out_features": 4, "whitening_dim": 6, "backend": backend, **RULES[rule]}
+    kwargs = {"out_features": 4, "whitening_dim": 6, **RULES[rule]}
     geometry = {"image_size": image, "field_size": field, "stride": stride}
     independent = ReceptiveFields(IncSFA, **geometry, **kwargs)
     shared = ReceptiveFields(IncSFA, **geometry, share_weights=True, **kwargs)
@@ -72,10 +72,11 @@ def measure(
     stream = SyntheticStream(image * image, seed=0)
     chunk = stream.chunk(0, steps).reshape(steps, image, image)  # (T, H, W)
     torch.manual_seed(0)
-    cases, n_fields = _cases(image, field, stride, steps, backend, chunk, rule)
-    for run in cases.values():  # warm-up: first calls (and the native build)
-        run()
-    timings = time_alternately(cases, repeats=3)
+    cases, n_fields = _cases(image, field, stride, steps, chunk, rule)
+    with backends.native.using(backend):  # the implementation every case learns with
+        for run in cases.values():  # warm-up: first calls (and the native build)
+            run()
+        timings = time_alternately(cases, repeats=3)
     base = timings["loop"].wall
     return [
         {

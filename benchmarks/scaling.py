@@ -43,7 +43,7 @@ def worker_incsfa(in_features: int, steps: int, backend: str) -> dict:
     import torch
 
     torch.set_num_threads(1)  # per-core cost (the native loop is single-threaded)
-    from torch_incsfa import IncSFA
+    from torch_incsfa import IncSFA, backends
 
     from .streams import SyntheticStream
 
@@ -52,11 +52,12 @@ def worker_incsfa(in_features: int, steps: int, backend: str) -> dict:
     warm, x = stream.chunk(0, 60), stream.chunk(60, steps)
     base = rss_mb()
     _reset_peak()
-    sfa = IncSFA(in_features, 8, whitening_dim=40, backend=backend)
-    sfa.update(warm)  # starts every component, builds the kernels' workspaces
-    wall, cpu = time.perf_counter(), time.process_time()
-    sfa.update(x)
-    wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
+    sfa = IncSFA(in_features, 8, whitening_dim=40)
+    with backends.native.using(backend):
+        sfa.update(warm)  # starts every component, builds the kernels' workspaces
+        wall, cpu = time.perf_counter(), time.process_time()
+        sfa.update(x)
+        wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
     finite = all(bool(torch.isfinite(b).all()) for b in sfa.buffers() if b.is_floating_point())
     return {
         "method": f"IncSFA ({backend})",

@@ -16,16 +16,16 @@ import time
 
 import torch
 
-from torch_incsfa import IncSFA, reference
+from torch_incsfa import CIMCA, IncSFA, reference
 
 CONFIGS = {
     # the library's defaults (rule 'eigen', plain averages), as the experiment uses them
     "default": {},
     # the previous release's experiment: CIMCA, plain averages, decaying rate
-    "cimca-decaying-rate": {"rule": "cimca", "lr": 0.002, "lr_half_life": 5000.0},
+    "cimca-decaying-rate": {"rule": CIMCA(lr=0.002, lr_half_life=5000.0)},
     # CIMCA, amnesic averages, constant rate: keeps adapting for ever
     "cimca-amnesic-constant-rate": {
-        "rule": "cimca", "lr": 0.002, "amnesia": (20.0, 500.0, 2.0, 10_000.0)},
+        "rule": CIMCA(lr=0.002), "amnesia": (20.0, 500.0, 2.0, 10_000.0)},
 }  # fmt: skip
 
 

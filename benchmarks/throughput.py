@@ -30,26 +30,27 @@ from pathlib import Path
 
 import torch
 
-from torch_incsfa import IncSFA, reference
+from torch_incsfa import CIMCA, IncSFA, reference
 from torch_incsfa.amnesic import Amnesia
 
-from .common import machine, run_isolated, table, time_alternately
+from .common import Pinned, machine, run_isolated, table, time_alternately
 from .streams import room_walk
 
 ROOT = Path(__file__).resolve().parent.parent
 SECTIONS = ("single", "paper", "breakdown", "streams", "room16", "scaling", "stability")
 DEFAULT: dict = {}  # the library's defaults, as the experiment uses them (rule 'eigen')
-PREVIOUS = {"rule": "cimca", "lr": 0.002, "lr_half_life": 5000.0}
+PREVIOUS = {"rule": CIMCA(lr=0.002, lr_half_life=5000.0)}
 """The previous release's experiment: the paper's CIMCA rule, decaying rate."""
 # 16 streams, previous release: 16x the rate, 1/16 the half-life (the same integrated
 # rate in 1/16 of the steps), and amnesic whitening (docs/performance.md).
-STREAMS16 = {**PREVIOUS, "lr": 0.032, "lr_half_life": 312.5,
+STREAMS16 = {"rule": CIMCA(lr=0.032, lr_half_life=312.5),
              "amnesia": Amnesia(20.0, 200.0, 2.0, 1000.0)}  # fmt: skip
 
 
-def _layer(backend: str = "native", **kwargs) -> IncSFA:
+def _layer(backend: str = "native", **kwargs) -> Pinned:
+    """The benchmarks' IncSFA, learning with the ``backend`` implementation."""
     torch.manual_seed(0)
-    return IncSFA(900, 8, whitening_dim=40, backend=backend, **kwargs)
+    return Pinned(IncSFA(900, 8, whitening_dim=40, **kwargs), backend)
 
 
 def _pvf(sfa_weight, mean, env) -> list[float]:
@@ -204,7 +205,7 @@ def bench_streams(stream: torch.Tensor) -> dict:
     for streams in (16, 64):
         steps = 400 if streams == 16 else 200
         x = torch.stack([stream[b * 600 : b * 600 + steps + 10] for b in range(streams)])
-        layers: dict[str, IncSFA] = {}
+        layers: dict[str, Pinned] = {}
 
         def fresh(x=x, layers=layers):
             layers["native"], layers["torch"] = _layer("native"), _layer("torch")

@@ -11,8 +11,11 @@ as ``benchmarks.throughput``'s streams section does) and the rate is in samples/
 The revision is checked out with ``git worktree`` into a temporary folder and its native
 extension built into its own ``TORCH_EXTENSIONS_DIR`` (once, about 30 s). Each round
 runs one process per side; each process times ``--steps`` updates after a warm-up, best
-of 3. Configurations are keyword arguments of ``IncSFA`` for that side's API (``--old``
-and ``--new``, JSON).
+of 3. Configurations are keyword arguments of ``IncSFA`` (``--old`` and ``--new``, JSON),
+flat as earlier revisions took them (``lr``, ``lr_half_life``, ..., ``backend``,
+``sync_every``): on a side whose API moved them (``rule=CIMCA(...)``, the process-wide
+``torch_incsfa.backends.native``, ``distributed.sync_every``) the timer spells them that
+way, e.g. ``--new '{"rule": "cimca", "lr": 0.002, "backend": "native"}'``.
 """
 
 from __future__ import annotations
@@ -27,14 +30,45 @@ import tempfile
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+# Runs inside either side's checkout, so it may use nothing of this one: it reads its
+# parameters as JSON from argv and spells the configuration in that side's API.
 TIMER = r"""
-import json, sys, time, torch
-sys.path.insert(0, {root!r})
+import contextlib, json, sys, time
+import torch
+params = json.loads(sys.argv[1])
+sys.path.insert(0, params["root"])
+import torch_incsfa
 from torch_incsfa import IncSFA, _native
 assert _native.is_available(), _native._error
 from benchmarks.streams import room_walk
+
+# The configuration is flat keyword arguments of the old constructor. Revisions with
+# torch_incsfa.backends / CIMCA / distributed.sync_every take the execution policy out
+# of the constructor and the CIMCA knobs as one record (rule=CIMCA(...); a JSON object
+# as "rule" is that record's fields): spell it their way, without deprecation warnings.
+config = dict(params["config"])
+backend = config.pop("backend", None) if hasattr(torch_incsfa, "backends") else None
+sync = getattr(getattr(torch_incsfa, "distributed", None), "sync_every", None)
+every = config.pop("sync_every", None) if sync is not None else None
+if hasattr(torch_incsfa, "CIMCA"):
+    knobs = {k: config.pop(k) for k in torch_incsfa.CIMCA.__dataclass_fields__ if k in config}
+    rule = config.get("rule", "eigen")
+    if isinstance(rule, dict):
+        config["rule"] = torch_incsfa.CIMCA(**rule, **knobs)
+    elif rule == "cimca":
+        config["rule"] = torch_incsfa.CIMCA(**knobs)
+    else:  # knobs without the CIMCA rule: the library's own error
+        config.update(knobs)
+
+
+def learning():
+    if backend is None:
+        return contextlib.nullcontext()
+    return torch_incsfa.backends.native.using(backend)
+
+
 torch.set_num_threads(1)
-B, steps = {streams}, {steps}
+B, steps = params["streams"], params["steps"]
 if B == 1:
     x, _ = room_walk(steps + 200, seed=0)
     warm, timed = x[:200], x[200:]
@@ -45,20 +79,23 @@ else:
 best = float("inf")
 for _ in range(3):
     torch.manual_seed(0)
-    sfa = IncSFA(900, 8, whitening_dim=40, **{config!r})
-    sfa.update(warm)
-    start = time.perf_counter()
-    sfa.update(timed)
-    best = min(best, time.perf_counter() - start)
+    sfa = IncSFA(900, 8, whitening_dim=40, **config)
+    if every is not None:
+        sync(sfa, every)
+    with learning():
+        sfa.update(warm)
+        start = time.perf_counter()
+        sfa.update(timed)
+        best = min(best, time.perf_counter() - start)
 print(json.dumps(B * steps / best))
 """
 
 
 def rate(root: Path, extensions: Path, config: dict, steps: int, streams: int) -> float:
-    code = TIMER.format(root=str(root), steps=steps, config=config, streams=streams)
+    params = {"root": str(root), "steps": steps, "config": config, "streams": streams}
     env = {**os.environ, "TORCH_EXTENSIONS_DIR": str(extensions), "PYTHONPATH": str(root)}
-    out = subprocess.run([sys.executable, "-c", code], cwd=root, env=env, check=True,
-                         capture_output=True, text=True)  # fmt: skip
+    out = subprocess.run([sys.executable, "-c", TIMER, json.dumps(params)], cwd=root, env=env,
+                         check=True, capture_output=True, text=True)  # fmt: skip
     return float(out.stdout.strip().splitlines()[-1])
 
 
