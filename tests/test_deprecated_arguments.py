@@ -128,17 +128,19 @@ def test_backend_argument_warns_and_equals_the_process_wide_setting(
 
 
 def test_backend_argument_overrides_the_setting(small_stream, monkeypatch) -> None:
-    # The deprecated per-layer argument wins over the process-wide setting.
-    chosen = []
-    select = _native.select
-    monkeypatch.setattr(
-        _native, "select", lambda *a: chosen.append(a[1]) or select(*a)
-    )  # (layer, backend, device)
+    # The deprecated per-layer argument wins over the process-wide setting: the native
+    # loop is never called, and the setting is back as it was after the call.
+    def refuse(*args):
+        raise AssertionError("the native loop ran despite backend='torch'")
+
+    monkeypatch.setattr(_native, "run_ccipca", refuse)
     with pytest.warns(FutureWarning):
         old = CCIPCA(6, 3, backend="torch")
-    with backends.native.using("native" if _native.is_available() else "auto"):
+    mode = "native" if _native.is_available() else "auto"
+    with backends.native.using(mode):
         old(small_stream[:20])
-    assert chosen == ["torch"]
+        assert backends.native.mode == mode
+    assert int(old.n_samples) == 20
 
 
 @pytest.mark.parametrize("layer", [CCIPCA, IncSFA])

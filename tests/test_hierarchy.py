@@ -364,10 +364,11 @@ ROOM_1X = ["--scale", "1", "--field-size", "10", "--stride", "5"]  # 25 fields o
 
 def test_hierarchical_room_layers_use_the_library_defaults() -> None:
     from experiments.hierarchical_room import build_hierarchy, parse_args
+    from experiments.protocol import incsfa_arguments
 
     config, _ = parse_args(ROOM_1X)
     stack = build_hierarchy(config)
-    flat = IncSFA(**config.incsfa_config())
+    flat = IncSFA(**incsfa_arguments(config.incsfa_config()))
     layers = [*stack[0].layers, stack[2], flat]
     assert [(m.in_features, m.out_features, m.whitening_dim) for m in layers] == [
         *[(100, 4, 6)] * 25,
@@ -381,7 +382,7 @@ def test_hierarchical_room_layers_use_the_library_defaults() -> None:
     flags = ["--rule", "cimca", "--lr", "0.002", "--lr-half-life", "5000", "--mca-start", "7"]
     config, _ = parse_args([*ROOM_1X, *flags])
     stack = build_hierarchy(config)
-    for layer in [*stack[0].layers, stack[2], IncSFA(**config.incsfa_config())]:
+    for layer in [*stack[0].layers, stack[2], IncSFA(**incsfa_arguments(config.incsfa_config()))]:
         assert (layer.rule, layer.lr, layer.lr_half_life, layer.mca_start) == (
             "cimca", 0.002, 5000.0, 7,
         )  # fmt: skip

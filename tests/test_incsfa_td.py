@@ -13,7 +13,7 @@ import torch
 from experiments import incsfa_td
 from experiments.analysis import cell_features
 from experiments.envs import VisualRoom
-from experiments.protocol import PLACES
+from experiments.protocol import PLACES, incsfa_arguments
 from torch_incsfa import IncSFA
 
 TINY = [
@@ -60,7 +60,7 @@ def test_cli_smoke_writes_every_output(tmp_path: Path, load_place_results) -> No
     saved = torch.load(out / "features.pt", weights_only=True)
     for key in ("cells", "features", "incsfa_state_dict", "incsfa_config", "theta"):
         assert key in saved
-    layer = IncSFA(**saved["incsfa_config"])
+    layer = IncSFA(**incsfa_arguments(saved["incsfa_config"]))
     layer.load_state_dict(saved["incsfa_state_dict"])
     rebuilt = cell_features(layer.weight, layer.mean, env)
     # The run multiplied on 1 thread, this process may use more: float32 rounding.

@@ -170,17 +170,21 @@ def _output(samples: Tensor, y: Tensor | None) -> Tensor:
     return samples.new_empty(0) if y is None else y
 
 
-def _reference_on(layer: str, samples: Tensor) -> None:
-    """The reference kernel off the CPU: the backend setting's one-time warning (or its
-    refusal under ``strict``), as the CPU kernel gives when it cannot run natively."""
-    if samples.device.type != "meta":
-        _native.select(layer, None, samples.device)
+def _reference_kernel(layer: str, names: list[str], learn: Any) -> Any:
+    """The default kernel (any device but the CPU): the backend setting's one-time
+    warning, or its refusal under ``strict``, then the functional core ``learn``."""
+
+    def kernel(*args: Any, **kwargs: Any) -> Tensor:
+        a = _named(names, args, kwargs)
+        if a["samples"].device.type != "meta":
+            _native.select(layer, None, a["samples"].device)
+        return learn(a)
+
+    return kernel
 
 
 # --- CCIPCA kernels ---------------------------------------------------------------------
-def _ccipca_reference(*args: Any, **kwargs: Any) -> Tensor:
-    a = _named(_CCIPCA_NAMES, args, kwargs)
-    _reference_on("CCIPCA", a["samples"])
+def _ccipca_functional(a: dict[str, Any]) -> Tensor:
     state, hyper = _ccipca_records(a)
     y = functional.ccipca_learn(state, hyper, a["samples"], whiten=a["whiten"],
                                 collect=a["collect"])  # fmt: skip
@@ -191,7 +195,7 @@ def _ccipca_cpu(*args: Any, **kwargs: Any) -> Tensor:
     a = _named(_CCIPCA_NAMES, args, kwargs)
     native = _native.select("CCIPCA", None, a["samples"].device)
     if native is None:
-        return _ccipca_reference(*args, **kwargs)
+        return _ccipca_functional(a)
     state, hyper = _ccipca_records(a)
     y = _native.run_ccipca(native, a["samples"], state, hyper, a["whiten"], a["collect"])
     return _output(a["samples"], y)
@@ -202,9 +206,7 @@ def _starts(starts: Tensor) -> Tensor | None:
     return None if starts.numel() == 0 else starts
 
 
-def _incsfa_reference(*args: Any, **kwargs: Any) -> Tensor:
-    a = _named(_INCSFA_NAMES, args, kwargs)
-    _reference_on("IncSFA", a["samples"])
+def _incsfa_functional(a: dict[str, Any]) -> Tensor:
     state, hyper = _incsfa_records(a)
     y = functional.incsfa_learn(state, hyper, a["samples"], _starts(a["starts"]), a["lrs"],
                                 collect=a["collect"])  # fmt: skip
@@ -216,7 +218,7 @@ def _incsfa_cpu(*args: Any, **kwargs: Any) -> Tensor:
     state, hyper = _incsfa_records(a)
     native = _native.select("IncSFA", None, a["samples"].device)
     if native is None or not hyper.as_constructed:
-        return _incsfa_reference(*args, **kwargs)
+        return _incsfa_functional(a)
     out = _native.run_incsfa(
         native, a["samples"], _starts(a["starts"]), state, a["lrs"], hyper, a["collect"]
     )
@@ -237,10 +239,12 @@ def _fake(names: list[str], width: str):
     return kernel
 
 
-for _name, _reference, _cpu, _fake_kernel in (
-    ("ccipca_learn", _ccipca_reference, _ccipca_cpu, _fake(_CCIPCA_NAMES, "vectors")),
-    ("incsfa_learn", _incsfa_reference, _incsfa_cpu, _fake(_INCSFA_NAMES, "mca_weights")),
+for _name, _layer, _names, _learn, _cpu, _width in (
+    ("ccipca_learn", "CCIPCA", _CCIPCA_NAMES, _ccipca_functional, _ccipca_cpu, "vectors"),
+    ("incsfa_learn", "IncSFA", _INCSFA_NAMES, _incsfa_functional, _incsfa_cpu, "mca_weights"),
 ):
+    _reference = _reference_kernel(_layer, _names, _learn)
+    _fake_kernel = _fake(_names, _width)
     torch.library.impl(
         f"{NAMESPACE}::{_name}", "CompositeExplicitAutograd", _reference, lib=_library
     )
