@@ -33,6 +33,8 @@ def _build(spec: dict) -> nn.Module:
         for key in ("image_size", "field_size", "stride"):
             kwargs[key] = tuple(kwargs[key])
         return cls(getattr(torch_incsfa, spec["layer_cls"]), **kwargs)
+    if "lr" in kwargs:  # stored flat as 0.2.0.dev0 took it; the CIMCA knobs are a record now
+        kwargs["rule"] = torch_incsfa.CIMCA(lr=kwargs.pop("lr"))
     return cls(**kwargs)
 
 

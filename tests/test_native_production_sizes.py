@@ -1,4 +1,4 @@
-"""The compiled loops (backend="native") against the reference (backend="torch") at the
+"""The compiled loops (backends.native "native") against the reference ("torch") at the
 sizes the layers are used at: I = 900 inputs, K = 40 whitening components, J = 8 slow
 features (the room images of the paper), and an I that is not a multiple of 64.
 
@@ -31,7 +31,7 @@ import pytest
 import torch
 from torch import Tensor
 
-from torch_incsfa import CCIPCA, IncSFA, ReceptiveFields, _native
+from torch_incsfa import CCIPCA, CIMCA, IncSFA, ReceptiveFields, _native, backends
 
 pytestmark = pytest.mark.skipif(
     not _native.is_available(), reason="the native kernels could not be built here"
@@ -46,8 +46,8 @@ DTYPES = [torch.float64, torch.float32]
 # Relative to the largest entry of each buffer, 20 and 10 times what was measured (the
 # module docstring): a rounding difference grows over the stream, a bug is O(1).
 TOLERANCE = {torch.float64: 1e-8, torch.float32: 2e-3}
-CIMCA = {"rule": "cimca", "lr": 0.002}
-RULES = {"eigen": {}, "cimca": CIMCA}
+CIMCA_RULE = {"rule": CIMCA(lr=0.002)}
+RULES = {"eigen": {}, "cimca": CIMCA_RULE}
 
 
 def _mixture(steps: int, in_features: int, *, streams: int | None = None, seed: int = 0) -> Tensor:
@@ -72,11 +72,22 @@ def _mixture(steps: int, in_features: int, *, streams: int | None = None, seed: 
 
 
 def _pair(factory, **kwargs):
+    """Two layers built alike from one seed: the first learns with the PyTorch reference,
+    the second with the native loops (:func:`_learn_pair`)."""
     layers = []
-    for backend in ("torch", "native"):
+    for _ in range(2):
         torch.manual_seed(0)
-        layers.append(factory(backend=backend, **kwargs))
+        layers.append(factory(**kwargs))
     return layers
+
+
+def _learn_pair(reference, native, *args):
+    """Each layer's outputs on ``args``, learned with its implementation."""
+    with backends.native.using("torch"):
+        y_reference = reference(*args)
+    with backends.native.using("native"):
+        y_native = native(*args)
+    return y_reference, y_native
 
 
 def deviation(native: Tensor, reference: Tensor) -> float:
@@ -134,7 +145,7 @@ def test_incsfa_native_matches_reference_at_production_size(size, rule, dtype) -
     reference, native = _pair(
         lambda **kw: IncSFA(in_features, j, whitening_dim=k, dtype=dtype, **RULES[rule], **kw)
     )
-    y_reference, y_native = reference(x), native(x)
+    y_reference, y_native = _learn_pair(reference, native, x)
     assert_agree(native, reference, y_native, y_reference, dtype)
     for key in ("whitening.vectors", "mca_weights"):
         _assert_sign_invariant_rows_close(
@@ -166,7 +177,7 @@ def test_parallel_streams_native_match_reference_at_production_size(size, rule, 
     reference, native = _pair(
         lambda **kw: IncSFA(in_features, j, whitening_dim=k, dtype=dtype, **RULES[rule], **kw)
     )
-    y_reference, y_native = reference(x, starts), native(x, starts)
+    y_reference, y_native = _learn_pair(reference, native, x, starts)
     assert y_native.shape == (4, steps, j)
     assert_agree(native, reference, y_native, y_reference, dtype)
     assert native.n_streams == 4 and int(native.n_derivatives) == steps - 1
@@ -212,7 +223,7 @@ def test_ccipca_native_matches_reference_at_production_size(size, whiten, dtype)
     # flip different rows at I = 900). Rows are compared up to their sign, the frame
     # covariance in the sign-aligned frame, the outputs up to sign and order.
     reference, native = _pair(lambda **kw: CCIPCA(in_features, k, whiten=whiten, dtype=dtype, **kw))
-    y_reference, y_native = reference(x), native(x)
+    y_reference, y_native = _learn_pair(reference, native, x)
     deviations = ccipca_deviations(native, reference, y_native, y_reference)
     too_far = {key: f"{v:.2e}" for key, v in deviations.items() if not v <= TOLERANCE[dtype]}
     assert not too_far, f"{dtype}: native differs from the reference by {too_far}"
@@ -262,7 +273,7 @@ def test_receptive_fields_native_match_reference(share_weights, dtype) -> None:
         )
     )  # fmt: skip
     assert native.n_fields == 4 and len(native.layers) == (1 if share_weights else 4)
-    y_reference, y_native = reference(images), native(images)
+    y_reference, y_native = _learn_pair(reference, native, images)
     assert y_native.shape == (steps, 16)
     assert_agree(native, reference, y_native, y_reference, dtype)
     for layer in native.layers:
