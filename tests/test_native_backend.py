@@ -269,3 +269,66 @@ def test_frame_stays_orthonormal_when_the_input_spans_fewer_dims_than_components
             gram = pca.frame.double() @ pca.frame.double().T
             worst = max(worst, float((gram - torch.eye(8, dtype=torch.float64)).abs().max()))
     assert worst < (1e-5 if dtype == torch.float32 else 1e-12), worst
+
+
+# --- the records the loops take by name ---------------------------------------------------
+def test_native_state_tables_are_the_records_names() -> None:
+    # The order the loops take the state in is the extension's names table; it must be
+    # the state records' names (the state_dict keys), in their order.
+    native = _native.native_module()
+    sfa = IncSFA(IN, 2, whitening_dim=4)
+    assert tuple(native.INCSFA_STATE) == tuple(sfa._state_record().named())
+    assert set(native.INCSFA_STATE) <= set(sfa.state_dict())
+    ccipca = CCIPCA(IN, 3)
+    assert tuple(native.CCIPCA_STATE) == tuple(ccipca._state_record().named())
+
+
+@pytest.mark.parametrize("rule", ["eigen", "cimca"])
+def test_native_hyperparameters_are_read_by_name(rule) -> None:
+    native = _native.native_module()
+    sfa = IncSFA(IN, 2, whitening_dim=4, rule=rule, backend="native")
+    x = _stream(torch.float32)[:5]
+    named = sfa._state_record().named()
+    state = [named[name] for name in native.INCSFA_STATE]
+    table = sfa._hyper_record().native()
+    lrs, out, starts = sfa._learning_rates(), x.new_empty(0), torch.empty(0, dtype=torch.bool)
+    before = {k: v.clone() for k, v in sfa.state_dict().items()}
+    with pytest.raises(RuntimeError, match="'eps' is missing"):
+        without_eps = {k: v for k, v in table.items() if k != "eps"}
+        native.incsfa_loop(x, starts, state, lrs, without_eps, out)
+    with pytest.raises(RuntimeError, match="unknown IncSFA hyperparameter 'epsilon'"):
+        native.incsfa_loop(x, starts, state, lrs, {**table, "epsilon": 1e-4}, out)
+    with pytest.raises(RuntimeError, match="'center' must be 0 or 1"):
+        native.incsfa_loop(x, starts, state, lrs, {**table, "center": 0.5}, out)
+    if rule == "eigen":  # a CIMCA entry under the eigen rule is refused, not ignored
+        with pytest.raises(RuntimeError, match="rule 'eigen' takes no CIMCA"):
+            native.incsfa_loop(x, starts, state, lrs, {**table, "gamma": 2.0}, out)
+    else:
+        assert "gamma" not in table and "lr_half_life" not in table  # None: left out
+        with pytest.raises(RuntimeError, match="'gamma_margin' is missing"):
+            del table["gamma_margin"]
+            native.incsfa_loop(x, starts, state, lrs, table, out)
+    with pytest.raises(RuntimeError, match="expected 21 tensors"):
+        native.incsfa_loop(x, starts, state[:-1], lrs, sfa._hyper_record().native(), out)
+    wrong = list(state)
+    wrong[2] = wrong[2].to(torch.int32)  # whitening.counts
+    with pytest.raises(RuntimeError, match=r"'whitening\.counts' must be Long"):
+        native.incsfa_loop(x, starts, wrong, lrs, sfa._hyper_record().native(), out)
+    for key, value in sfa.state_dict().items():  # refused before any change
+        assert torch.equal(value, before[key]), key
+    ccipca = CCIPCA(IN, 3, backend="native")
+    table = ccipca._hyper_record().native()
+    with pytest.raises(RuntimeError, match="unknown CCIPCA hyperparameter 'eigen'"):
+        native.ccipca_loop(x, list(ccipca._state_record()), {**table, "eigen": 1.0}, out, out)
+
+
+def test_an_off_setting_is_an_absent_entry() -> None:
+    # None (off) is left out of the table; there is no "<= 0 means off" in the loops.
+    plain = CCIPCA(IN, 3, orthonormalize_every=None)._hyper_record().native()
+    assert "orthonormalize_every" not in plain
+    native = _native.native_module()
+    x = _stream(torch.float64)[:5]
+    ccipca = CCIPCA(IN, 3, dtype=torch.float64, backend="native")
+    table = {**ccipca._hyper_record().native(), "orthonormalize_every": 0.0}
+    with pytest.raises(RuntimeError, match="'orthonormalize_every' must be a whole number >= 1"):
+        native.ccipca_loop(x, list(ccipca._state_record()), table, x.new_empty(0), x.new_empty(0))

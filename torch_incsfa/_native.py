@@ -41,6 +41,10 @@ from pathlib import Path
 from types import ModuleType
 
 import torch
+from torch import Tensor
+
+from .hyper import CCIPCAHyper, IncSFAHyper
+from .state import CCIPCAState, IncSFAState
 
 BACKENDS = ("auto", "native", "torch")
 _SOURCE = Path(__file__).resolve().parent / "csrc" / "stream.cpp"
@@ -233,3 +237,90 @@ def select(layer: str, backend: str, device: torch.device) -> ModuleType | None:
             f"PyTorch path. Cause: {_error}",
         )
     return module
+
+
+# --- the calls into the extension ------------------------------------------------------
+# The layers hand in their records (torch_incsfa.state, torch_incsfa.hyper); these turn
+# them into what the extension takes. Hyperparameters go as the {name: number} table
+# the C++ reads by name (None entries left out, see hyper.py). The state goes as a list in
+# the order of the extension's names table (CCIPCA_STATE, INCSFA_STATE: state.py's
+# names), checked once per process against the records' names: C++ looks every tensor
+# up by its name in that table. Not as a {name: tensor} dict: building and converting
+# one cost ~7 us more per layer than the list (measured, 21 tensors: 11 us against 4),
+# which ReceptiveFields pays per field and call (~15% of a one-image call of 25 fields).
+
+_checked: set[str] = set()
+
+
+def _check_names(native: ModuleType, table: str, record: tuple) -> None:
+    """Once per extension: its names table ``table`` is the record's names, in order."""
+    key = f"{id(native)}:{table}"
+    if key in _checked:
+        return
+    names = tuple(getattr(native, table))
+    expected = tuple(record.named())
+    if names != expected:
+        raise RuntimeError(
+            f"torch_incsfa: the native extension's {table} {names} is not state.py's "
+            f"{expected}: the extension and the Python package disagree"
+        )
+    _checked.add(key)
+
+
+def _incsfa_tensors(state: IncSFAState) -> list[Tensor]:
+    # The record's tensors in the order of named(), which _check_names made sure is the
+    # extension's table.
+    return [*state.whitening, *state.derivative_pca, *state[2:]]
+
+
+def run_ccipca(
+    native: ModuleType,
+    samples: Tensor,
+    state: CCIPCAState,
+    hyper: CCIPCAHyper,
+    proj: Tensor,
+    norms: Tensor,
+) -> None:
+    """``ccipca_loop``: learn ``(T, I)`` samples in place on ``state``; ``proj`` and
+    ``norms`` (``(T, K)``, or empty) get each sample's projections on the unnormalised
+    vectors and their norms."""
+    _check_names(native, "CCIPCA_STATE", state)
+    native.ccipca_loop(samples.contiguous(), list(state), hyper.native(), proj, norms)
+
+
+def run_incsfa(
+    native: ModuleType,
+    samples: Tensor,
+    starts: Tensor | None,
+    state: IncSFAState,
+    lrs: Tensor,
+    hyper: IncSFAHyper,
+    out: Tensor,
+) -> None:
+    """``incsfa_loop`` (``(T, I)`` samples) or ``incsfa_streams_loop`` (``(B, T, I)``):
+    learn in place on ``state``; ``out`` (``(..., T, J)``, or empty) gets the outputs."""
+    _check_names(native, "INCSFA_STATE", state)
+    loop = native.incsfa_loop if samples.dim() == 2 else native.incsfa_streams_loop
+    starts = _NO_STARTS if starts is None else starts.contiguous()
+    loop(samples.contiguous(), starts, _incsfa_tensors(state), lrs, hyper.native(), out)
+
+
+def run_incsfa_fields(
+    native: ModuleType,
+    fields: Tensor,
+    starts: Tensor | None,
+    states: list[IncSFAState],
+    lrs: list[Tensor],
+    hyper: IncSFAHyper,
+    out: Tensor,
+) -> None:
+    """``incsfa_fields_loop``: ``F`` layers of one ``hyper``, layer ``f`` learning from
+    ``fields[:, f]`` (``(T, F, I)``) in place on ``states[f]``; ``out`` (``(T, F, J)``,
+    or empty) gets the outputs."""
+    _check_names(native, "INCSFA_STATE", states[0])
+    starts = _NO_STARTS if starts is None else starts.reshape(-1).contiguous()
+    tensors = [_incsfa_tensors(state) for state in states]
+    native.incsfa_fields_loop(fields.contiguous(), starts, tensors, lrs, hyper.native(), out)
+
+
+_NO_STARTS = torch.empty(0, dtype=torch.bool)

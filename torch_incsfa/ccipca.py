@@ -17,6 +17,8 @@ from ._validation import (
     checked_samples,
 )
 from .amnesic import Amnesia, amnesic_weights, as_amnesia
+from .hyper import CCIPCAHyper
+from .state import CCIPCAState
 from .subspace import accumulate, carry, early_reframe, frame_change, ritz
 
 _TINY = 1e-30
@@ -467,24 +469,36 @@ class CCIPCA(StatefulLayer):
         # An empty chunk (T = 0) learns nothing and projects to an empty (0, K) output.
         return torch.cat(outputs) if outputs else samples.new_empty(0, self.n_components)
 
+    def _hyper_record(self) -> CCIPCAHyper:
+        """The hyperparameters as a record (what the compiled loop reads by name)."""
+        return CCIPCAHyper(
+            amnesia=self.amnesia,
+            center=self.center,
+            orthonormalize_every=self.orthonormalize_every,
+            rayleigh_ritz=self.rayleigh_ritz,
+            track_subspace=self.track_subspace,
+            eps=self.eps,
+        )
+
+    def _state_record(self) -> CCIPCAState:
+        """The buffers as a record (the tensors themselves: updates go to the layer)."""
+        own = self._buffers  # not attribute lookups: IncSFA asks for this on every call
+        return CCIPCAState(
+            running_mean=own["running_mean"],
+            vectors=own["vectors"],
+            counts=own["counts"],
+            n_samples=own["n_samples"],
+            frame=own["frame"],
+            frame_covariance=own["frame_covariance"],
+            frame_count=own["frame_count"],
+        )
+
     def _learn_native(self, native, samples: Tensor, collect: bool) -> Tensor | None:
         """The compiled loop (``csrc/stream.cpp``), then the outputs of every row."""
-        hyper = [*self.amnesia, 1e-3, float(self.center), float(self.orthonormalize_every or 0)]
-        hyper += [self.eps, float(self.rayleigh_ritz), float(self.track_subspace)]
-        hyper += [0.0, 0.0, 0.0, 0.0, 0.0]
         rows = len(samples) if collect else 0
         proj = samples.new_empty(rows, self.n_components)  # (T, K) V u, unsorted
         norms = samples.new_empty(rows, self.n_components)  # (T, K) |v_j| after each step
-        state = [
-            self.running_mean,
-            self.vectors,
-            self.counts,
-            self.n_samples,
-            self.frame,
-            self.frame_covariance,
-            self.frame_count,
-        ]
-        native.ccipca_loop(samples.contiguous(), state, hyper, proj, norms)
+        _native.run_ccipca(native, samples, self._state_record(), self._hyper_record(), proj, norms)
         if not collect:
             return None
         # _project row by row: sort by eigenvalue, scale like the basis it uses.

@@ -21,6 +21,8 @@ from ._validation import (
 from .amnesic import Amnesia, amnesic_weights
 from .ccipca import CCIPCA, Reframe
 from .cimca import cimca_batch_update, cimca_update
+from .hyper import CIMCA, IncSFAHyper
+from .state import IncSFAState
 from .subspace import accumulate, carry, slow_directions
 
 RULES = ("eigen", "cimca")
@@ -527,67 +529,45 @@ class IncSFA(StatefulLayer):
             and self.derivative_pca.orthonormalize_every is None
         )
 
-    def _hyper(self) -> list[float]:
-        """The hyperparameters of the compiled loop (``csrc/stream.cpp``: ``Hyper``)."""
-        every = self.whitening.orthonormalize_every
-        return [
-            *self.amnesia,
-            1e-3,  # ccipca_update's default init_tolerance
-            1.0,
-            float(every or 0),
-            self.whitening.eps,  # what CCIPCA.whitening_scale floors the eigenvalues with
-            float(self.whitening.rayleigh_ritz),
-            float(self.whitening.track_subspace),
-            float(self.rule == "eigen"),
-            float(self.gamma or 0.0),
-            float(self.gamma_margin or 0.0),
-            float(self.lr_half_life or 0.0),
-            float(self.mca_start),
-        ]
+    def _hyper_record(self) -> IncSFAHyper:
+        """The hyperparameters as a record (what the compiled loops read by name)."""
+        cimca = None
+        if self.rule == "cimca":
+            cimca = CIMCA(
+                lr=self.lr,
+                gamma=self.gamma,
+                gamma_margin=self.gamma_margin,
+                lr_feature_decay=self.lr_feature_decay,
+                lr_half_life=self.lr_half_life,
+            )
+        return IncSFAHyper(self.whitening._hyper_record(), cimca, self.mca_start)
+
+    def _state_record(self) -> IncSFAState:
+        """The buffers as a record (the tensors themselves: updates go to the layer)."""
+        # Straight from the buffer dicts: nn.Module attribute lookup is slow, and
+        # ReceptiveFields asks every field's layer for this on every call.
+        own = self._buffers
+        return IncSFAState(
+            whitening=self._modules["whitening"]._state_record(),
+            derivative_pca=self._modules["derivative_pca"]._state_record(),
+            mca_weights=own["mca_weights"],
+            previous_input=own["previous_input"],
+            has_previous=own["has_previous"],
+            running_slowness=own["running_slowness"],
+            n_derivatives=own["n_derivatives"],
+            derivative_covariance=own["derivative_covariance"],
+            derivative_count=own["derivative_count"],
+        )
 
     def _learn_native(
         self, native: Any, samples: Tensor, starts: Tensor | None, collect: bool
     ) -> Tensor | None:
         """The compiled loop: ``samples`` is ``(T, I)`` or ``(B, T, I)``."""
-        no_starts = torch.empty(0, dtype=torch.bool)
-        starts = no_starts if starts is None else starts.contiguous()
         shape = (*samples.shape[:-1], self.out_features)
         out = samples.new_empty(shape if collect else (0,))
-        loop = native.incsfa_loop if samples.dim() == 2 else native.incsfa_streams_loop
-        loop(
-            samples.contiguous(),
-            starts,
-            self._native_state(),
-            self._learning_rates(),
-            self._hyper(),
-            out,
-        )
+        state, hyper = self._state_record(), self._hyper_record()
+        _native.run_incsfa(native, samples, starts, state, self._learning_rates(), hyper, out)
         return out if collect else None
-
-    def _native_state(self) -> list[Tensor]:
-        """The buffers the compiled loops update in place, in their order."""
-        # Straight from the buffer dicts: nn.Module attribute lookup is slow, and
-        # ReceptiveFields asks every field's layer for this on every call.
-        w, d, own = self.whitening._buffers, self.derivative_pca._buffers, self._buffers
-        return [
-            w["running_mean"],
-            w["vectors"],
-            w["counts"],
-            w["n_samples"],
-            w["frame"],
-            w["frame_covariance"],
-            w["frame_count"],
-            d["vectors"],
-            d["counts"],
-            d["n_samples"],
-            own["mca_weights"],
-            own["previous_input"],
-            own["has_previous"],
-            own["running_slowness"],
-            own["n_derivatives"],
-            own["derivative_covariance"],
-            own["derivative_count"],
-        ]
 
     def _learn_stream(self, samples: Tensor, starts: Tensor | None, collect: bool) -> Tensor | None:
         """The reference loop of one stream: ``(T, I)`` samples, sample by sample."""

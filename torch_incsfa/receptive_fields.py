@@ -317,11 +317,12 @@ class ReceptiveFields(StatefulLayer):
             return None
 
         def config_of(layer: IncSFA) -> tuple:
-            # _hyper() holds the rule and its settings; lr and lr_feature_decay are what
-            # _learning_rates() reads (None under rule='eigen', whose rates are zeros):
-            # plain attributes, cheaper than building every field's rate tensor per call.
-            # The sizes too: the loop takes the first layer's rates and output width.
-            return (layer._hyper(), layer.lr, layer.lr_feature_decay, layer.out_features,
+            # The hyperparameter record holds the rule and its settings; lr and
+            # lr_feature_decay are what _learning_rates() reads (None under rule='eigen',
+            # whose rates are zeros): plain attributes, cheaper than building every
+            # field's rate tensor per call. The sizes too: the loop takes the first
+            # layer's rates and output width.
+            return (layer._hyper_record(), layer.lr, layer.lr_feature_decay, layer.out_features,
                     layer.whitening_dim, layer.training, layer._stats_dtype,
                     layer.backend)  # fmt: skip
 
@@ -351,15 +352,9 @@ class ReceptiveFields(StatefulLayer):
             layer._set_streams(1)
         out_shape = (x.shape[0], self.n_fields, first.out_features)
         out = x.new_empty(out_shape if collect else (0,))
-        no_starts = torch.empty(0, dtype=torch.bool)
-        native.incsfa_fields_loop(
-            x,
-            no_starts if starts is None else starts.reshape(-1).contiguous(),
-            [layer._native_state() for layer in self.layers],
-            [first._learning_rates()] * self.n_fields,
-            first._hyper(),
-            out,
-        )
+        states = [layer._state_record() for layer in self.layers]
+        lrs = [first._learning_rates()] * self.n_fields
+        _native.run_incsfa_fields(native, x, starts, states, lrs, first._hyper_record(), out)
         if not collect:
             return None
         return out.reshape(*lead, self.n_fields, -1).to(fields.dtype)  # (*lead, F, J)

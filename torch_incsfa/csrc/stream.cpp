@@ -11,11 +11,17 @@
 
 #include <ATen/ATen.h>
 #include <ATen/Parallel.h>
+#include <pybind11/stl.h>
 #include <torch/csrc/utils/pybind.h>
 
 #include <algorithm>
 #include <cmath>
 #include <cstdint>
+#include <map>
+#include <optional>
+#include <set>
+#include <string>
+#include <unordered_map>
 #include <vector>
 
 // MKL's per-thread thread count, C interface (what mkl_service.h maps
@@ -493,29 +499,249 @@ void projections(const T* V, int64_t ld, int64_t K, int64_t I, const T* u, const
   }
 }
 
-struct Hyper {
-  double n1, n2, c, r;
-  double init_tolerance;
-  bool center;
-  int64_t orthonormalize_every;  // 0: never
-  double eps;
-  bool rayleigh_ritz;
-  bool track_subspace;
-  // IncSFA only
-  bool eigen;    // rule: true 'eigen', false 'cimca'
-  double gamma;  // <= 0: gamma_margin * |derivative eigenvector|
-  double gamma_margin;
-  double lr_half_life;  // <= 0: constant rates
-  int64_t mca_start;
+// ------------------------------------------------------------------------------------
+// Hyperparameters, read by name from the tables of hyper.py (CCIPCAHyper.native(),
+// IncSFAHyper.native()): {name: number}, an entry that is off (None there) left out,
+// std::optional here. A missing required entry, an entry this file does not read and a
+// value outside its domain are errors that name the entry, so the two sides cannot
+// drift apart silently (as the slots of a positional list could).
+// ------------------------------------------------------------------------------------
+using HyperTable = std::map<std::string, double>;
+
+class HyperReader {
+ public:
+  HyperReader(const HyperTable& table, const char* layer) : table_(table), layer_(layer) {}
+
+  std::optional<double> optional(const char* key) {
+    read_.insert(key);
+    const auto it = table_.find(key);
+    if (it == table_.end()) return std::nullopt;
+    return it->second;
+  }
+  double number(const char* key) {
+    const std::optional<double> value = optional(key);
+    TORCH_CHECK(value.has_value(), "torch_incsfa native: ", layer_, " hyperparameter '", key,
+                "' is missing");
+    return *value;
+  }
+  bool flag(const char* key) {
+    const double value = number(key);
+    TORCH_CHECK(value == 0.0 || value == 1.0, "torch_incsfa native: ", layer_,
+                " hyperparameter '", key, "' must be 0 or 1, got ", value);
+    return value != 0.0;
+  }
+  // A whole number >= least, of an entry that was there.
+  int64_t whole(const char* key, double value, int64_t least) const {
+    TORCH_CHECK(value == std::floor(value) && value >= double(least), "torch_incsfa native: ",
+                layer_, " hyperparameter '", key, "' must be a whole number >= ", least,
+                ", got ", value);
+    return static_cast<int64_t>(value);
+  }
+  // After the last read: an entry nobody read is one this file does not know.
+  void finish() const {
+    for (const auto& entry : table_) {
+      TORCH_CHECK(read_.count(entry.first) > 0, "torch_incsfa native: unknown ", layer_,
+                  " hyperparameter '", entry.first, "'");
+    }
+  }
+
+ private:
+  const HyperTable& table_;
+  const char* layer_;
+  std::set<std::string> read_;
 };
 
-// The layers' _hyper() lists (CCIPCA._learn_native, IncSFA._hyper), slot by slot.
-Hyper parse_hyper(const std::vector<double>& h) {
-  TORCH_CHECK(h.size() == 15, "torch_incsfa native: expected 15 hyperparameters");
-  return Hyper{h[0],        h[1],        h[2],        h[3],  h[4],
-               h[5] != 0.0, static_cast<int64_t>(h[6]), h[7],
-               h[8] != 0.0, h[9] != 0.0, h[10] != 0.0, h[11], h[12], h[13],
-               static_cast<int64_t>(h[14])};
+// hyper.CCIPCAHyper.
+struct CCIPCAHyper {
+  Amnesia<double> amnesia;
+  bool center;
+  std::optional<int64_t> orthonormalize_every;  // absent: never
+  bool rayleigh_ritz;
+  bool track_subspace;
+  double eps;
+  double init_tolerance;
+};
+
+// hyper.CIMCA: what the loops read of it (the rates come as a tensor, schedule applied
+// here).
+struct CIMCAHyper {
+  double gamma_margin;
+  std::optional<double> gamma;         // absent: gamma_margin * |derivative eigenvector|
+  std::optional<double> lr_half_life;  // absent: constant rates
+};
+
+// hyper.IncSFAHyper.
+struct IncSFAHyper {
+  CCIPCAHyper whitening;
+  std::optional<CIMCAHyper> cimca;  // absent: rule 'eigen'
+  int64_t mca_start;
+  bool eigen() const { return !cimca.has_value(); }
+};
+
+CCIPCAHyper read_ccipca_hyper(HyperReader& in) {
+  CCIPCAHyper h;
+  h.amnesia = Amnesia<double>{in.number("amnesia_n1"), in.number("amnesia_n2"),
+                              in.number("amnesia_c"), in.number("amnesia_r")};
+  h.center = in.flag("center");
+  if (const auto every = in.optional("orthonormalize_every")) {
+    h.orthonormalize_every = in.whole("orthonormalize_every", *every, 1);
+  }
+  h.rayleigh_ritz = in.flag("rayleigh_ritz");
+  h.track_subspace = in.flag("track_subspace");
+  h.eps = in.number("eps");
+  h.init_tolerance = in.number("init_tolerance");
+  return h;
+}
+
+CCIPCAHyper ccipca_hyper(const HyperTable& table) {
+  HyperReader in(table, "CCIPCA");
+  const CCIPCAHyper h = read_ccipca_hyper(in);
+  in.finish();
+  return h;
+}
+
+IncSFAHyper incsfa_hyper(const HyperTable& table) {
+  HyperReader in(table, "IncSFA");
+  IncSFAHyper h{read_ccipca_hyper(in), std::nullopt, 0};
+  const bool eigen = in.flag("eigen");
+  h.mca_start = in.whole("mca_start", in.number("mca_start"), 0);
+  const std::optional<double> margin = in.optional("gamma_margin"),
+                              gamma = in.optional("gamma"),
+                              half_life = in.optional("lr_half_life");
+  if (eigen) {
+    TORCH_CHECK(!margin && !gamma && !half_life, "torch_incsfa native: rule 'eigen' takes no "
+                "CIMCA hyperparameter (gamma_margin, gamma, lr_half_life)");
+  } else {
+    TORCH_CHECK(margin.has_value(), "torch_incsfa native: IncSFA hyperparameter "
+                "'gamma_margin' is missing (rule 'cimca')");
+    h.cimca = CIMCAHyper{*margin, gamma, half_life};
+  }
+  in.finish();
+  return h;
+}
+
+template <typename T>
+Amnesia<T> amnesia_of(const CCIPCAHyper& h) {
+  return Amnesia<T>{T(h.amnesia.n1), T(h.amnesia.n2), T(h.amnesia.c), T(h.amnesia.r)};
+}
+
+// ------------------------------------------------------------------------------------
+// The layers' state: the tensors of state.py's records, named as there (the state_dict
+// keys, IncSFAState.named()). The loops take them as a list in the order of a names
+// table this extension exports (CCIPCA_STATE, INCSFA_STATE), which _native.py checks
+// once against the records' names and builds the list from. Not a {name: tensor} dict:
+// building and converting one costs ~7 us more per layer than the list (measured: 11 vs
+// 4 us for 21 tensors), which ReceptiveFields pays per field and call, ~15% of a
+// one-image call of 25 fields. Every tensor is then looked up here by its name, and
+// checked (CPU, contiguous, dtype).
+// ------------------------------------------------------------------------------------
+const std::vector<std::string> kCCIPCAFields = {
+    "running_mean", "vectors", "counts", "n_samples", "frame", "frame_covariance",
+    "frame_count"};
+
+std::vector<std::string> ccipca_state_names(const std::string& prefix = "") {
+  std::vector<std::string> names;
+  for (const auto& field : kCCIPCAFields) names.push_back(prefix + field);
+  return names;
+}
+
+std::vector<std::string> incsfa_state_names() {
+  std::vector<std::string> names = ccipca_state_names("whitening.");
+  for (const auto& name : ccipca_state_names("derivative_pca.")) names.push_back(name);
+  for (const char* name : {"mca_weights", "previous_input", "has_previous", "running_slowness",
+                           "n_derivatives", "derivative_covariance", "derivative_count"}) {
+    names.push_back(name);
+  }
+  return names;
+}
+
+// The tensors of one state list, by name.
+class StateReader {
+ public:
+  // names: the table the list follows; index: name -> position in it (built once).
+  StateReader(const std::vector<at::Tensor>& tensors, const std::vector<std::string>& names,
+              const std::unordered_map<std::string, size_t>& index, at::ScalarType stats,
+              const char* layer)
+      : tensors_(tensors), index_(index), stats_(stats), layer_(layer) {
+    if (tensors.size() != names.size()) {
+      std::string expected;
+      for (const auto& name : names) expected += (expected.empty() ? "" : ", ") + name;
+      TORCH_CHECK(false, "torch_incsfa native: ", layer, " state: expected ", names.size(),
+                  " tensors (", expected, "), got ", tensors.size());
+    }
+  }
+  at::Tensor stats(const std::string& name) const { return take(name, stats_); }
+  at::Tensor count(const std::string& name) const { return take(name, at::kLong); }
+  at::Tensor flag(const std::string& name) const { return take(name, at::kBool); }
+
+ private:
+  at::Tensor take(const std::string& name, at::ScalarType dtype) const {
+    const auto it = index_.find(name);
+    TORCH_CHECK(it != index_.end(), "torch_incsfa native: no ", layer_, " state '", name, "'");
+    const at::Tensor& t = tensors_[it->second];
+    TORCH_CHECK(t.device().is_cpu() && t.is_contiguous(), "torch_incsfa native: ", layer_,
+                " state '", name, "' must be a contiguous CPU tensor");
+    TORCH_CHECK(t.scalar_type() == dtype, "torch_incsfa native: ", layer_, " state '", name,
+                "' must be ", dtype, ", got ", t.scalar_type());
+    return t;
+  }
+  const std::vector<at::Tensor>& tensors_;
+  const std::unordered_map<std::string, size_t>& index_;
+  at::ScalarType stats_;
+  const char* layer_;
+};
+
+std::unordered_map<std::string, size_t> index_of(const std::vector<std::string>& names) {
+  std::unordered_map<std::string, size_t> index;
+  for (size_t i = 0; i < names.size(); ++i) index.emplace(names[i], i);
+  return index;
+}
+
+// state.CCIPCAState.
+struct CCIPCAState {
+  at::Tensor running_mean, vectors, counts, n_samples, frame, frame_covariance, frame_count;
+};
+
+CCIPCAState read_ccipca_state(const StateReader& in, const std::string& prefix) {
+  CCIPCAState s;
+  s.running_mean = in.stats(prefix + "running_mean");
+  s.vectors = in.stats(prefix + "vectors");
+  s.counts = in.count(prefix + "counts");
+  s.n_samples = in.count(prefix + "n_samples");
+  s.frame = in.stats(prefix + "frame");
+  s.frame_covariance = in.stats(prefix + "frame_covariance");
+  s.frame_count = in.count(prefix + "frame_count");
+  return s;
+}
+
+CCIPCAState ccipca_state(const std::vector<at::Tensor>& tensors, at::ScalarType stats) {
+  static const std::vector<std::string> names = ccipca_state_names();
+  static const std::unordered_map<std::string, size_t> index = index_of(names);
+  return read_ccipca_state(StateReader(tensors, names, index, stats, "CCIPCA"), "");
+}
+
+// state.IncSFAState.
+struct IncSFAState {
+  CCIPCAState whitening, derivative_pca;
+  at::Tensor mca_weights, previous_input, has_previous, running_slowness, n_derivatives;
+  at::Tensor derivative_covariance, derivative_count;  // rule 'eigen'
+};
+
+IncSFAState incsfa_state(const std::vector<at::Tensor>& tensors, at::ScalarType stats) {
+  static const std::vector<std::string> names = incsfa_state_names();
+  static const std::unordered_map<std::string, size_t> index = index_of(names);
+  const StateReader in(tensors, names, index, stats, "IncSFA");
+  IncSFAState s;
+  s.whitening = read_ccipca_state(in, "whitening.");
+  s.derivative_pca = read_ccipca_state(in, "derivative_pca.");
+  s.mca_weights = in.stats("mca_weights");
+  s.previous_input = in.stats("previous_input");
+  s.has_previous = in.flag("has_previous");
+  s.running_slowness = in.stats("running_slowness");
+  s.n_derivatives = in.count("n_derivatives");
+  s.derivative_covariance = in.stats("derivative_covariance");
+  s.derivative_count = in.count("derivative_count");
+  return s;
 }
 
 // subspace.early_reframe.
@@ -528,11 +754,12 @@ inline bool early_reframe(int64_t count, int64_t K, int64_t every) {
 // CCIPCA._finish_step: whether this sample re-orthonormalises. With subspace statistics
 // the first frame comes as soon as every component has started, the next ones at
 // doubling sample counts, then every orthonormalize_every samples.
-inline bool reframe_due(const Hyper& h, int64_t n, bool all_started, bool framed,
+inline bool reframe_due(const CCIPCAHyper& h, int64_t n, bool all_started, bool framed,
                         int64_t count, int64_t K) {
-  if (h.orthonormalize_every <= 0 || !all_started) return false;
-  if (n % h.orthonormalize_every == 0) return true;
-  return h.track_subspace && (!framed || early_reframe(count, K, h.orthonormalize_every));
+  if (!h.orthonormalize_every || !all_started) return false;
+  const int64_t every = *h.orthonormalize_every;
+  if (n % every == 0) return true;
+  return h.track_subspace && (!framed || early_reframe(count, K, every));
 }
 
 // ------------------------------------------------------------------------------------
@@ -583,9 +810,21 @@ void store(const at::Tensor& src, T* dst) {
   std::copy(value.data_ptr<T>(), value.data_ptr<T>() + value.numel(), dst);
 }
 
-// The frame statistics of one CCIPCA layer, in place on its buffers.
+// What a sample's re-orthonormalisation did (ccipca.Reframe): whether there was one,
+// and the change of frame coordinates it made (null on the first frame and without
+// subspace statistics), for the statistics of an owning layer to follow.
+template <typename T>
+struct Reframe {
+  bool done = false;
+  const T* change = nullptr;  // (K, K)
+};
+
+// The frame statistics of one CCIPCA layer, in place on its buffers, and the
+// re-orthonormalisations that move the frame: the part of CCIPCA._finish_step every loop
+// shares, whatever the layout of its vectors.
 template <typename T>
 struct Frame {
+  CCIPCAHyper h;
   T* F;             // (K, I) orthonormal rows, contiguous
   T* covariance;    // (K, K)
   int64_t* count;   // samples averaged into it
@@ -599,12 +838,17 @@ struct Frame {
   T* padded;
   int64_t pld;
 
-  Frame(at::Tensor& frame, at::Tensor& cov, at::Tensor& cnt, const Hyper& h)
-      : F(frame.data_ptr<T>()), covariance(cov.data_ptr<T>()), count(cnt.data_ptr<int64_t>()),
-        K(frame.size(0)), I(frame.size(1)), rayleigh_ritz(h.rayleigh_ritz),
-        track(h.track_subspace), pld((I + 15) / 16 * 16) {
+  // The re-orthonormalisation's scratch, and the change of coordinates it leaves.
+  std::vector<T> units_, coef_, change_;
+
+  Frame(CCIPCAState& s, const CCIPCAHyper& hyper)
+      : h(hyper), F(s.frame.data_ptr<T>()), covariance(s.frame_covariance.data_ptr<T>()),
+        count(s.frame_count.data_ptr<int64_t>()), K(s.frame.size(0)), I(s.frame.size(1)),
+        rayleigh_ritz(h.rayleigh_ritz), track(h.track_subspace), pld((I + 15) / 16 * 16),
+        units_(h.orthonormalize_every ? size_t(K * I) : 0), coef_(size_t(K)),
+        change_(size_t(K * K)) {
     framed = track && K > 0 && dot(F, F, I) > T(0);
-    padded_storage = at::zeros({track ? K : 1, pld}, frame.options());
+    padded_storage = at::zeros({track ? K : 1, pld}, s.frame.options());
     padded = padded_storage.data_ptr<T>();
     if (framed) repad();
   }
@@ -615,6 +859,21 @@ struct Frame {
 
   // The end of a call: the buffer holds the whole symmetric matrix.
   void finish() { mirror(covariance, K); }
+
+  // Whether the frame certainly stays at sample n: it is set (which implies every
+  // component has started) and no re-orthonormalisation is due. The single-stream loops
+  // then take the sample's frame coordinates in their CCIPCA passes.
+  bool stays(int64_t n) const { return framed && !reframe_due(h, n, true, true, *count, K); }
+
+  // The re-orthonormalisation of sample n, if due, of the vectors V (K rows ld apart,
+  // zero beyond I; counts: theirs) in place; norms (K) follow V.
+  Reframe<T> step(int64_t n, T* V, int64_t ld, const int64_t* counts, T* norms) {
+    if (!reframe_due(h, n, *std::min_element(counts, counts + K) > 0, framed, *count, K)) {
+      return {};
+    }
+    const bool has_change = anchor(V, ld, norms);
+    return Reframe<T>{true, has_change ? change_.data() : nullptr};
+  }
 
   // F u (and F d, if d): the coordinates of padded (ld >= pld, zero beyond I) vectors in
   // the frame, which stays fixed between re-orthonormalisations (CCIPCA._finish_step,
@@ -636,15 +895,15 @@ struct Frame {
   }
 
   // One re-orthonormalisation of V (K rows, ld apart, zero beyond I) in place, then
-  // reframe() if the statistics are tracked; norms (K) follow V. Returns whether change
+  // reframe() if the statistics are tracked; norms (K) follow V. Returns whether change_
   // holds a change of frame coordinates.
-  bool anchor(T* V, int64_t ld, T* norms, T* change, T* units, T* coef) {
-    orthonormalize_rows(V, K, I, ld, units, coef);
+  bool anchor(T* V, int64_t ld, T* norms) {
+    orthonormalize_rows(V, K, I, ld, units_.data(), coef_.data());
     if (!track) {
       row_norms(V, K, ld, norms, ld);
       return false;
     }
-    return reframe(V, ld, norms, change);
+    return reframe(V, ld, norms, change_.data());
   }
 
   // CCIPCA._finish_step's accumulation: the B samples' frame coordinates P (B, K).
@@ -792,23 +1051,6 @@ void cimca_rows(T* __restrict W, int64_t J, int64_t K, const T* __restrict lr, T
   std::copy(fresh, fresh + J * K, W);
 }
 
-// cimca.cimca_update in place on W (J, K); scratch holds J * K + J values.
-template <typename T>
-void cimca(T* __restrict W, int64_t J, int64_t K, const T* __restrict dz, const T* __restrict lr,
-           T gamma, T* __restrict scratch) {
-  T* __restrict fresh = scratch;             // (J, K) the rows already updated this step
-  T* __restrict response = scratch + J * K;  // (J,) responses of the old rows
-  for (int64_t i = 0; i < J; ++i) response[i] = dot(W + i * K, dz, K);
-  for (int64_t i = 0; i < J; ++i) {
-    for (int64_t k = 0; k < K; ++k) fresh[i * K + k] = response[i] * dz[k];
-  }
-  cimca_rows(W, J, K, lr, gamma, fresh);
-}
-
-template <typename T>
-Amnesia<T> amnesia_of(const Hyper& h) {
-  return Amnesia<T>{T(h.n1), T(h.n2), T(h.c), T(h.r)};
-}
 
 void check_cpu_contiguous(const at::Tensor& t, const char* name) {
   TORCH_CHECK(t.device().is_cpu(), "torch_incsfa native: ", name, " must be on the CPU");
@@ -872,31 +1114,63 @@ struct AlignedRows {
 };
 
 // ------------------------------------------------------------------------------------
+// The whitening stage, one sample at a time: CCIPCA._step and _finish_step, shared by the
+// CCIPCA loop and the single-stream IncSFA loop.
+// ------------------------------------------------------------------------------------
+
+// One CCIPCA step on a sample prepared by prepare_sample (u, r = u, rr = |u|^2,
+// a = u . v_0) for the vectors V (K rows ld apart, padded: see AlignedRows), then the
+// re-orthonormalisation if due and the frame statistics. want.proj / want.d / want.dproj
+// say which projections to return (PassOutputs); coords (K) gets F u and dcoords (K, or
+// null) F d, the eigen rule's derivative. The coordinates ride along in the CCIPCA passes
+// while the frame stays; after a re-orthonormalisation the projections are taken again,
+// on the new vectors.
+template <typename T>
+Reframe<T> whiten_sample(Frame<T>& fr, T* V, int64_t ld, int64_t* cnt, T* norms, int64_t K,
+                         int64_t I, int64_t n, const T* u, T* r, T rr, T a,
+                         const Amnesia<T>& am, PassOutputs<T> want, T* coords, T* dcoords) {
+  const bool fused = fr.stays(n);
+  if (fused) {
+    want.frame = fr.padded;
+    want.coords = coords;
+    want.dcoords = dcoords;
+  }
+  ccipca_sample(V, ld, cnt, norms, K, ld, u, r, rr, a, am, T(fr.h.init_tolerance), want);
+  const Reframe<T> reframe = fr.step(n, V, ld, cnt, norms);
+  if (reframe.done) {
+    projections(V, ld, K, I, u, want.dproj != nullptr ? want.d : nullptr, want.proj,
+                want.dproj);
+  }
+  if (fr.framed) {
+    if (!fused) fr.coordinates(u, dcoords != nullptr ? want.d : nullptr, coords, dcoords);
+    fr.add(coords, 1, am);
+  }
+  return reframe;
+}
+
+// ------------------------------------------------------------------------------------
 // CCIPCA layer: the loop of CCIPCA._learn. Writes, for every sample, the projections of
 // the centred sample on the unnormalised vectors and their norms (the Python side sorts
 // and scales them into the layer output).
 // ------------------------------------------------------------------------------------
 template <typename T>
-void ccipca_loop_impl(const at::Tensor& x, at::Tensor& mean, at::Tensor& vectors,
-                      at::Tensor& counts, at::Tensor& n_samples, at::Tensor& frame,
-                      at::Tensor& frame_cov, at::Tensor& frame_count, const Hyper& h,
+void ccipca_loop_impl(const at::Tensor& x, CCIPCAState& s, const CCIPCAHyper& h,
                       at::Tensor& out_proj, at::Tensor& out_norms) {
-  const int64_t steps = x.size(0), I = x.size(1), K = vectors.size(0);
+  const int64_t steps = x.size(0), I = x.size(1), K = s.vectors.size(0);
   const Amnesia<T> am = amnesia_of<T>(h);
   const T* xs = x.data_ptr<T>();
-  T* m = mean.data_ptr<T>();
-  AlignedRows<T> rows(vectors.data_ptr<T>(), K, I, x.options());
+  T* m = s.running_mean.data_ptr<T>();
+  AlignedRows<T> rows(s.vectors.data_ptr<T>(), K, I, x.options());
   T* V = rows.data;
   const int64_t ld = rows.ld;
-  int64_t* cnt = counts.data_ptr<int64_t>();
-  int64_t n = n_samples.item<int64_t>();
+  int64_t* cnt = s.counts.data_ptr<int64_t>();
+  int64_t n = s.n_samples.item<int64_t>();
   const bool collect = out_proj.defined() && out_proj.numel() > 0;
-  Frame<T> fr(frame, frame_cov, frame_count, h);
+  Frame<T> fr(s, h);
   at::Tensor work = at::zeros({2, ld}, x.options());  // padding stays zero
   T* u = work.data_ptr<T>();
   T* r = u + ld;
-  std::vector<T> norms(K), proj(K), units(h.orthonormalize_every > 0 ? K * I : 0), coef(K),
-      coords(K), change(K * K);
+  std::vector<T> norms(K), proj(K), coords(K);
   row_norms(V, K, ld, norms.data(), ld);
   for (int64_t t = 0; t < steps; ++t) {
     const T* sample = xs + t * I;
@@ -906,28 +1180,8 @@ void ccipca_loop_impl(const at::Tensor& x, at::Tensor& mean, at::Tensor& vectors
                    static_cast<T*>(nullptr), &rr, &a);
     PassOutputs<T> want;
     want.proj = collect ? proj.data() : nullptr;
-    // The coordinates ride along in the passes when the frame will not move at this
-    // sample (a frame already set implies every component has started).
-    const bool fused = fr.framed && !reframe_due(h, n, true, true, *fr.count, K);
-    if (fused) {
-      want.frame = fr.padded;
-      want.coords = coords.data();
-    }
-    ccipca_sample(V, ld, cnt, norms.data(), K, ld, u, r, rr, a, am, T(h.init_tolerance), want);
-    if (reframe_due(h, n, *std::min_element(cnt, cnt + K) > 0, fr.framed, *fr.count, K)) {
-      fr.anchor(V, ld, norms.data(), change.data(), units.data(), coef.data());
-      if (collect) {
-        projections(V, ld, K, I, u, static_cast<const T*>(nullptr), proj.data(),
-                    static_cast<T*>(nullptr));
-      }
-    }
-    if (fr.framed) {
-      if (!fused) {
-        fr.coordinates(u, static_cast<const T*>(nullptr), coords.data(),
-                       static_cast<T*>(nullptr));
-      }
-      fr.add(coords.data(), 1, am);
-    }
+    whiten_sample(fr, V, ld, cnt, norms.data(), K, I, n, u, r, rr, a, am, want, coords.data(),
+                  static_cast<T*>(nullptr));
     if (collect) {
       T* op = out_proj.data_ptr<T>() + t * K;
       T* on = out_norms.data_ptr<T>() + t * K;
@@ -935,37 +1189,37 @@ void ccipca_loop_impl(const at::Tensor& x, at::Tensor& mean, at::Tensor& vectors
       std::copy(norms.begin(), norms.end(), on);
     }
   }
-  rows.store(vectors.data_ptr<T>(), K, I);
-  n_samples.fill_(n);
+  rows.store(s.vectors.data_ptr<T>(), K, I);
+  s.n_samples.fill_(n);
   fr.finish();
 }
 
-void ccipca_loop(const at::Tensor& x, std::vector<at::Tensor> state,
-                 const std::vector<double>& hyper, at::Tensor out_proj, at::Tensor out_norms) {
-  TORCH_CHECK(state.size() == 7, "torch_incsfa native: expected 7 CCIPCA state tensors");
+void ccipca_loop(const at::Tensor& x, const std::vector<at::Tensor>& state,
+                 const HyperTable& hyper, at::Tensor out_proj, at::Tensor out_norms) {
   check_cpu_contiguous(x, "x");
-  for (auto& t : state) check_cpu_contiguous(t, "state");
-  const Hyper h = parse_hyper(hyper);
+  CCIPCAState s = ccipca_state(state, x.scalar_type());
+  const CCIPCAHyper h = ccipca_hyper(hyper);
   AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "ccipca_loop", [&] {
-    ccipca_loop_impl<scalar_t>(x, state[0], state[1], state[2], state[3], state[4], state[5],
-                               state[6], h, out_proj, out_norms);
+    ccipca_loop_impl<scalar_t>(x, s, h, out_proj, out_norms);
   });
 }
 
 // ------------------------------------------------------------------------------------
-// IncSFA layer: the loop of IncSFA._learn / _learn_derivative for one stream.
+// IncSFA layer: the slow-feature part of a time step, shared by the single-stream and
+// the parallel-stream loops (B = 1 is m <= 1 derivatives per step).
 // ------------------------------------------------------------------------------------
-// ccipca_batch_update for the one-component derivative CCIPCA (dimension K, m samples).
+// ccipca_batch_update for the one-component derivative CCIPCA (dimension K, m samples);
+// for one sample, ccipca_update (the mean of one increment). coef: scratch.
 template <typename T>
 void derivative_batch(T* v, int64_t* count, int64_t K, const T* dz, int64_t m,
-                      const Amnesia<T>& am, T init_tolerance) {
+                      const Amnesia<T>& am, T init_tolerance, std::vector<T>& coef) {
   const T tiny = T(kTiny);
   if (*count > 0) {
     T w_old, w_new;
     amnesic_weights(T(*count + 1), am, &w_old, &w_new);
     const T norm = std::max(std::sqrt(dot(v, v, K)), tiny);
-    std::vector<T> coef(m);
-    for (int64_t b = 0; b < m; ++b) coef[b] = w_new * dot(dz + b * K, v, K) / norm;
+    coef.resize(size_t(m));
+    for (int64_t b = 0; b < m; ++b) coef[b] = w_new * (dot(dz + b * K, v, K) / norm);
     for (int64_t k = 0; k < K; ++k) {
       T acc = T(0);
       for (int64_t b = 0; b < m; ++b) acc += coef[b] * dz[b * K + k];
@@ -984,7 +1238,8 @@ void derivative_batch(T* v, int64_t* count, int64_t K, const T* dz, int64_t m,
   }
 }
 
-// cimca_batch_update in place on W (J, K) with the batch covariance of dz (m, K).
+// cimca_batch_update in place on W (J, K) with the batch covariance of dz (m, K); for
+// one derivative, cimca_update (the same products: dividing by m = 1 is exact).
 template <typename T>
 void cimca_batch(T* W, int64_t J, int64_t K, const T* dz, int64_t m, const T* lr, T gamma,
                  std::vector<T>& work) {
@@ -1002,14 +1257,17 @@ void cimca_batch(T* W, int64_t J, int64_t K, const T* dz, int64_t m, const T* lr
   cimca_rows(W, J, K, lr, gamma, fresh);
 }
 
-// Frobenius norm of the batch covariance (1/m) dz^T dz (>= its largest eigenvalue),
-// via the smaller of the two Gram matrices (both have the same Frobenius norm).
+// The size of m derivatives dz (m, K) in CIMCA's rate cap: the Frobenius norm of their
+// mean outer product (1/m) dz^T dz (>= its largest eigenvalue), via the smaller of the
+// two Gram matrices (both have the same Frobenius norm). For one derivative it is |dz|^2,
+// taken directly (no product to form at every step of one stream).
 template <typename T>
-T covariance_norm(T* dz, int64_t m, int64_t K, std::vector<T>& scratch) {
+T derivative_size(const T* dz, int64_t m, int64_t K, std::vector<T>& scratch) {
+  if (m == 1) return dot(dz, dz, K);
   const int64_t n = std::min(m, K);
   scratch.resize(size_t(n * n));
   at::Tensor gram = wrap(scratch.data(), n, n);
-  at::Tensor d = wrap(dz, m, K);
+  at::Tensor d = wrap(const_cast<T*>(dz), m, K);
   BlasThreads threads(double(n) * n * std::max(m, K));
   if (m <= K) {
     at::mm_out(gram, d, d.t());
@@ -1019,30 +1277,23 @@ T covariance_norm(T* dz, int64_t m, int64_t K, std::vector<T>& scratch) {
   return std::sqrt(sumsq(scratch.data(), n * n)) / T(m);
 }
 
-struct IncSFAState {
-  at::Tensor mean, vectors, counts, n_samples;                // whitening CCIPCA
-  at::Tensor frame, frame_covariance, frame_count;            // its subspace statistics
-  at::Tensor d_vectors, d_counts, d_n_samples;                // derivative_pca (1 comp.)
-  at::Tensor weights, previous, has_previous, slowness, n_derivatives;
-  at::Tensor derivative_covariance, derivative_count;         // rule 'eigen'
-};
-
-// IncSFA._native_state, in its order.
-IncSFAState incsfa_state(const std::vector<at::Tensor>& t) {
-  TORCH_CHECK(t.size() == 17, "torch_incsfa native: expected 17 IncSFA state tensors");
-  for (const auto& tensor : t) check_cpu_contiguous(tensor, "state");
-  return IncSFAState{t[0],  t[1],  t[2],  t[3],  t[4],  t[5],  t[6],  t[7], t[8],
-                     t[9],  t[10], t[11], t[12], t[13], t[14], t[15], t[16]};
+// CCIPCA.whitening_scale of the vectors' norms: S u = scale * (V u) without forming S.
+template <typename T>
+void whitening_scale(const T* norms, int64_t K, T eps, T* scale) {
+  const T tiny = T(kTiny);
+  for (int64_t j = 0; j < K; ++j) {
+    scale[j] = T(1) / (std::max(norms[j], tiny) * std::sqrt(std::max(norms[j], eps)));
+  }
 }
 
-// The slow-feature part of one time step, shared by the single-stream and the
-// parallel-stream loops (IncSFA._learn_derivatives): dz (m, K) the whitened
-// derivatives, coords (m, K) their frame coordinates F d.
+// The slow-feature part of one time step (IncSFA._follow_frame, _learn_derivatives,
+// _solve_at) on the buffers of an IncSFA layer, after its whitening's step.
 template <typename T>
 struct SlowFeatures {
-  const Hyper& h;
+  const IncSFAHyper& h;
   const Amnesia<T>& am;
   int64_t K, J;
+  T eps, tol;
   T* W;
   T* slow;
   T* dv;
@@ -1052,202 +1303,190 @@ struct SlowFeatures {
   const T* lr0;
   int64_t dn, nder;
   T dnorm;
-  std::vector<T> lr, scratch, work, gwork;
+  std::vector<T> dz, lr, coef, work, gwork;
 
-  SlowFeatures(IncSFAState& s, const Hyper& hyper, const Amnesia<T>& a, const at::Tensor& base_lr)
-      : h(hyper), am(a), K(s.vectors.size(0)), J(s.weights.size(0)),
-        W(s.weights.data_ptr<T>()), slow(s.slowness.data_ptr<T>()),
-        dv(s.d_vectors.data_ptr<T>()), dcnt(s.d_counts.data_ptr<int64_t>()),
+  SlowFeatures(IncSFAState& s, const IncSFAHyper& hyper, const Amnesia<T>& a,
+               const at::Tensor& base_lr)
+      : h(hyper), am(a), K(s.whitening.vectors.size(0)), J(s.mca_weights.size(0)),
+        eps(T(h.whitening.eps)), tol(T(h.whitening.init_tolerance)),
+        W(s.mca_weights.data_ptr<T>()), slow(s.running_slowness.data_ptr<T>()),
+        dv(s.derivative_pca.vectors.data_ptr<T>()),
+        dcnt(s.derivative_pca.counts.data_ptr<int64_t>()),
         dcov(s.derivative_covariance.data_ptr<T>()),
         dcov_count(s.derivative_count.data_ptr<int64_t>()), lr0(base_lr.data_ptr<T>()),
-        dn(s.d_n_samples.item<int64_t>()), nder(s.n_derivatives.item<int64_t>()),
-        lr(size_t(J)), scratch(size_t(J * K + J)) {
+        dn(s.derivative_pca.n_samples.item<int64_t>()), nder(s.n_derivatives.item<int64_t>()),
+        lr(size_t(J)) {
     dnorm = std::sqrt(dot(dv, dv, K));
   }
 
   void store(IncSFAState& s) const {
-    s.d_n_samples.fill_(dn);
+    s.derivative_pca.n_samples.fill_(dn);
     s.n_derivatives.fill_(nder);
     mirror(dcov, K);  // see accumulate_outer
   }
 
-  // rule 'cimca': the gamma estimator and one CIMCA step (per-sample rule for m = 1,
-  // batch-mean rule otherwise), as IncSFA._cimca_step.
-  void cimca_step(T* dz, int64_t m, int64_t n, T tol) {
-    T dz_sq = T(0);
-    if (m == 1) {
-      dz_sq = dot(dz, dz, K);  // |dz|^2: also the rate cap's
-      std::vector<T> dr(dz, dz + K);
-      ccipca_sample(dv, K, dcnt, &dnorm, int64_t(1), K, dz, dr.data(), dz_sq, dot(dz, dv, K),
-                    am, tol, PassOutputs<T>{});
-    } else {
-      derivative_batch(dv, dcnt, K, dz, m, am, tol);
+  // One time step, after the whitening's CCIPCA step and frame statistics: follow a
+  // moved frame, scale (K) <- the whitening scale of the new vectors (norms), learn
+  // from the m streams' derivatives of this step (m = 0: none; rule 'cimca' from
+  // dproj (m, K) = V' d, rule 'eigen' from dcoords (m, K) = F d), then the eigen rule's
+  // solve at a re-orthonormalisation.
+  void step(const Reframe<T>& reframe, int64_t n, const T* norms, const T* dproj,
+            const T* dcoords, int64_t m, Frame<T>& fr, T* scale) {
+    follow(reframe.change);
+    whitening_scale(norms, K, eps, scale);
+    if (m > 0) {
+      if (h.eigen()) {
+        if (fr.framed) {
+          T w_old, w_new;
+          amnesic_weights(T(*dcov_count + 1), am, &w_old, &w_new);
+          accumulate_outer(dcov, K, dcoords, m, w_old, w_new);
+          *dcov_count += 1;
+        }
+      } else {
+        dz.resize(size_t(m * K));
+        for (int64_t q = 0; q < m; ++q) {
+          for (int64_t j = 0; j < K; ++j) dz[q * K + j] = scale[j] * dproj[q * K + j];
+        }
+        derivative_step(dz.data(), m, n);
+        slowness_average(dz.data(), m);
+      }
+      nder += 1;
     }
+    if (reframe.done) solve_at(n, fr, norms);
+  }
+
+  // The slow features y = W (scale * proj) of B samples whose projections on the
+  // vectors are proj (B, K): the whitened coordinates without forming S; y's rows are
+  // stride apart.
+  void outputs(const T* scale, const T* proj, int64_t B, T* y, int64_t stride) const {
+    for (int64_t b = 0; b < B; ++b) {
+      T* yb = y + b * stride;
+      for (int64_t i = 0; i < J; ++i) {
+        T acc = T(0);
+        for (int64_t j = 0; j < K; ++j) acc += W[i * K + j] * (scale[j] * proj[b * K + j]);
+        yb[i] = acc;
+      }
+    }
+  }
+
+ private:
+  // rule 'cimca' (IncSFA._cimca_step): the gamma estimator (the one-component CCIPCA of
+  // the whitened derivatives), then past the warm-up the rate schedule, the rate cap and
+  // one CIMCA step on the m derivatives dz (m, K).
+  void derivative_step(const T* dz, int64_t m, int64_t n) {
+    derivative_batch(dv, dcnt, K, dz, m, am, tol, coef);
     dnorm = std::sqrt(dot(dv, dv, K));  // gamma uses it: no closed-form drift here
     dn += 1;
     if (n <= h.mca_start) return;
-    const T gamma = h.gamma > 0 ? T(h.gamma) : T(h.gamma_margin) * dnorm;
-    const T size = m == 1 ? dz_sq : covariance_norm(dz, m, K, gwork);
-    const T cap = T(1) / (T(1) + size + gamma);
+    const CIMCAHyper& c = *h.cimca;
+    const T gamma = c.gamma ? T(*c.gamma) : T(c.gamma_margin) * dnorm;
+    // A step is stable only while lr (size + gamma) < 1 (IncSFA._cimca_step).
+    const T cap = T(1) / (T(1) + derivative_size(dz, m, K, gwork) + gamma);
     for (int64_t i = 0; i < J; ++i) {
       T rate = lr0[i];
-      if (h.lr_half_life > 0) rate = rate / (T(1) + T(nder) / T(h.lr_half_life));
+      if (c.lr_half_life) rate = rate / (T(1) + T(nder) / T(*c.lr_half_life));
       lr[i] = std::min(rate, cap);
     }
-    if (m == 1) {
-      cimca(W, J, K, dz, lr.data(), gamma, scratch.data());
-    } else {
-      cimca_batch(W, J, K, dz, m, lr.data(), gamma, work);
+    cimca_batch(W, J, K, dz, m, lr.data(), gamma, work);
+  }
+
+  // rule 'cimca': each feature's running mean squared response to the derivatives.
+  void slowness_average(const T* dz, int64_t m) {
+    T w_old, w_new;
+    amnesic_weights(T(nder + 1), am, &w_old, &w_new);
+    for (int64_t i = 0; i < J; ++i) {
+      T speed = T(0);
+      for (int64_t q = 0; q < m; ++q) {
+        const T response = dot(W + i * K, dz + q * K, K);
+        speed += response * response;
+      }
+      slow[i] = slow[i] * w_old + w_new * (speed / T(m));
     }
   }
 
-  void learn(T* dz, const T* coords, int64_t m, int64_t n, bool framed, T tol) {
-    if (h.eigen) {
-      if (framed) {
-        T w_old, w_new;
-        amnesic_weights(T(*dcov_count + 1), am, &w_old, &w_new);
-        accumulate_outer(dcov, K, coords, m, w_old, w_new);
-        *dcov_count += 1;
-      }
-    } else {
-      cimca_step(dz, m, n, tol);
-      T w_old, w_new;
-      amnesic_weights(T(nder + 1), am, &w_old, &w_new);
-      for (int64_t i = 0; i < J; ++i) {
-        T speed = T(0);
-        for (int64_t q = 0; q < m; ++q) {
-          const T response = dot(W + i * K, dz + q * K, K);
-          speed += response * response;
-        }
-        slow[i] = slow[i] * w_old + w_new * (speed / T(m));
-      }
-    }
-    nder += 1;
-  }
-
-  // IncSFA._follow_frame and IncSFA._solve_at, after a re-orthonormalisation.
-  void follow(bool has_change, const T* change) {
-    if (!h.eigen || !has_change) return;
+  // IncSFA._follow_frame: the derivative statistics into the moved frame.
+  void follow(const T* change) {
+    if (!h.eigen() || change == nullptr) return;
     mirror(dcov, K);
     carry_in_place(dcov, K, change);
   }
-  template <typename Fr>
-  void solve_at(bool reframed, int64_t n, Fr& fr, const T* norms) {
-    if (!h.eigen || !reframed || n <= h.mca_start) return;
+
+  // IncSFA._solve_at, at a re-orthonormalisation.
+  void solve_at(int64_t n, Frame<T>& fr, const T* norms) {
+    if (!h.eigen() || n <= h.mca_start) return;
     if (*fr.count < K || *dcov_count < K) return;
     fr.finish();
     mirror(dcov, K);
-    solve_slow(fr.covariance, dcov, K, J, h.eps, norms, W, slow);
+    solve_slow(fr.covariance, dcov, K, J, double(eps), norms, W, slow);
   }
 };
 
+// ------------------------------------------------------------------------------------
+// IncSFA layer: the loop of IncSFA._learn for one stream.
+// ------------------------------------------------------------------------------------
 template <typename T>
 void incsfa_loop_impl(const at::Tensor& x, const at::Tensor& is_init, IncSFAState& s,
-                      const at::Tensor& base_lr, const Hyper& h, at::Tensor& out) {
-  const int64_t steps = x.size(0), I = x.size(1), K = s.vectors.size(0),
-                J = s.weights.size(0);
-  const Amnesia<T> am = amnesia_of<T>(h);
-  const T tiny = T(kTiny), eps = T(h.eps), tol = T(h.init_tolerance);
+                      const at::Tensor& base_lr, const IncSFAHyper& h, at::Tensor& out) {
+  const int64_t steps = x.size(0), I = x.size(1), K = s.whitening.vectors.size(0);
+  const Amnesia<T> am = amnesia_of<T>(h.whitening);
   const T* xs = x.data_ptr<T>();
   // Rows may be apart by more than I (incsfa_fields_loop hands in views of (T, F, I)).
   const int64_t x_stride = x.stride(0);
   const bool* starts = is_init.defined() && is_init.numel() > 0 ? is_init.data_ptr<bool>()
                                                                  : nullptr;
-  T* m = s.mean.data_ptr<T>();
-  AlignedRows<T> rows(s.vectors.data_ptr<T>(), K, I, x.options());
+  T* m = s.whitening.running_mean.data_ptr<T>();
+  AlignedRows<T> rows(s.whitening.vectors.data_ptr<T>(), K, I, x.options());
   T* V = rows.data;
   const int64_t ld = rows.ld;
-  int64_t* cnt = s.counts.data_ptr<int64_t>();
-  T* W = s.weights.data_ptr<T>();
-  T* prev = s.previous.data_ptr<T>();
-  int64_t n = s.n_samples.item<int64_t>();
+  int64_t* cnt = s.whitening.counts.data_ptr<int64_t>();
+  T* prev = s.previous_input.data_ptr<T>();
+  int64_t n = s.whitening.n_samples.item<int64_t>();
   bool has_previous = s.has_previous.item<bool>();
   const bool collect = out.defined() && out.numel() > 0;
   const int64_t out_stride = collect ? out.stride(0) : 0;
-  Frame<T> fr(s.frame, s.frame_covariance, s.frame_count, h);
+  Frame<T> fr(s.whitening, h.whitening);
   SlowFeatures<T> sf(s, h, am, base_lr);
 
   at::Tensor work = at::zeros({3, ld}, x.options());  // padding stays zero
   T* u = work.data_ptr<T>();
   T* r = u + ld;
   T* d = r + ld;
-  std::vector<T> norms(K), proj(K), dproj(K), scale(K), dz(K), coords(K), dcoords(K),
-      change(K * K), units(h.orthonormalize_every > 0 ? K * I : 0), coef(K);
+  std::vector<T> norms(K), proj(K), dproj(K), scale(K), coords(K), dcoords(K);
   row_norms(V, K, ld, norms.data(), ld);
   for (int64_t t = 0; t < steps; ++t) {
     const T* sample = xs + t * x_stride;
     n += 1;
     const bool learns = has_previous && !(starts != nullptr && starts[t]);
-    T* dptr = learns ? d : nullptr;
     T rr, a;
-    prepare_sample(sample, m, h.center, n, am, I, V, prev, u, r, dptr, &rr, &a);
+    prepare_sample(sample, m, h.whitening.center, n, am, I, V, prev, u, r,
+                   learns ? d : nullptr, &rr, &a);
     // The whitened derivative feeds CIMCA only; the eigen rule learns from F d.
-    T* dz_source = learns && !h.eigen ? dproj.data() : nullptr;
-    const bool frame_d = learns && h.eigen;
     PassOutputs<T> want;
     want.proj = collect ? proj.data() : nullptr;
-    want.d = dptr;
-    want.dproj = dz_source;
-    // CCIPCA._finish_step: the sample (and, for the eigen rule, the derivative) in the
-    // frame's coordinates, in the passes themselves unless the frame moves at this
-    // sample (a frame already set implies every component has started).
-    const bool fused = fr.framed && !reframe_due(h, n, true, true, *fr.count, K);
-    if (fused) {
-      want.frame = fr.padded;
-      want.coords = coords.data();
-      want.dcoords = frame_d ? dcoords.data() : nullptr;
-    }
-    ccipca_sample(V, ld, cnt, norms.data(), K, ld, u, r, rr, a, am, tol, want);
-    bool reframed = false;
-    if (reframe_due(h, n, *std::min_element(cnt, cnt + K) > 0, fr.framed, *fr.count, K)) {
-      const bool has_change =
-          fr.anchor(V, ld, norms.data(), change.data(), units.data(), coef.data());
-      reframed = true;
-      projections(V, ld, K, I, u, dz_source != nullptr ? dptr : static_cast<const T*>(nullptr),
-                  want.proj, dproj.data());
-      sf.follow(has_change, change.data());
-    }
-    if (fr.framed) {
-      if (!fused) {
-        fr.coordinates(u, frame_d ? d : static_cast<const T*>(nullptr), coords.data(),
-                       dcoords.data());
-      }
-      fr.add(coords.data(), 1, am);
-    }
-    // CCIPCA.whitening_scale: S u = scale * (V u) without forming S.
-    for (int64_t j = 0; j < K; ++j) {
-      scale[j] = T(1) / (std::max(norms[j], tiny) * std::sqrt(std::max(norms[j], eps)));
-    }
-    if (learns) {
-      if (!h.eigen) {
-        for (int64_t j = 0; j < K; ++j) dz[j] = scale[j] * dproj[j];
-      }
-      sf.learn(dz.data(), dcoords.data(), 1, n, fr.framed, tol);
-    }
-    sf.solve_at(reframed, n, fr, norms.data());
+    want.d = learns ? d : nullptr;
+    want.dproj = learns && !h.eigen() ? dproj.data() : nullptr;
+    const Reframe<T> reframe =
+        whiten_sample(fr, V, ld, cnt, norms.data(), K, I, n, u, r, rr, a, am, want,
+                      coords.data(), learns && h.eigen() ? dcoords.data() : nullptr);
+    sf.step(reframe, n, norms.data(), dproj.data(), dcoords.data(), learns ? 1 : 0, fr,
+            scale.data());
     std::copy(sample, sample + I, prev);
     has_previous = true;
-    if (collect) {
-      T* y = out.data_ptr<T>() + t * out_stride;
-      for (int64_t i = 0; i < J; ++i) {
-        T acc = T(0);
-        for (int64_t j = 0; j < K; ++j) acc += W[i * K + j] * (scale[j] * proj[j]);
-        y[i] = acc;
-      }
-    }
+    if (collect) sf.outputs(scale.data(), proj.data(), 1, out.data_ptr<T>() + t * out_stride, 0);
   }
-  rows.store(s.vectors.data_ptr<T>(), K, I);
-  s.n_samples.fill_(n);
+  rows.store(s.whitening.vectors.data_ptr<T>(), K, I);
+  s.whitening.n_samples.fill_(n);
   sf.store(s);
   fr.finish();
   s.has_previous.fill_(has_previous);
 }
 
-void incsfa_loop(const at::Tensor& x, const at::Tensor& is_init, std::vector<at::Tensor> state,
-                 const at::Tensor& base_lr, const std::vector<double>& hyper, at::Tensor out) {
-  IncSFAState s = incsfa_state(state);
+void incsfa_loop(const at::Tensor& x, const at::Tensor& is_init,
+                 const std::vector<at::Tensor>& state, const at::Tensor& base_lr,
+                 const HyperTable& hyper, at::Tensor out) {
   check_cpu_contiguous(x, "x");
-  const Hyper h = parse_hyper(hyper);
+  IncSFAState s = incsfa_state(state, x.scalar_type());
+  const IncSFAHyper h = incsfa_hyper(hyper);
   AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "incsfa_loop", [&] {
     incsfa_loop_impl<scalar_t>(x, is_init, s, base_lr, h, out);
   });
@@ -1260,8 +1499,8 @@ void incsfa_loop(const at::Tensor& x, const at::Tensor& is_init, std::vector<at:
 // field's loop stays single-threaded).
 void incsfa_fields_loop(const at::Tensor& x, const at::Tensor& is_init,
                         const std::vector<std::vector<at::Tensor>>& states,
-                        const std::vector<at::Tensor>& base_lrs,
-                        const std::vector<double>& hyper, at::Tensor out) {
+                        const std::vector<at::Tensor>& base_lrs, const HyperTable& hyper,
+                        at::Tensor out) {
   check_cpu_contiguous(x, "x");
   TORCH_CHECK(x.dim() == 3, "torch_incsfa native: fields input must be (T, F, I)");
   const int64_t fields = x.size(1);
@@ -1270,8 +1509,8 @@ void incsfa_fields_loop(const at::Tensor& x, const at::Tensor& is_init,
   const bool collect = out.defined() && out.numel() > 0;
   if (collect) check_cpu_contiguous(out, "out");
   std::vector<IncSFAState> field_states;
-  for (const auto& state : states) field_states.push_back(incsfa_state(state));
-  const Hyper h = parse_hyper(hyper);
+  for (const auto& state : states) field_states.push_back(incsfa_state(state, x.scalar_type()));
+  const IncSFAHyper h = incsfa_hyper(hyper);
   at::parallel_for(0, fields, 1, [&](int64_t begin, int64_t end) {
     for (int64_t f = begin; f < end; ++f) {
       IncSFAState& s = field_states[size_t(f)];
@@ -1448,22 +1687,21 @@ constexpr double kGramRange = 1e3;
 
 template <typename T>
 void incsfa_streams_impl(const at::Tensor& x, const at::Tensor& is_init, IncSFAState& s,
-                         const at::Tensor& base_lr, const Hyper& h, at::Tensor& out) {
-  const int64_t B = x.size(0), steps = x.size(1), I = x.size(2), K = s.vectors.size(0),
-                J = s.weights.size(0), C = K + B;
-  const Amnesia<T> am = amnesia_of<T>(h);
-  const T tiny = T(kTiny), eps = T(h.eps), tol = T(h.init_tolerance);
+                         const at::Tensor& base_lr, const IncSFAHyper& h, at::Tensor& out) {
+  const int64_t B = x.size(0), steps = x.size(1), I = x.size(2),
+                K = s.whitening.vectors.size(0), J = s.mca_weights.size(0), C = K + B;
+  const Amnesia<T> am = amnesia_of<T>(h.whitening);
+  const T tol = T(h.whitening.init_tolerance);
   const T* xs = x.data_ptr<T>();
   const bool* starts = is_init.defined() && is_init.numel() > 0 ? is_init.data_ptr<bool>()
                                                                  : nullptr;
-  T* m = s.mean.data_ptr<T>();
-  int64_t* cnt = s.counts.data_ptr<int64_t>();
-  T* W = s.weights.data_ptr<T>();
-  T* prev = s.previous.data_ptr<T>();
+  T* m = s.whitening.running_mean.data_ptr<T>();
+  int64_t* cnt = s.whitening.counts.data_ptr<int64_t>();
+  T* prev = s.previous_input.data_ptr<T>();
   bool* has_prev = s.has_previous.data_ptr<bool>();
-  int64_t n = s.n_samples.item<int64_t>();
+  int64_t n = s.whitening.n_samples.item<int64_t>();
   const bool collect = out.defined() && out.numel() > 0;
-  Frame<T> fr(s.frame, s.frame_covariance, s.frame_count, h);
+  Frame<T> fr(s.whitening, h.whitening);
   SlowFeatures<T> sf(s, h, am, base_lr);
 
   // Two (K + 2 B, I) workspaces [V; U; D], swapped every step: V' of one step is
@@ -1474,15 +1712,14 @@ void incsfa_streams_impl(const at::Tensor& x, const at::Tensor& is_init, IncSFAS
   // may depend on alignment, and a stream cut into calls must give the same bits).
   const int64_t ld = (I + 15) / 16 * 16;
   at::Tensor zbuf = at::zeros({2 * (C + B), ld}, x.options());
-  std::vector<T> r(size_t(B * I)), xbar(I), norms(K), scale(K), dz(size_t(B * K)),
-      units(h.orthonormalize_every > 0 ? K * I : 0), coef(K), dproj(size_t(B * K)),
-      coords(size_t(2 * B * K)), change(size_t(K * K));
+  std::vector<T> r(size_t(B * I)), xbar(I), norms(K), scale(K), dproj(size_t(B * K)),
+      coords(size_t(2 * B * K));
   std::vector<T> G(K * K), PQ(size_t(B * C)), M(size_t(K * C)), proj(size_t(B * K)), gwork;
   std::vector<int64_t> learners;
   T* Zc = zbuf.data_ptr<T>();
   T* Zo = Zc + (C + B) * ld;
   T* dcoords = coords.data() + B * K;  // rows B.. of [U; D] F^T
-  const T* V0 = s.vectors.data_ptr<T>();
+  const T* V0 = s.whitening.vectors.data_ptr<T>();
   for (int64_t j = 0; j < K; ++j) std::copy(V0 + j * I, V0 + (j + 1) * I, Zc + j * ld);
   // rows @ basis^T for rows / basis ld apart, into a (nrows, nbasis) array.
   auto products = [&](T* rows, int64_t nrows, T* basis, int64_t nbasis, T* dst) {
@@ -1523,7 +1760,7 @@ void incsfa_streams_impl(const at::Tensor& x, const at::Tensor& is_init, IncSFAS
       }
       has_prev[b] = true;
     }
-    if (h.center) {
+    if (h.whitening.center) {
       T w_old, w_new;
       amnesic_weights(T(n), am, &w_old, &w_new);
       for (int64_t i = 0; i < I; ++i) m[i] = m[i] * w_old + w_new * (xbar[i] / T(B));
@@ -1559,20 +1796,11 @@ void incsfa_streams_impl(const at::Tensor& x, const at::Tensor& is_init, IncSFAS
       for (int64_t b = 0; b < B; ++b) std::copy(U + b * ld, U + b * ld + I, r.data() + b * I);
       ccipca_batch_explicit(Zo, ld, cnt, K, I, r.data(), B, am, tol);
     }
-    bool reframed = false;
-    if (reframe_due(h, n, *std::min_element(cnt, cnt + K) > 0, fr.framed, *fr.count, K)) {
-      const bool has_change =
-          fr.anchor(Zo, ld, norms.data(), change.data(), units.data(), coef.data());
-      sf.follow(has_change, change.data());
-      reframed = true;
-      outputs_from_gram = false;
-    }
+    const Reframe<T> reframe = fr.step(n, Zo, ld, cnt, norms.data());
+    if (reframe.done) outputs_from_gram = false;
     products(Zo, K, Zo, K, G.data());  // G' for the next step; its diagonal: the norms
-    for (int64_t j = 0; j < K; ++j) {
-      norms[j] = std::sqrt(std::max(G[j * K + j], T(0)));
-      scale[j] = T(1) / (std::max(norms[j], tiny) * std::sqrt(std::max(norms[j], eps)));
-    }
-    if (mcount > 0 && !h.eigen) {  // the whitened derivative feeds CIMCA only
+    for (int64_t j = 0; j < K; ++j) norms[j] = std::sqrt(std::max(G[j * K + j], T(0)));
+    if (mcount > 0 && !h.eigen()) {  // the whitened derivative feeds CIMCA only
       at::Tensor dst = wrap(dproj.data(), mcount, K);
       BlasThreads threads(double(mcount) * K * I);
       at::mm_out(dst, wrap(D, mcount, I, ld), wrap(Zo, K, I, ld).t());  // D V'^T
@@ -1589,45 +1817,27 @@ void incsfa_streams_impl(const at::Tensor& x, const at::Tensor& is_init, IncSFAS
     }
     if (fr.framed) {  // CCIPCA._finish_step: the B samples in the frame's coordinates
       // (and, for the eigen rule, the derivatives: [U; D] F^T in one product)
-      fr.coordinates(U, h.eigen ? B + mcount : B, ld, coords.data());
+      fr.coordinates(U, h.eigen() ? B + mcount : B, ld, coords.data());
       fr.add(coords.data(), B, am);
     }
-    if (mcount > 0) {
-      if (!h.eigen) {
-        for (int64_t q = 0; q < mcount; ++q) {
-          for (int64_t j = 0; j < K; ++j) dz[q * K + j] = scale[j] * dproj[q * K + j];
-        }
-      }
-      sf.learn(dz.data(), dcoords, mcount, n, fr.framed, tol);
-    }
-    sf.solve_at(reframed, n, fr, norms.data());
-    if (collect) {
-      T* y = out.data_ptr<T>();
-      for (int64_t b = 0; b < B; ++b) {
-        T* yb = y + (b * steps + t) * J;
-        for (int64_t i = 0; i < J; ++i) {
-          T acc = T(0);
-          for (int64_t j = 0; j < K; ++j) acc += W[i * K + j] * (scale[j] * proj[b * K + j]);
-          yb[i] = acc;
-        }
-      }
-    }
+    sf.step(reframe, n, norms.data(), dproj.data(), dcoords, mcount, fr, scale.data());
+    if (collect) sf.outputs(scale.data(), proj.data(), B, out.data_ptr<T>() + t * J, steps * J);
     std::swap(Zc, Zo);
   }
-  T* V = s.vectors.data_ptr<T>();
+  T* V = s.whitening.vectors.data_ptr<T>();
   for (int64_t j = 0; j < K; ++j) std::copy(Zc + j * ld, Zc + j * ld + I, V + j * I);
-  s.n_samples.fill_(n);
+  s.whitening.n_samples.fill_(n);
   sf.store(s);
   fr.finish();
 }
 
 void incsfa_streams_loop(const at::Tensor& x, const at::Tensor& is_init,
-                         std::vector<at::Tensor> state, const at::Tensor& base_lr,
-                         const std::vector<double>& hyper, at::Tensor out) {
+                         const std::vector<at::Tensor>& state, const at::Tensor& base_lr,
+                         const HyperTable& hyper, at::Tensor out) {
   TORCH_CHECK(x.dim() == 3, "torch_incsfa native: expected (B, T, I) input");
-  IncSFAState s = incsfa_state(state);
   check_cpu_contiguous(x, "x");
-  const Hyper h = parse_hyper(hyper);
+  IncSFAState s = incsfa_state(state, x.scalar_type());
+  const IncSFAHyper h = incsfa_hyper(hyper);
   AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "incsfa_streams_loop", [&] {
     incsfa_streams_impl<scalar_t>(x, is_init, s, base_lr, h, out);
   });
@@ -1642,4 +1852,7 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
         "IncSFA._learn of F independent layers over their chunks (in place)");
   m.def("incsfa_streams_loop", &incsfa_streams_loop,
         "IncSFA._learn over a chunk of B parallel streams (in place)");
+  // The order of the state lists: state.py's names (state_dict keys).
+  m.attr("CCIPCA_STATE") = pybind11::cast(ccipca_state_names());
+  m.attr("INCSFA_STATE") = pybind11::cast(incsfa_state_names());
 }
