@@ -273,14 +273,26 @@ def test_frame_stays_orthonormal_when_the_input_spans_fewer_dims_than_components
 
 # --- the records the loops take by name ---------------------------------------------------
 def test_native_state_tables_are_the_records_names() -> None:
-    # The order the loops take the state in is the extension's names table; it must be
-    # the state records' names (the state_dict keys), in their order.
+    # The order the loops take the state in is the extension's names table: names of
+    # the state records (state_dict keys), every one the layer has.
     native = _native.native_module()
     sfa = IncSFA(IN, 2, whitening_dim=4)
-    assert tuple(native.INCSFA_STATE) == tuple(sfa._state_record().named())
-    assert set(native.INCSFA_STATE) <= set(sfa.state_dict())
+    keys = tuple(sfa._state_record().named())
+    assert set(keys) <= set(sfa.state_dict())
+    # All of them but derivative_pca's unused ones (uncentred, no frame).
+    unused = {f"derivative_pca.{k}" for k in ("running_mean", "frame", "frame_covariance")}
+    assert set(keys) - set(native.INCSFA_STATE) == unused | {"derivative_pca.frame_count"}
     ccipca = CCIPCA(IN, 3)
     assert tuple(native.CCIPCA_STATE) == tuple(ccipca._state_record().named())
+
+
+def test_records_are_the_layers_buffers() -> None:
+    sfa = IncSFA(IN, 2, whitening_dim=4)
+    for key, tensor in sfa._state_record().named().items():
+        assert tensor is sfa.get_buffer(key), key
+    ccipca = CCIPCA(IN, 3)
+    for key, tensor in ccipca._state_record().named().items():
+        assert tensor is ccipca.get_buffer(key), key
 
 
 @pytest.mark.parametrize("rule", ["eigen", "cimca"])
@@ -289,7 +301,7 @@ def test_native_hyperparameters_are_read_by_name(rule) -> None:
     sfa = IncSFA(IN, 2, whitening_dim=4, rule=rule, backend="native")
     x = _stream(torch.float32)[:5]
     named = sfa._state_record().named()
-    state = [named[name] for name in native.INCSFA_STATE]
+    state = [named[name] for name in native.INCSFA_STATE]  # the list, by name
     table = sfa._hyper_record().native()
     lrs, out, starts = sfa._learning_rates(), x.new_empty(0), torch.empty(0, dtype=torch.bool)
     before = {k: v.clone() for k, v in sfa.state_dict().items()}
@@ -308,10 +320,11 @@ def test_native_hyperparameters_are_read_by_name(rule) -> None:
         with pytest.raises(RuntimeError, match="'gamma_margin' is missing"):
             del table["gamma_margin"]
             native.incsfa_loop(x, starts, state, lrs, table, out)
-    with pytest.raises(RuntimeError, match="expected 21 tensors"):
+    with pytest.raises(RuntimeError, match="expected 17 tensors"):
         native.incsfa_loop(x, starts, state[:-1], lrs, sfa._hyper_record().native(), out)
     wrong = list(state)
-    wrong[2] = wrong[2].to(torch.int32)  # whitening.counts
+    counts = list(native.INCSFA_STATE).index("whitening.counts")
+    wrong[counts] = wrong[counts].to(torch.int32)
     with pytest.raises(RuntimeError, match=r"'whitening\.counts' must be Long"):
         native.incsfa_loop(x, starts, wrong, lrs, sfa._hyper_record().native(), out)
     for key, value in sfa.state_dict().items():  # refused before any change
@@ -319,7 +332,8 @@ def test_native_hyperparameters_are_read_by_name(rule) -> None:
     ccipca = CCIPCA(IN, 3, backend="native")
     table = ccipca._hyper_record().native()
     with pytest.raises(RuntimeError, match="unknown CCIPCA hyperparameter 'eigen'"):
-        native.ccipca_loop(x, list(ccipca._state_record()), {**table, "eigen": 1.0}, out, out)
+        state = [ccipca._state_record().named()[name] for name in native.CCIPCA_STATE]
+        native.ccipca_loop(x, state, {**table, "eigen": 1.0}, out, out)
 
 
 def test_an_off_setting_is_an_absent_entry() -> None:
@@ -331,4 +345,5 @@ def test_an_off_setting_is_an_absent_entry() -> None:
     ccipca = CCIPCA(IN, 3, dtype=torch.float64, backend="native")
     table = {**ccipca._hyper_record().native(), "orthonormalize_every": 0.0}
     with pytest.raises(RuntimeError, match="'orthonormalize_every' must be a whole number >= 1"):
-        native.ccipca_loop(x, list(ccipca._state_record()), table, x.new_empty(0), x.new_empty(0))
+        state = [ccipca._state_record().named()[name] for name in native.CCIPCA_STATE]
+        native.ccipca_loop(x, state, table, x.new_empty(0), x.new_empty(0))

@@ -37,6 +37,8 @@ import shutil
 import sys
 import threading
 import warnings
+from collections.abc import Callable
+from operator import itemgetter
 from pathlib import Path
 from types import ModuleType
 
@@ -243,34 +245,50 @@ def select(layer: str, backend: str, device: torch.device) -> ModuleType | None:
 # The layers hand in their records (torch_incsfa.state, torch_incsfa.hyper); these turn
 # them into what the extension takes. Hyperparameters go as the {name: number} table
 # the C++ reads by name (None entries left out, see hyper.py). The state goes as a list in
-# the order of the extension's names table (CCIPCA_STATE, INCSFA_STATE: state.py's
-# names), checked once per process against the records' names: C++ looks every tensor
-# up by its name in that table. Not as a {name: tensor} dict: building and converting
-# one cost ~7 us more per layer than the list (measured, 21 tensors: 11 us against 4),
-# which ReceptiveFields pays per field and call (~15% of a one-image call of 25 fields).
+# the order of the extension's names table (CCIPCA_STATE, INCSFA_STATE: the state.py
+# names the loops read), picked from the record by those names; the picker is worked out
+# once per process. Not as a {name: tensor} dict: building and converting one cost ~7 us
+# more per layer than the list (measured, 21 tensors: 11 us against 4), which
+# ReceptiveFields pays per field and call (~15% of a one-image call of 25 fields).
 
-_checked: set[str] = set()
-
-
-def _check_names(native: ModuleType, table: str, record: tuple) -> None:
-    """Once per extension: its names table ``table`` is the record's names, in order."""
-    key = f"{id(native)}:{table}"
-    if key in _checked:
-        return
-    names = tuple(getattr(native, table))
-    expected = tuple(record.named())
-    if names != expected:
-        raise RuntimeError(
-            f"torch_incsfa: the native extension's {table} {names} is not state.py's "
-            f"{expected}: the extension and the Python package disagree"
-        )
-    _checked.add(key)
+_pickers: dict[tuple[ModuleType, str], Callable[[tuple], tuple]] = {}
 
 
-def _incsfa_tensors(state: IncSFAState) -> list[Tensor]:
-    # The record's tensors in the order of named(), which _check_names made sure is the
-    # extension's table.
-    return [*state.whitening, *state.derivative_pca, *state[2:]]
+def _picker(native: ModuleType, table: str, record: tuple) -> Callable[[tuple], tuple]:
+    """Picks, from the record's tensors in the order of its ``named()`` keys, those the
+    extension's names table ``table`` lists, in its order (worked out by name, once)."""
+    pick = _pickers.get((native, table))
+    if pick is None:
+        keys = tuple(record.named())
+        names = tuple(getattr(native, table))
+        unknown = [name for name in names if name not in keys]
+        if unknown or len(names) < 2:
+            raise RuntimeError(
+                f"torch_incsfa: the native extension's {table} names {unknown or names}, "
+                f"not among state.py's {keys}: the extension and the package disagree"
+            )
+        pick = _pickers[(native, table)] = itemgetter(*(keys.index(name) for name in names))
+    return pick
+
+
+_tables: dict[CCIPCAHyper | IncSFAHyper, dict[str, float]] = {}
+
+
+def _table(hyper: CCIPCAHyper | IncSFAHyper) -> dict[str, float]:
+    """``hyper.native()``, kept per distinct record: the layers build a record per call,
+    the table would cost a few microseconds each time (ReceptiveFields' one-image calls
+    are ~0.7 ms). The extension only reads it."""
+    table = _tables.get(hyper)
+    if table is None:
+        if len(_tables) >= 256:  # a sweep over many settings: start over
+            _tables.clear()
+        table = _tables[hyper] = hyper.native()
+    return table
+
+
+def _flat(state: IncSFAState) -> tuple:
+    # The record's tensors in the order of IncSFAState.named().
+    return (*state.whitening, *state.derivative_pca, *state[2:])
 
 
 def run_ccipca(
@@ -284,8 +302,8 @@ def run_ccipca(
     """``ccipca_loop``: learn ``(T, I)`` samples in place on ``state``; ``proj`` and
     ``norms`` (``(T, K)``, or empty) get each sample's projections on the unnormalised
     vectors and their norms."""
-    _check_names(native, "CCIPCA_STATE", state)
-    native.ccipca_loop(samples.contiguous(), list(state), hyper.native(), proj, norms)
+    tensors = _picker(native, "CCIPCA_STATE", state)(state)
+    native.ccipca_loop(samples.contiguous(), tensors, _table(hyper), proj, norms)
 
 
 def run_incsfa(
@@ -299,10 +317,10 @@ def run_incsfa(
 ) -> None:
     """``incsfa_loop`` (``(T, I)`` samples) or ``incsfa_streams_loop`` (``(B, T, I)``):
     learn in place on ``state``; ``out`` (``(..., T, J)``, or empty) gets the outputs."""
-    _check_names(native, "INCSFA_STATE", state)
+    tensors = _picker(native, "INCSFA_STATE", state)(_flat(state))
     loop = native.incsfa_loop if samples.dim() == 2 else native.incsfa_streams_loop
     starts = _NO_STARTS if starts is None else starts.contiguous()
-    loop(samples.contiguous(), starts, _incsfa_tensors(state), lrs, hyper.native(), out)
+    loop(samples.contiguous(), starts, tensors, lrs, _table(hyper), out)
 
 
 def run_incsfa_fields(
@@ -317,10 +335,10 @@ def run_incsfa_fields(
     """``incsfa_fields_loop``: ``F`` layers of one ``hyper``, layer ``f`` learning from
     ``fields[:, f]`` (``(T, F, I)``) in place on ``states[f]``; ``out`` (``(T, F, J)``,
     or empty) gets the outputs."""
-    _check_names(native, "INCSFA_STATE", states[0])
+    pick = _picker(native, "INCSFA_STATE", states[0])
     starts = _NO_STARTS if starts is None else starts.reshape(-1).contiguous()
-    tensors = [_incsfa_tensors(state) for state in states]
-    native.incsfa_fields_loop(fields.contiguous(), starts, tensors, lrs, hyper.native(), out)
+    tensors = [pick(_flat(state)) for state in states]
+    native.incsfa_fields_loop(fields.contiguous(), starts, tensors, lrs, _table(hyper), out)
 
 
 _NO_STARTS = torch.empty(0, dtype=torch.bool)

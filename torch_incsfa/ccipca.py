@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from operator import itemgetter
 from typing import Any, NamedTuple
 
 import torch
@@ -20,6 +21,9 @@ from .amnesic import Amnesia, amnesic_weights, as_amnesia
 from .hyper import CCIPCAHyper
 from .state import CCIPCAState
 from .subspace import accumulate, carry, early_reframe, frame_change, ritz
+
+# The layer's buffers of CCIPCAState's fields (their names), in the record's order.
+_STATE_BUFFERS = itemgetter(*CCIPCAState._fields)
 
 _TINY = 1e-30
 
@@ -482,16 +486,9 @@ class CCIPCA(StatefulLayer):
 
     def _state_record(self) -> CCIPCAState:
         """The buffers as a record (the tensors themselves: updates go to the layer)."""
-        own = self._buffers  # not attribute lookups: IncSFA asks for this on every call
-        return CCIPCAState(
-            running_mean=own["running_mean"],
-            vectors=own["vectors"],
-            counts=own["counts"],
-            n_samples=own["n_samples"],
-            frame=own["frame"],
-            frame_covariance=own["frame_covariance"],
-            frame_count=own["frame_count"],
-        )
+        # The buffers named as the record's fields, straight from the buffer dict (no
+        # attribute lookups: ReceptiveFields asks every field's layer on every call).
+        return CCIPCAState._make(_STATE_BUFFERS(self._buffers))
 
     def _learn_native(self, native, samples: Tensor, collect: bool) -> Tensor | None:
         """The compiled loop (``csrc/stream.cpp``), then the outputs of every row."""

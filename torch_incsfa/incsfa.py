@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from operator import itemgetter
 from typing import Any
 
 import torch
@@ -24,6 +25,9 @@ from .cimca import cimca_batch_update, cimca_update
 from .hyper import CIMCA, IncSFAHyper
 from .state import IncSFAState
 from .subspace import accumulate, carry, slow_directions
+
+# IncSFAState's fields after its two CCIPCA stages: the layer's own buffers.
+_OWN_BUFFERS = itemgetter(*IncSFAState._fields[2:])
 
 RULES = ("eigen", "cimca")
 
@@ -540,23 +544,20 @@ class IncSFA(StatefulLayer):
                 lr_feature_decay=self.lr_feature_decay,
                 lr_half_life=self.lr_half_life,
             )
-        return IncSFAHyper(self.whitening._hyper_record(), cimca, self.mca_start)
+        # _modules: no nn.Module attribute lookup (ReceptiveFields asks every field).
+        whitening = self._modules["whitening"]._hyper_record()
+        return IncSFAHyper(whitening, cimca, self.mca_start)
 
     def _state_record(self) -> IncSFAState:
         """The buffers as a record (the tensors themselves: updates go to the layer)."""
-        # Straight from the buffer dicts: nn.Module attribute lookup is slow, and
-        # ReceptiveFields asks every field's layer for this on every call.
-        own = self._buffers
+        # The buffers named as the record's fields, straight from the dicts: nn.Module
+        # attribute lookup is slow, and ReceptiveFields asks every field's layer for this
+        # on every call.
+        stages = self._modules
         return IncSFAState(
-            whitening=self._modules["whitening"]._state_record(),
-            derivative_pca=self._modules["derivative_pca"]._state_record(),
-            mca_weights=own["mca_weights"],
-            previous_input=own["previous_input"],
-            has_previous=own["has_previous"],
-            running_slowness=own["running_slowness"],
-            n_derivatives=own["n_derivatives"],
-            derivative_covariance=own["derivative_covariance"],
-            derivative_count=own["derivative_count"],
+            stages["whitening"]._state_record(),
+            stages["derivative_pca"]._state_record(),
+            *_OWN_BUFFERS(self._buffers),
         )
 
     def _learn_native(

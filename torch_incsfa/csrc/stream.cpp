@@ -21,7 +21,6 @@
 #include <optional>
 #include <set>
 #include <string>
-#include <unordered_map>
 #include <vector>
 
 // MKL's per-thread thread count, C interface (what mkl_service.h maps
@@ -628,12 +627,13 @@ Amnesia<T> amnesia_of(const CCIPCAHyper& h) {
 // ------------------------------------------------------------------------------------
 // The layers' state: the tensors of state.py's records, named as there (the state_dict
 // keys, IncSFAState.named()). The loops take them as a list in the order of a names
-// table this extension exports (CCIPCA_STATE, INCSFA_STATE), which _native.py checks
-// once against the records' names and builds the list from. Not a {name: tensor} dict:
+// table this extension exports (CCIPCA_STATE, INCSFA_STATE: the names they read), from
+// which _native.py works out once which of a record's tensors go where, by name (and
+// fails on a name the records do not have). Not a {name: tensor} dict:
 // building and converting one costs ~7 us more per layer than the list (measured: 11 vs
 // 4 us for 21 tensors), which ReceptiveFields pays per field and call, ~15% of a
-// one-image call of 25 fields. Every tensor is then looked up here by its name, and
-// checked (CPU, contiguous, dtype).
+// one-image call of 25 fields. Every tensor is read at the position of its name in the
+// table (looked up once per process) and checked (CPU, contiguous, dtype).
 // ------------------------------------------------------------------------------------
 const std::vector<std::string> kCCIPCAFields = {
     "running_mean", "vectors", "counts", "n_samples", "frame", "frame_covariance",
@@ -645,24 +645,35 @@ std::vector<std::string> ccipca_state_names(const std::string& prefix = "") {
   return names;
 }
 
+// IncSFA's: all of the whitening's, the three the loops read of derivative_pca (it is
+// uncentred and keeps no frame; its other four would be 4 more tensors to convert in
+// every call, ReceptiveFields once per field), and the layer's own.
 std::vector<std::string> incsfa_state_names() {
   std::vector<std::string> names = ccipca_state_names("whitening.");
-  for (const auto& name : ccipca_state_names("derivative_pca.")) names.push_back(name);
-  for (const char* name : {"mca_weights", "previous_input", "has_previous", "running_slowness",
-                           "n_derivatives", "derivative_covariance", "derivative_count"}) {
+  for (const char* name :
+       {"derivative_pca.vectors", "derivative_pca.counts", "derivative_pca.n_samples",
+        "mca_weights", "previous_input", "has_previous", "running_slowness", "n_derivatives",
+        "derivative_covariance", "derivative_count"}) {
     names.push_back(name);
   }
   return names;
 }
 
-// The tensors of one state list, by name.
+// The position of a name in a names table. Looked up once per process (the *_slots
+// below are static): a call reads its tensors at the positions of their names, with no
+// string work per call and layer.
+size_t slot_of(const std::vector<std::string>& names, const std::string& name) {
+  const auto it = std::find(names.begin(), names.end(), name);
+  TORCH_CHECK(it != names.end(), "torch_incsfa native: no state '", name, "' in the table");
+  return size_t(it - names.begin());
+}
+
+// The tensors of one state list, checked as they are read.
 class StateReader {
  public:
-  // names: the table the list follows; index: name -> position in it (built once).
   StateReader(const std::vector<at::Tensor>& tensors, const std::vector<std::string>& names,
-              const std::unordered_map<std::string, size_t>& index, at::ScalarType stats,
-              const char* layer)
-      : tensors_(tensors), index_(index), stats_(stats), layer_(layer) {
+              at::ScalarType stats, const char* layer)
+      : tensors_(tensors), names_(names), stats_(stats), layer_(layer) {
     if (tensors.size() != names.size()) {
       std::string expected;
       for (const auto& name : names) expected += (expected.empty() ? "" : ", ") + name;
@@ -670,77 +681,119 @@ class StateReader {
                   " tensors (", expected, "), got ", tensors.size());
     }
   }
-  at::Tensor stats(const std::string& name) const { return take(name, stats_); }
-  at::Tensor count(const std::string& name) const { return take(name, at::kLong); }
-  at::Tensor flag(const std::string& name) const { return take(name, at::kBool); }
+  at::Tensor stats(size_t slot) const { return take(slot, stats_); }
+  at::Tensor count(size_t slot) const { return take(slot, at::kLong); }
+  at::Tensor flag(size_t slot) const { return take(slot, at::kBool); }
 
  private:
-  at::Tensor take(const std::string& name, at::ScalarType dtype) const {
-    const auto it = index_.find(name);
-    TORCH_CHECK(it != index_.end(), "torch_incsfa native: no ", layer_, " state '", name, "'");
-    const at::Tensor& t = tensors_[it->second];
+  at::Tensor take(size_t slot, at::ScalarType dtype) const {
+    const at::Tensor& t = tensors_[slot];
     TORCH_CHECK(t.device().is_cpu() && t.is_contiguous(), "torch_incsfa native: ", layer_,
-                " state '", name, "' must be a contiguous CPU tensor");
-    TORCH_CHECK(t.scalar_type() == dtype, "torch_incsfa native: ", layer_, " state '", name,
-                "' must be ", dtype, ", got ", t.scalar_type());
+                " state '", names_[slot], "' must be a contiguous CPU tensor");
+    TORCH_CHECK(t.scalar_type() == dtype, "torch_incsfa native: ", layer_, " state '",
+                names_[slot], "' must be ", dtype, ", got ", t.scalar_type());
     return t;
   }
   const std::vector<at::Tensor>& tensors_;
-  const std::unordered_map<std::string, size_t>& index_;
+  const std::vector<std::string>& names_;
   at::ScalarType stats_;
   const char* layer_;
 };
-
-std::unordered_map<std::string, size_t> index_of(const std::vector<std::string>& names) {
-  std::unordered_map<std::string, size_t> index;
-  for (size_t i = 0; i < names.size(); ++i) index.emplace(names[i], i);
-  return index;
-}
 
 // state.CCIPCAState.
 struct CCIPCAState {
   at::Tensor running_mean, vectors, counts, n_samples, frame, frame_covariance, frame_count;
 };
 
-CCIPCAState read_ccipca_state(const StateReader& in, const std::string& prefix) {
+// Where each tensor of a CCIPCAState is in a list (its names under prefix).
+struct CCIPCASlots {
+  size_t running_mean, vectors, counts, n_samples, frame, frame_covariance, frame_count;
+};
+
+CCIPCASlots ccipca_slots(const std::vector<std::string>& names, const std::string& prefix) {
+  CCIPCASlots at;
+  at.running_mean = slot_of(names, prefix + "running_mean");
+  at.vectors = slot_of(names, prefix + "vectors");
+  at.counts = slot_of(names, prefix + "counts");
+  at.n_samples = slot_of(names, prefix + "n_samples");
+  at.frame = slot_of(names, prefix + "frame");
+  at.frame_covariance = slot_of(names, prefix + "frame_covariance");
+  at.frame_count = slot_of(names, prefix + "frame_count");
+  return at;
+}
+
+CCIPCAState read_ccipca_state(const StateReader& in, const CCIPCASlots& at) {
   CCIPCAState s;
-  s.running_mean = in.stats(prefix + "running_mean");
-  s.vectors = in.stats(prefix + "vectors");
-  s.counts = in.count(prefix + "counts");
-  s.n_samples = in.count(prefix + "n_samples");
-  s.frame = in.stats(prefix + "frame");
-  s.frame_covariance = in.stats(prefix + "frame_covariance");
-  s.frame_count = in.count(prefix + "frame_count");
+  s.running_mean = in.stats(at.running_mean);
+  s.vectors = in.stats(at.vectors);
+  s.counts = in.count(at.counts);
+  s.n_samples = in.count(at.n_samples);
+  s.frame = in.stats(at.frame);
+  s.frame_covariance = in.stats(at.frame_covariance);
+  s.frame_count = in.count(at.frame_count);
   return s;
 }
 
 CCIPCAState ccipca_state(const std::vector<at::Tensor>& tensors, at::ScalarType stats) {
   static const std::vector<std::string> names = ccipca_state_names();
-  static const std::unordered_map<std::string, size_t> index = index_of(names);
-  return read_ccipca_state(StateReader(tensors, names, index, stats, "CCIPCA"), "");
+  static const CCIPCASlots at = ccipca_slots(names, "");
+  return read_ccipca_state(StateReader(tensors, names, stats, "CCIPCA"), at);
 }
+
+// The part of state.CCIPCAState the loops use of IncSFA's derivative_pca.
+struct DerivativeState {
+  at::Tensor vectors, counts, n_samples;
+};
 
 // state.IncSFAState.
 struct IncSFAState {
-  CCIPCAState whitening, derivative_pca;
+  CCIPCAState whitening;
+  DerivativeState derivative_pca;
   at::Tensor mca_weights, previous_input, has_previous, running_slowness, n_derivatives;
   at::Tensor derivative_covariance, derivative_count;  // rule 'eigen'
 };
 
+struct IncSFASlots {
+  CCIPCASlots whitening;
+  struct {
+    size_t vectors, counts, n_samples;
+  } derivative_pca;
+  size_t mca_weights, previous_input, has_previous, running_slowness, n_derivatives;
+  size_t derivative_covariance, derivative_count;
+};
+
+IncSFASlots incsfa_slots(const std::vector<std::string>& names) {
+  IncSFASlots at;
+  at.whitening = ccipca_slots(names, "whitening.");
+  at.derivative_pca.vectors = slot_of(names, "derivative_pca.vectors");
+  at.derivative_pca.counts = slot_of(names, "derivative_pca.counts");
+  at.derivative_pca.n_samples = slot_of(names, "derivative_pca.n_samples");
+  at.mca_weights = slot_of(names, "mca_weights");
+  at.previous_input = slot_of(names, "previous_input");
+  at.has_previous = slot_of(names, "has_previous");
+  at.running_slowness = slot_of(names, "running_slowness");
+  at.n_derivatives = slot_of(names, "n_derivatives");
+  at.derivative_covariance = slot_of(names, "derivative_covariance");
+  at.derivative_count = slot_of(names, "derivative_count");
+  return at;
+}
+
 IncSFAState incsfa_state(const std::vector<at::Tensor>& tensors, at::ScalarType stats) {
   static const std::vector<std::string> names = incsfa_state_names();
-  static const std::unordered_map<std::string, size_t> index = index_of(names);
-  const StateReader in(tensors, names, index, stats, "IncSFA");
+  static const IncSFASlots at = incsfa_slots(names);
+  const StateReader in(tensors, names, stats, "IncSFA");
   IncSFAState s;
-  s.whitening = read_ccipca_state(in, "whitening.");
-  s.derivative_pca = read_ccipca_state(in, "derivative_pca.");
-  s.mca_weights = in.stats("mca_weights");
-  s.previous_input = in.stats("previous_input");
-  s.has_previous = in.flag("has_previous");
-  s.running_slowness = in.stats("running_slowness");
-  s.n_derivatives = in.count("n_derivatives");
-  s.derivative_covariance = in.stats("derivative_covariance");
-  s.derivative_count = in.count("derivative_count");
+  s.whitening = read_ccipca_state(in, at.whitening);
+  s.derivative_pca.vectors = in.stats(at.derivative_pca.vectors);
+  s.derivative_pca.counts = in.count(at.derivative_pca.counts);
+  s.derivative_pca.n_samples = in.count(at.derivative_pca.n_samples);
+  s.mca_weights = in.stats(at.mca_weights);
+  s.previous_input = in.stats(at.previous_input);
+  s.has_previous = in.flag(at.has_previous);
+  s.running_slowness = in.stats(at.running_slowness);
+  s.n_derivatives = in.count(at.n_derivatives);
+  s.derivative_covariance = in.stats(at.derivative_covariance);
+  s.derivative_count = in.count(at.derivative_count);
   return s;
 }
 
