@@ -36,6 +36,8 @@ import shutil
 import sys
 import threading
 import warnings
+from collections.abc import Callable
+from operator import itemgetter
 from pathlib import Path
 from types import ModuleType
 
@@ -248,64 +250,112 @@ def select(layer: str, backend: str | None, device: torch.device) -> ModuleType 
     return module
 
 
-# --- calling the loops with the named records ---------------------------------------------
-def _ccipca_hyper(hyper: CCIPCAHyper) -> list[float]:
-    """The ``Hyper`` list of ``csrc/stream.cpp`` (``parse_hyper``) for a CCIPCA stage."""
-    every = hyper.orthonormalize_every
-    return [*hyper.amnesia, hyper.init_tolerance, float(hyper.center), float(every or 0),
-            hyper.eps, float(hyper.rayleigh_ritz), float(hyper.track_subspace)]  # fmt: skip
+# --- the calls into the extension ------------------------------------------------------
+# The layers hand in their records (torch_incsfa.state, torch_incsfa.hyper); these turn
+# them into what the extension takes. Hyperparameters go as the {name: number} table
+# the C++ reads by name (None entries left out, see hyper.py). The state goes as a list in
+# the order of the extension's names table (CCIPCA_STATE, INCSFA_STATE: the state.py
+# names the loops read), picked from the record by those names; the picker is worked out
+# once per process. Not as a {name: tensor} dict: building and converting one cost ~7 us
+# more per layer than the list (measured, 21 tensors: 11 us against 4), which
+# ReceptiveFields pays per field and call (~15% of a one-image call of 25 fields).
+
+_pickers: dict[tuple[ModuleType, str], Callable[[tuple], tuple]] = {}
+
+
+def _picker(native: ModuleType, table: str, record: tuple) -> Callable[[tuple], tuple]:
+    """Picks, from the record's tensors in the order of its ``named()`` keys, those the
+    extension's names table ``table`` lists, in its order (worked out by name, once)."""
+    pick = _pickers.get((native, table))
+    if pick is None:
+        keys = tuple(record.named())
+        names = tuple(getattr(native, table))
+        unknown = [name for name in names if name not in keys]
+        if unknown or len(names) < 2:
+            raise RuntimeError(
+                f"torch_incsfa: the native extension's {table} names {unknown or names}, "
+                f"not among state.py's {keys}: the extension and the package disagree"
+            )
+        pick = _pickers[(native, table)] = itemgetter(*(keys.index(name) for name in names))
+    return pick
+
+
+_tables: dict[CCIPCAHyper | IncSFAHyper, dict[str, float]] = {}
+
+
+def _table(hyper: CCIPCAHyper | IncSFAHyper) -> dict[str, float]:
+    """``hyper.native()``, kept per distinct record: the layers build a record per call,
+    the table would cost a few microseconds each time (ReceptiveFields' one-image calls
+    are ~0.7 ms). The extension only reads it."""
+    table = _tables.get(hyper)
+    if table is None:
+        if len(_tables) >= 256:  # a sweep over many settings: start over
+            _tables.clear()
+        table = _tables[hyper] = hyper.native()
+    return table
+
+
+def _flat(state: IncSFAState) -> tuple:
+    # The record's tensors in the order of IncSFAState.named().
+    return (*state.whitening, *state.derivative_pca, *state[2:])
 
 
 def run_ccipca(
-    native: ModuleType, samples: Tensor, state: CCIPCAState, hyper: CCIPCAHyper,
-    whiten: bool, collect: bool,
-) -> Tensor | None:  # fmt: skip
-    """The compiled CCIPCA loop over validated ``(T, I)`` samples, then the outputs of
-    every row (sorted by eigenvalue, scaled like the map they use)."""
-    rows = len(samples) if collect else 0
-    k = state.vectors.shape[0]
-    proj = samples.new_empty(rows, k)  # (T, K) V u, unsorted
-    norms = samples.new_empty(rows, k)  # (T, K) |v_j| after each step
-    hyper_list = [*_ccipca_hyper(hyper), 0.0, 0.0, 0.0, 0.0, 0.0]
-    native.ccipca_loop(samples.contiguous(), list(state), hyper_list, proj, norms)
-    if not collect:
-        return None
+    native: ModuleType,
+    samples: Tensor,
+    state: CCIPCAState,
+    hyper: CCIPCAHyper,
+    proj: Tensor,
+    norms: Tensor,
+) -> None:
+    """``ccipca_loop``: learn ``(T, I)`` samples in place on ``state``; ``proj`` and
+    ``norms`` (``(T, K)``, or empty) get each sample's projections on the unnormalised
+    vectors and their norms."""
+    tensors = _picker(native, "CCIPCA_STATE", state)(state)
+    native.ccipca_loop(samples.contiguous(), tensors, _table(hyper), proj, norms)
+
+
+def ccipca_outputs(proj: Tensor, norms: Tensor, hyper: CCIPCAHyper, whiten: bool) -> Tensor:
+    """The outputs of a CCIPCA call from :func:`run_ccipca`'s ``proj`` and ``norms``: each
+    row sorted by eigenvalue and scaled like the map it uses (``CCIPCA.weight``)."""
     order = torch.sort(norms, dim=1, descending=True, stable=True).indices  # (T, K)
     scale = whitening_scale(norms, hyper.eps) if whiten else 1.0 / norms.clamp_min(TINY)
     return torch.gather(proj * scale, 1, order)
 
 
-def incsfa_hyper(hyper: IncSFAHyper) -> list[float]:
-    """The ``Hyper`` list of ``csrc/stream.cpp`` for an IncSFA layer."""
-    cimca = hyper.cimca
-    return [
-        *_ccipca_hyper(hyper.whitening),
-        float(hyper.eigen),
-        float(cimca.gamma or 0.0) if cimca else 0.0,
-        float(cimca.gamma_margin) if cimca else 0.0,
-        float(cimca.lr_half_life or 0.0) if cimca else 0.0,
-        float(hyper.mca_start),
-    ]
-
-
-def incsfa_state(state: IncSFAState) -> list[Tensor]:
-    """The tensors the compiled IncSFA loops update in place, in their order."""
-    d = state.derivative_pca
-    return [*state.whitening, d.vectors, d.counts, d.n_samples, *state[2:]]
-
-
 def run_incsfa(
-    native: ModuleType, samples: Tensor, starts: Tensor | None, state: IncSFAState,
-    lrs: Tensor, hyper: IncSFAHyper, collect: bool,
-) -> Tensor | None:  # fmt: skip
-    """The compiled IncSFA loop over validated ``(B, T, I)`` samples (the single-stream
-    loop for ``B = 1``)."""
-    no_starts = torch.empty(0, dtype=torch.bool)
-    single = samples.shape[0] == 1
-    x = samples[0] if single else samples
-    flags = no_starts if starts is None else (starts[0] if single else starts).contiguous()
-    out = samples.new_empty((*samples.shape[:-1], state.mca_weights.shape[0]) if collect else (0,))
-    loop = native.incsfa_loop if single else native.incsfa_streams_loop
-    loop(x.contiguous(), flags, incsfa_state(state), lrs, incsfa_hyper(hyper),
-         out[0] if single and collect else out)  # fmt: skip
-    return out if collect else None
+    native: ModuleType,
+    samples: Tensor,
+    starts: Tensor | None,
+    state: IncSFAState,
+    lrs: Tensor,
+    hyper: IncSFAHyper,
+    out: Tensor,
+) -> None:
+    """``incsfa_loop`` (``(T, I)`` samples) or ``incsfa_streams_loop`` (``(B, T, I)``):
+    learn in place on ``state``; ``out`` (``(..., T, J)``, or empty) gets the outputs."""
+    tensors = _picker(native, "INCSFA_STATE", state)(_flat(state))
+    loop = native.incsfa_loop if samples.dim() == 2 else native.incsfa_streams_loop
+    starts = _NO_STARTS if starts is None else starts.contiguous()
+    loop(samples.contiguous(), starts, tensors, lrs, _table(hyper), out)
+
+
+def run_incsfa_fields(
+    native: ModuleType,
+    fields: Tensor,
+    starts: Tensor | None,
+    states: list[IncSFAState],
+    lrs: list[Tensor],
+    hyper: IncSFAHyper,
+    out: Tensor,
+) -> None:
+    """``incsfa_fields_loop``: ``F`` layers of one ``hyper``, layer ``f`` learning from
+    ``fields[:, f]`` (``(T, F, I)``) in place on ``states[f]``; ``out`` (``(T, F, J)``,
+    or empty) gets the outputs."""
+    pick = _picker(native, "INCSFA_STATE", states[0])
+    starts = _NO_STARTS if starts is None else starts.reshape(-1).contiguous()
+    tensors = [pick(_flat(state)) for state in states]
+    native.incsfa_fields_loop(fields.contiguous(), starts, tensors, lrs, _table(hyper), out)
+
+
+_NO_STARTS = torch.empty(0, dtype=torch.bool)

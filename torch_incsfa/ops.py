@@ -197,8 +197,14 @@ def _ccipca_cpu(*args: Any, **kwargs: Any) -> Tensor:
     if native is None:
         return _ccipca_functional(a)
     state, hyper = _ccipca_records(a)
-    y = _native.run_ccipca(native, a["samples"], state, hyper, a["whiten"], a["collect"])
-    return _output(a["samples"], y)
+    samples, k = a["samples"], state.vectors.shape[0]
+    rows = samples.shape[0] if a["collect"] else 0
+    proj = samples.new_empty(rows, k)  # (T, K) V u, unsorted
+    norms = samples.new_empty(rows, k)  # (T, K) |v_j| after each step
+    _native.run_ccipca(native, samples, state, hyper, proj, norms)
+    if not a["collect"]:
+        return samples.new_empty(0)
+    return _native.ccipca_outputs(proj, norms, hyper, a["whiten"])
 
 
 # --- IncSFA kernels ---------------------------------------------------------------------
@@ -219,10 +225,16 @@ def _incsfa_cpu(*args: Any, **kwargs: Any) -> Tensor:
     native = _native.select("IncSFA", None, a["samples"].device)
     if native is None or not hyper.as_constructed:
         return _incsfa_functional(a)
-    out = _native.run_incsfa(
-        native, a["samples"], _starts(a["starts"]), state, a["lrs"], hyper, a["collect"]
-    )
-    return _output(a["samples"], out)
+    samples, starts = a["samples"], _starts(a["starts"])
+    width = state.mca_weights.shape[0]
+    out = samples.new_empty((*samples.shape[:-1], width) if a["collect"] else (0,))
+    if samples.shape[0] == 1:  # one stream: the single-stream loop, (T, I)
+        starts = None if starts is None else starts[0]
+        _native.run_incsfa(native, samples[0], starts, state, a["lrs"], hyper,
+                           out[0] if a["collect"] else out)  # fmt: skip
+    else:
+        _native.run_incsfa(native, samples, starts, state, a["lrs"], hyper, out)
+    return out
 
 
 def _fake(names: list[str], width: str):

@@ -350,15 +350,9 @@ class ReceptiveFields(StatefulLayer):
             layer.set_streams(1)
         out_shape = (x.shape[0], self.n_fields, first.out_features)
         out = x.new_empty(out_shape if collect else (0,))
-        no_starts = torch.empty(0, dtype=torch.bool)
-        native.incsfa_fields_loop(
-            x,
-            no_starts if starts is None else starts.reshape(-1).contiguous(),
-            [_native.incsfa_state(layer.state) for layer in self.layers],
-            [first.learning_rates()] * self.n_fields,
-            _native.incsfa_hyper(first.hyper),
-            out,
-        )
+        states = [layer.state for layer in self.layers]
+        lrs = [first.learning_rates()] * self.n_fields
+        _native.run_incsfa_fields(native, x, starts, states, lrs, first.hyper, out)
         if not collect:
             return None
         return out.reshape(*lead, self.n_fields, -1).to(fields.dtype)  # (*lead, F, J)
