@@ -281,33 +281,33 @@ def test_native_state_tables_are_the_records_names() -> None:
     # the state records (state_dict keys), every one the layer has.
     native = _native.native_module()
     sfa = IncSFA(IN, 2, whitening_dim=4)
-    keys = tuple(sfa._state_record().named())
+    keys = tuple(sfa.state.named())
     assert set(keys) <= set(sfa.state_dict())
     # All of them but derivative_pca's unused ones (uncentred, no frame).
     unused = {f"derivative_pca.{k}" for k in ("running_mean", "frame", "frame_covariance")}
     assert set(keys) - set(native.INCSFA_STATE) == unused | {"derivative_pca.frame_count"}
     ccipca = CCIPCA(IN, 3)
-    assert tuple(native.CCIPCA_STATE) == tuple(ccipca._state_record().named())
+    assert tuple(native.CCIPCA_STATE) == tuple(ccipca.state.named())
 
 
 def test_records_are_the_layers_buffers() -> None:
     sfa = IncSFA(IN, 2, whitening_dim=4)
-    for key, tensor in sfa._state_record().named().items():
+    for key, tensor in sfa.state.named().items():
         assert tensor is sfa.get_buffer(key), key
     ccipca = CCIPCA(IN, 3)
-    for key, tensor in ccipca._state_record().named().items():
+    for key, tensor in ccipca.state.named().items():
         assert tensor is ccipca.get_buffer(key), key
 
 
 @pytest.mark.parametrize("rule", ["eigen", "cimca"])
 def test_native_hyperparameters_are_read_by_name(rule) -> None:
     native = _native.native_module()
-    sfa = IncSFA(IN, 2, whitening_dim=4, rule=rule, backend="native")
+    sfa = IncSFA(IN, 2, whitening_dim=4, rule=rule)
     x = _stream(torch.float32)[:5]
-    named = sfa._state_record().named()
+    named = sfa.state.named()
     state = [named[name] for name in native.INCSFA_STATE]  # the list, by name
-    table = sfa._hyper_record().native()
-    lrs, out, starts = sfa._learning_rates(), x.new_empty(0), torch.empty(0, dtype=torch.bool)
+    table = sfa.hyper.native()
+    lrs, out, starts = sfa.learning_rates(), x.new_empty(0), torch.empty(0, dtype=torch.bool)
     before = {k: v.clone() for k, v in sfa.state_dict().items()}
     with pytest.raises(RuntimeError, match="'eps' is missing"):
         without_eps = {k: v for k, v in table.items() if k != "eps"}
@@ -325,29 +325,29 @@ def test_native_hyperparameters_are_read_by_name(rule) -> None:
             del table["gamma_margin"]
             native.incsfa_loop(x, starts, state, lrs, table, out)
     with pytest.raises(RuntimeError, match="expected 17 tensors"):
-        native.incsfa_loop(x, starts, state[:-1], lrs, sfa._hyper_record().native(), out)
+        native.incsfa_loop(x, starts, state[:-1], lrs, sfa.hyper.native(), out)
     wrong = list(state)
     counts = list(native.INCSFA_STATE).index("whitening.counts")
     wrong[counts] = wrong[counts].to(torch.int32)
     with pytest.raises(RuntimeError, match=r"'whitening\.counts' must be Long"):
-        native.incsfa_loop(x, starts, wrong, lrs, sfa._hyper_record().native(), out)
+        native.incsfa_loop(x, starts, wrong, lrs, sfa.hyper.native(), out)
     for key, value in sfa.state_dict().items():  # refused before any change
         assert torch.equal(value, before[key]), key
-    ccipca = CCIPCA(IN, 3, backend="native")
-    table = ccipca._hyper_record().native()
+    ccipca = CCIPCA(IN, 3)
+    table = ccipca.hyper.native()
     with pytest.raises(RuntimeError, match="unknown CCIPCA hyperparameter 'eigen'"):
-        state = [ccipca._state_record().named()[name] for name in native.CCIPCA_STATE]
+        state = [ccipca.state.named()[name] for name in native.CCIPCA_STATE]
         native.ccipca_loop(x, state, {**table, "eigen": 1.0}, out, out)
 
 
 def test_an_off_setting_is_an_absent_entry() -> None:
     # None (off) is left out of the table; there is no "<= 0 means off" in the loops.
-    plain = CCIPCA(IN, 3, orthonormalize_every=None)._hyper_record().native()
+    plain = CCIPCA(IN, 3, orthonormalize_every=None).hyper.native()
     assert "orthonormalize_every" not in plain
     native = _native.native_module()
     x = _stream(torch.float64)[:5]
-    ccipca = CCIPCA(IN, 3, dtype=torch.float64, backend="native")
-    table = {**ccipca._hyper_record().native(), "orthonormalize_every": 0.0}
+    ccipca = CCIPCA(IN, 3, dtype=torch.float64)
+    table = {**ccipca.hyper.native(), "orthonormalize_every": 0.0}
     with pytest.raises(RuntimeError, match="'orthonormalize_every' must be a whole number >= 1"):
-        state = [ccipca._state_record().named()[name] for name in native.CCIPCA_STATE]
+        state = [ccipca.state.named()[name] for name in native.CCIPCA_STATE]
         native.ccipca_loop(x, state, table, x.new_empty(0), x.new_empty(0))
