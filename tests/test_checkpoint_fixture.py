@@ -27,6 +27,8 @@ LAYERS: dict[str, dict] = json.loads(DATA["layers"])
 
 
 def _build(spec: dict) -> nn.Module:
+    # Not the writer's ``build``: that one stays in the constructor of the version that
+    # wrote the file, this one follows the library's constructor as it changes.
     kwargs = dict(spec["kwargs"])
     cls = getattr(torch_incsfa, spec["class"])
     if spec["class"] == "ReceptiveFields":

@@ -70,7 +70,8 @@ LAYERS: dict[str, dict] = {
 
 
 def build(spec: dict) -> nn.Module:
-    """The layer of one entry of ``LAYERS`` (also used by the test)."""
+    """The layer of one entry of ``LAYERS``, in the constructor of the version that writes
+    the file (the test builds it in today's constructor: its own ``_build``)."""
     import torch_incsfa
 
     kwargs = dict(spec["kwargs"])
