@@ -312,7 +312,7 @@ class ReceptiveFields(StatefulLayer):
         first = self.layers[0]
         if not isinstance(first, IncSFA) or fields.dim() > 3:
             return None
-        native = _native.select("IncSFA", first.backend, first._device)
+        native = _native.select("IncSFA", first.backend, first.mca_weights.device)
         if native is None:
             return None
 
@@ -322,8 +322,6 @@ class ReceptiveFields(StatefulLayer):
             return (layer.hyper, layer.out_features, layer.whitening_dim, layer.training,
                     layer.mca_weights.dtype, layer.backend)  # fmt: skip
 
-        if not isinstance(first, IncSFA):
-            return None
         config = config_of(first)
         if not config[0].as_constructed:
             return None
