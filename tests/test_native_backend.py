@@ -310,34 +310,33 @@ def test_native_hyperparameters_are_read_by_name(rule) -> None:
     lrs, out, starts = sfa.learning_rates(), x.new_empty(0), torch.empty(0, dtype=torch.bool)
     before = {k: v.clone() for k, v in sfa.state_dict().items()}
     with pytest.raises(RuntimeError, match="'eps' is missing"):
-        without_eps = {k: v for k, v in table.items() if k != "eps"}
-        native.incsfa_loop(x, starts, state, lrs, without_eps, out)
+        native.incsfa_hyper({k: v for k, v in table.items() if k != "eps"})
     with pytest.raises(RuntimeError, match="unknown IncSFA hyperparameter 'epsilon'"):
-        native.incsfa_loop(x, starts, state, lrs, {**table, "epsilon": 1e-4}, out)
+        native.incsfa_hyper({**table, "epsilon": 1e-4})
     with pytest.raises(RuntimeError, match="'center' must be 0 or 1"):
-        native.incsfa_loop(x, starts, state, lrs, {**table, "center": 0.5}, out)
+        native.incsfa_hyper({**table, "center": 0.5})
     if rule == "eigen":  # a CIMCA entry under the eigen rule is refused, not ignored
         with pytest.raises(RuntimeError, match="rule 'eigen' takes no CIMCA"):
-            native.incsfa_loop(x, starts, state, lrs, {**table, "gamma": 2.0}, out)
+            native.incsfa_hyper({**table, "gamma": 2.0})
     else:
         assert "gamma" not in table and "lr_half_life" not in table  # None: left out
         with pytest.raises(RuntimeError, match="'gamma_margin' is missing"):
             del table["gamma_margin"]
-            native.incsfa_loop(x, starts, state, lrs, table, out)
+            native.incsfa_hyper(table)
+    hyper = native.incsfa_hyper(table if rule == "eigen" else sfa.hyper.native())
     with pytest.raises(RuntimeError, match="expected 17 tensors"):
-        native.incsfa_loop(x, starts, state[:-1], lrs, sfa.hyper.native(), out)
+        native.incsfa_loop(x, starts, state[:-1], lrs, hyper, out)
     wrong = list(state)
     counts = list(native.INCSFA_STATE).index("whitening.counts")
     wrong[counts] = wrong[counts].to(torch.int32)
     with pytest.raises(RuntimeError, match=r"'whitening\.counts' must be Long"):
-        native.incsfa_loop(x, starts, wrong, lrs, sfa.hyper.native(), out)
+        native.incsfa_loop(x, starts, wrong, lrs, hyper, out)
     for key, value in sfa.state_dict().items():  # refused before any change
         assert torch.equal(value, before[key]), key
     ccipca = CCIPCA(IN, 3)
     table = ccipca.hyper.native()
     with pytest.raises(RuntimeError, match="unknown CCIPCA hyperparameter 'eigen'"):
-        state = [ccipca.state.named()[name] for name in native.CCIPCA_STATE]
-        native.ccipca_loop(x, state, {**table, "eigen": 1.0}, out, out)
+        native.ccipca_hyper({**table, "eigen": 1.0})
 
 
 def test_an_off_setting_is_an_absent_entry() -> None:
@@ -345,9 +344,7 @@ def test_an_off_setting_is_an_absent_entry() -> None:
     plain = CCIPCA(IN, 3, orthonormalize_every=None).hyper.native()
     assert "orthonormalize_every" not in plain
     native = _native.native_module()
-    x = _stream(torch.float64)[:5]
     ccipca = CCIPCA(IN, 3, dtype=torch.float64)
     table = {**ccipca.hyper.native(), "orthonormalize_every": 0.0}
     with pytest.raises(RuntimeError, match="'orthonormalize_every' must be a whole number >= 1"):
-        state = [ccipca.state.named()[name] for name in native.CCIPCA_STATE]
-        native.ccipca_loop(x, state, table, x.new_empty(0), x.new_empty(0))
+        native.ccipca_hyper(table)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
 import torch
@@ -114,6 +115,21 @@ class StatefulLayer(nn.Module):
 
     def _hyperparameters(self) -> str:
         return self.extra_repr()
+
+    def _memo(self, name: str, key: tuple, build: Callable[[], Any]) -> Any:
+        """``build()``, kept while ``key`` (everything it is built from) stays equal.
+        The layers read their records on every learning call, and they are called
+        sample by sample: rebuilding the frozen records each time cost ~10 us a call
+        (a tenth of learning one sample)."""
+        memo = self.__dict__.get("_memos")
+        if memo is None:
+            memo = self.__dict__["_memos"] = {}
+        hit = memo.get(name)
+        if hit is not None and hit[0] == key:
+            return hit[1]
+        value = build()
+        memo[name] = (key, value)
+        return value
 
     @property
     def _stats_dtype(self) -> torch.dtype:

@@ -40,6 +40,7 @@ from collections.abc import Callable
 from operator import itemgetter
 from pathlib import Path
 from types import ModuleType
+from typing import Any
 
 import torch
 from torch import Tensor
@@ -280,19 +281,22 @@ def _picker(native: ModuleType, table: str, record: tuple) -> Callable[[tuple], 
     return pick
 
 
-_tables: dict[CCIPCAHyper | IncSFAHyper, dict[str, float]] = {}
+_parsed: dict[tuple[ModuleType, CCIPCAHyper | IncSFAHyper], Any] = {}
 
 
-def _table(hyper: CCIPCAHyper | IncSFAHyper) -> dict[str, float]:
-    """``hyper.native()``, kept per distinct record: the layers build a record per call,
-    the table would cost a few microseconds each time (ReceptiveFields' one-image calls
-    are ~0.7 ms). The extension only reads it."""
-    table = _tables.get(hyper)
-    if table is None:
-        if len(_tables) >= 256:  # a sweep over many settings: start over
-            _tables.clear()
-        table = _tables[hyper] = hyper.native()
-    return table
+def _parsed_hyper(native: ModuleType, hyper: CCIPCAHyper | IncSFAHyper) -> Any:
+    """The extension's reading of ``hyper.native()`` (by name, checked: an unknown,
+    missing or out-of-domain entry raises naming it), kept per distinct record: reading
+    and checking the table costs a few microseconds a call, and the layers are called
+    sample by sample (ReceptiveFields' one-image calls are ~0.7 ms)."""
+    key = (native, hyper)
+    parsed = _parsed.get(key)
+    if parsed is None:
+        if len(_parsed) >= 256:  # a sweep over many settings: start over
+            _parsed.clear()
+        read = native.incsfa_hyper if isinstance(hyper, IncSFAHyper) else native.ccipca_hyper
+        parsed = _parsed[key] = read(hyper.native())
+    return parsed
 
 
 def _flat(state: IncSFAState) -> tuple:
@@ -312,7 +316,7 @@ def run_ccipca(
     ``norms`` (``(T, K)``, or empty) get each sample's projections on the unnormalised
     vectors and their norms."""
     tensors = _picker(native, "CCIPCA_STATE", state)(state)
-    native.ccipca_loop(samples.contiguous(), tensors, _table(hyper), proj, norms)
+    native.ccipca_loop(samples.contiguous(), tensors, _parsed_hyper(native, hyper), proj, norms)
 
 
 def ccipca_outputs(proj: Tensor, norms: Tensor, hyper: CCIPCAHyper, whiten: bool) -> Tensor:
@@ -332,12 +336,14 @@ def run_incsfa(
     hyper: IncSFAHyper,
     out: Tensor,
 ) -> None:
-    """``incsfa_loop`` (``(T, I)`` samples) or ``incsfa_streams_loop`` (``(B, T, I)``):
-    learn in place on ``state``; ``out`` (``(..., T, J)``, or empty) gets the outputs."""
+    """``incsfa_loop`` (``(T, I)`` samples, or ``(1, T, I)``: one stream) or
+    ``incsfa_streams_loop`` (``(B, T, I)``): learn in place on ``state``; ``out``
+    (``(..., T, J)``, or empty) gets the outputs."""
     tensors = _picker(native, "INCSFA_STATE", state)(_flat(state))
-    loop = native.incsfa_loop if samples.dim() == 2 else native.incsfa_streams_loop
+    one_stream = samples.dim() == 2 or samples.shape[0] == 1
+    loop = native.incsfa_loop if one_stream else native.incsfa_streams_loop
     starts = _NO_STARTS if starts is None else starts.contiguous()
-    loop(samples.contiguous(), starts, tensors, lrs, _table(hyper), out)
+    loop(samples.contiguous(), starts, tensors, lrs, _parsed_hyper(native, hyper), out)
 
 
 def run_incsfa_fields(
@@ -355,7 +361,8 @@ def run_incsfa_fields(
     pick = _picker(native, "INCSFA_STATE", states[0])
     starts = _NO_STARTS if starts is None else starts.reshape(-1).contiguous()
     tensors = [pick(_flat(state)) for state in states]
-    native.incsfa_fields_loop(fields.contiguous(), starts, tensors, lrs, _table(hyper), out)
+    hyper_read = _parsed_hyper(native, hyper)
+    native.incsfa_fields_loop(fields.contiguous(), starts, tensors, lrs, hyper_read, out)
 
 
 _NO_STARTS = torch.empty(0, dtype=torch.bool)

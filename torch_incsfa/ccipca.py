@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from operator import itemgetter
 from typing import Any
 
 import torch
@@ -22,6 +23,8 @@ from .ccipca_rules import ccipca_batch_update, ccipca_update
 from .hyper import CCIPCAHyper
 from .linalg import orthonormalize, whitening_scale
 from .state import CCIPCAState
+
+_pick_state = itemgetter(*CCIPCAState._fields)
 
 __all__ = ["CCIPCA", "ccipca_batch_update", "ccipca_update", "orthonormalize"]
 
@@ -244,20 +247,17 @@ class CCIPCA(StatefulLayer):
     def state(self) -> CCIPCAState:
         """The layer's buffers as a :class:`~torch_incsfa.state.CCIPCAState` (the tensors
         themselves: updating them in place updates the layer)."""
-        b = self._buffers  # nn.Module attribute lookup is slow; this runs every call
-        return CCIPCAState(*(b[name] for name in CCIPCAState._fields))
+        # Straight from the buffer dict: nn.Module attribute lookup is slow, and this
+        # runs on every call.
+        return CCIPCAState._make(_pick_state(self._buffers))
 
     @property
     def hyper(self) -> CCIPCAHyper:
         """The layer's hyperparameters as a :class:`~torch_incsfa.hyper.CCIPCAHyper`."""
-        return CCIPCAHyper(
-            amnesia=self.amnesia,
-            center=self.center,
-            orthonormalize_every=self.orthonormalize_every,
-            rayleigh_ritz=self.rayleigh_ritz,
-            track_subspace=self.track_subspace,
-            eps=self.eps,
-        )
+        # The record's fields in order (init_tolerance left at its default).
+        key = (self.amnesia, self.center, self.orthonormalize_every, self.rayleigh_ritz,
+               self.track_subspace, self.eps)  # fmt: skip
+        return self._memo("hyper", key, lambda: CCIPCAHyper(*key))
 
     # --- learning ------------------------------------------------------------------
     @torch.no_grad()

@@ -11,6 +11,7 @@ native call). "Off" is ``None`` everywhere; the native table leaves such an entr
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 from typing import Any
 
 from ._validation import check_number
@@ -133,7 +134,7 @@ class IncSFAHyper:
     def eigen(self) -> bool:
         return self.cimca is None
 
-    @property
+    @cached_property  # read on every learning call; the record is frozen
     def as_constructed(self) -> bool:
         """Whether the stages are set up as the IncSFA constructor sets them (centred
         whitening without the Ritz rotation, subspace statistics exactly under the eigen

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from operator import itemgetter
 from typing import Any
 
 import torch
@@ -23,6 +24,8 @@ from .amnesic import Amnesia, as_amnesia
 from .ccipca import CCIPCA
 from .hyper import CIMCA, CIMCA_KNOBS, RULES, IncSFAHyper, rule_record
 from .state import IncSFAState
+
+_pick_own = itemgetter(*IncSFAState._fields[2:])  # the buffers of its own
 
 __all__ = ["RULES", "IncSFA"]
 
@@ -399,31 +402,42 @@ class IncSFA(StatefulLayer):
     def state(self) -> IncSFAState:
         """The layer's buffers, its two CCIPCA stages' included, as an
         :class:`~torch_incsfa.state.IncSFAState` (the tensors themselves)."""
-        own = self._buffers  # nn.Module attribute lookup is slow; this runs every call
+        # Straight from the module and buffer dicts: nn.Module attribute lookup is slow,
+        # and this runs on every call.
+        stages = self._modules
         return IncSFAState(
-            self.whitening.state,
-            self.derivative_pca.state,
-            *(own[name] for name in IncSFAState._fields[2:]),
+            stages["whitening"].state, stages["derivative_pca"].state, *_pick_own(self._buffers)
         )
 
     @property
     def hyper(self) -> IncSFAHyper:
         """The layer's hyperparameters as an :class:`~torch_incsfa.hyper.IncSFAHyper`."""
-        cimca = None
-        if self.rule == "cimca":
-            cimca = CIMCA(
-                lr=self.lr,
-                gamma=self.gamma,
-                gamma_margin=self.gamma_margin,
-                lr_feature_decay=self.lr_feature_decay,
-                lr_half_life=self.lr_half_life,
-            )
-        return IncSFAHyper(self.whitening.hyper, self.derivative_pca.hyper, cimca, self.mca_start)
+        stages = self._modules
+        # The CIMCA knobs in CIMCA's field order.
+        knobs = (self.lr, self.gamma, self.gamma_margin, self.lr_feature_decay,
+                 self.lr_half_life)  # fmt: skip
+        key = (stages["whitening"].hyper, stages["derivative_pca"].hyper, self.rule, knobs,
+               self.mca_start)  # fmt: skip
+
+        def build() -> IncSFAHyper:
+            cimca = CIMCA(*knobs) if self.rule == "cimca" else None
+            return IncSFAHyper(key[0], key[1], cimca, self.mca_start)
+
+        return self._memo("hyper", key, build)
 
     def learning_rates(self) -> Tensor:
         """``(out_features,)`` CIMCA's rates before the schedule (zeros under
         ``rule='eigen'``)."""
         return functional.learning_rates(self.hyper.cimca, self.out_features, self.mca_weights)
+
+    def _learning_inputs(self) -> tuple[IncSFAHyper, Tensor]:
+        """The record and the rates a learning call passes to the operator; the rates
+        kept while the record and the buffers' dtype and device stay (read-only: the
+        kernels never write them)."""
+        hyper, like = self.hyper, self._buffers["mca_weights"]
+        key = (hyper, like.dtype, like.device)
+        lrs = self._memo("learning_rates", key, self.learning_rates)
+        return hyper, lrs
 
     # --- learning ------------------------------------------------------------------
     @torch.no_grad()
@@ -480,9 +494,8 @@ class IncSFA(StatefulLayer):
         return torch.cat(outputs, dim=-2) if collect else None
 
     def _learn_chunk(self, samples: Tensor, starts: Tensor | None, collect: bool) -> Tensor | None:
-        return ops.incsfa_learn(
-            self.state, self.hyper, samples, starts, self.learning_rates(), collect=collect
-        )
+        hyper, lrs = self._learning_inputs()
+        return ops.incsfa_learn(self.state, hyper, samples, starts, lrs, collect=collect)
 
     @torch.no_grad()
     def sync_(self, group: Any = None) -> IncSFA:

@@ -14,8 +14,10 @@ named after its field (``whitening_orthonormalize_every``, ``cimca_lr``, ...; "o
 * fake (meta / FakeTensor): the output's shape, for tracing.
 
 The modules call :func:`ccipca_learn` / :func:`incsfa_learn` below, which flatten the
-records into the operator's arguments; :func:`torch.library.opcheck` checks the schema
-against the kernels (``tests/test_ops.py``).
+records into the operator's arguments; on plain CPU tensors in eager mode they call the
+CPU kernel's body on the records directly (what the dispatcher would pick, without
+the ~50 us of flattening and dispatch a call). :func:`torch.library.opcheck` checks
+the schema against the kernels (``tests/test_ops.py``).
 """
 
 from __future__ import annotations
@@ -184,27 +186,35 @@ def _reference_kernel(layer: str, names: list[str], learn: Any) -> Any:
 
 
 # --- CCIPCA kernels ---------------------------------------------------------------------
+def _ccipca_reference(state: CCIPCAState, hyper: CCIPCAHyper, samples: Tensor, whiten: bool,
+                      collect: bool) -> Tensor:  # fmt: skip
+    y = functional.ccipca_learn(state, hyper, samples, whiten=whiten, collect=collect)
+    return _output(samples, y)
+
+
 def _ccipca_functional(a: dict[str, Any]) -> Tensor:
-    state, hyper = _ccipca_records(a)
-    y = functional.ccipca_learn(state, hyper, a["samples"], whiten=a["whiten"],
-                                collect=a["collect"])  # fmt: skip
-    return _output(a["samples"], y)
+    return _ccipca_reference(*_ccipca_records(a), a["samples"], a["whiten"], a["collect"])
+
+
+def _ccipca_on_cpu(state: CCIPCAState, hyper: CCIPCAHyper, samples: Tensor, whiten: bool,
+                   collect: bool) -> Tensor:  # fmt: skip
+    """The CPU kernel on the records: the native loop where it can run."""
+    native = _native.select("CCIPCA", None, samples.device)
+    if native is None:
+        return _ccipca_reference(state, hyper, samples, whiten, collect)
+    k = state.vectors.shape[0]
+    rows = samples.shape[0] if collect else 0
+    proj = samples.new_empty(rows, k)  # (T, K) V u, unsorted
+    norms = samples.new_empty(rows, k)  # (T, K) |v_j| after each step
+    _native.run_ccipca(native, samples, state, hyper, proj, norms)
+    if not collect:
+        return samples.new_empty(0)
+    return _native.ccipca_outputs(proj, norms, hyper, whiten)
 
 
 def _ccipca_cpu(*args: Any, **kwargs: Any) -> Tensor:
     a = _named(_CCIPCA_NAMES, args, kwargs)
-    native = _native.select("CCIPCA", None, a["samples"].device)
-    if native is None:
-        return _ccipca_functional(a)
-    state, hyper = _ccipca_records(a)
-    samples, k = a["samples"], state.vectors.shape[0]
-    rows = samples.shape[0] if a["collect"] else 0
-    proj = samples.new_empty(rows, k)  # (T, K) V u, unsorted
-    norms = samples.new_empty(rows, k)  # (T, K) |v_j| after each step
-    _native.run_ccipca(native, samples, state, hyper, proj, norms)
-    if not a["collect"]:
-        return samples.new_empty(0)
-    return _native.ccipca_outputs(proj, norms, hyper, a["whiten"])
+    return _ccipca_on_cpu(*_ccipca_records(a), a["samples"], a["whiten"], a["collect"])
 
 
 # --- IncSFA kernels ---------------------------------------------------------------------
@@ -212,29 +222,35 @@ def _starts(starts: Tensor) -> Tensor | None:
     return None if starts.numel() == 0 else starts
 
 
+def _incsfa_reference(state: IncSFAState, hyper: IncSFAHyper, samples: Tensor,
+                      starts: Tensor | None, lrs: Tensor, collect: bool) -> Tensor:  # fmt: skip
+    y = functional.incsfa_learn(state, hyper, samples, starts, lrs, collect=collect)
+    return _output(samples, y)
+
+
 def _incsfa_functional(a: dict[str, Any]) -> Tensor:
     state, hyper = _incsfa_records(a)
-    y = functional.incsfa_learn(state, hyper, a["samples"], _starts(a["starts"]), a["lrs"],
-                                collect=a["collect"])  # fmt: skip
-    return _output(a["samples"], y)
+    return _incsfa_reference(state, hyper, a["samples"], _starts(a["starts"]), a["lrs"],
+                             a["collect"])  # fmt: skip
+
+
+def _incsfa_on_cpu(state: IncSFAState, hyper: IncSFAHyper, samples: Tensor,
+                   starts: Tensor | None, lrs: Tensor, collect: bool) -> Tensor:  # fmt: skip
+    """The CPU kernel on the records: the native loops where they can run."""
+    native = _native.select("IncSFA", None, samples.device)
+    if native is None or not hyper.as_constructed:
+        return _incsfa_reference(state, hyper, samples, starts, lrs, collect)
+    width = state.mca_weights.shape[0]
+    out = samples.new_empty((*samples.shape[:-1], width) if collect else (0,))
+    _native.run_incsfa(native, samples, starts, state, lrs, hyper, out)
+    return out
 
 
 def _incsfa_cpu(*args: Any, **kwargs: Any) -> Tensor:
     a = _named(_INCSFA_NAMES, args, kwargs)
     state, hyper = _incsfa_records(a)
-    native = _native.select("IncSFA", None, a["samples"].device)
-    if native is None or not hyper.as_constructed:
-        return _incsfa_functional(a)
-    samples, starts = a["samples"], _starts(a["starts"])
-    width = state.mca_weights.shape[0]
-    out = samples.new_empty((*samples.shape[:-1], width) if a["collect"] else (0,))
-    if samples.shape[0] == 1:  # one stream: the single-stream loop, (T, I)
-        starts = None if starts is None else starts[0]
-        _native.run_incsfa(native, samples[0], starts, state, a["lrs"], hyper,
-                           out[0] if a["collect"] else out)  # fmt: skip
-    else:
-        _native.run_incsfa(native, samples, starts, state, a["lrs"], hyper, out)
-    return out
+    return _incsfa_on_cpu(state, hyper, a["samples"], _starts(a["starts"]), a["lrs"],
+                          a["collect"])  # fmt: skip
 
 
 def _fake(names: list[str], width: str):
@@ -265,14 +281,38 @@ for _name, _layer, _names, _learn, _cpu, _width in (
 
 
 # --- what the modules call --------------------------------------------------------------
+def _eager_cpu(samples: Tensor, buffer: Tensor) -> bool:
+    """Whether the modules may call the CPU kernel on the records themselves, as the
+    dispatcher would: plain CPU tensors, run eagerly, with nothing that has to see the
+    operator (``torch.compile``, fake tensors, a ``TorchDispatchMode``). Flattening the
+    records into ~40 arguments and back, and the dispatch, cost about 50 us a call:
+    as much as learning one sample (the layers are called sample by sample)."""
+    return (
+        type(samples) is Tensor
+        and type(buffer) is Tensor
+        and samples.device.type == "cpu"
+        and _dispatch_modes is not None
+        and _dispatch_modes() == 0
+        and not torch.compiler.is_compiling()
+    )
+
+
+# How many TorchDispatchModes are active (private, hence looked up with a fallback: without
+# it every call goes through the dispatcher).
+_dispatch_modes = getattr(torch._C, "_len_torch_dispatch_stack", None)
+
+
 def ccipca_learn(
     state: CCIPCAState, hyper: CCIPCAHyper, samples: Tensor, *, whiten: bool, collect: bool
 ) -> Tensor | None:
     """:func:`torch_incsfa.functional.ccipca_learn` through the registered operator
     (the native kernel on the CPU where it can run)."""
-    y = torch.ops.torch_incsfa.ccipca_learn(
-        samples, **_ccipca_arguments(state, hyper), whiten=whiten, collect=collect
-    )
+    if _eager_cpu(samples, state.vectors):
+        y = _ccipca_on_cpu(state, hyper, samples, whiten, collect)
+    else:
+        y = torch.ops.torch_incsfa.ccipca_learn(
+            samples, **_ccipca_arguments(state, hyper), whiten=whiten, collect=collect
+        )
     return y if collect else None
 
 
@@ -281,12 +321,15 @@ def incsfa_learn(state: IncSFAState, hyper: IncSFAHyper, samples: Tensor,
                  collect: bool) -> Tensor | None:  # fmt: skip
     """:func:`torch_incsfa.functional.incsfa_learn` through the registered operator
     (the native kernel on the CPU where it can run). ``samples`` is ``(B, T, I)``."""
-    no_starts = samples.new_empty(0, dtype=torch.bool)
-    y = torch.ops.torch_incsfa.incsfa_learn(
-        samples,
-        no_starts if starts is None else starts,
-        lrs,
-        **_incsfa_arguments(state, hyper),
-        collect=collect,
-    )
+    if _eager_cpu(samples, state.mca_weights):
+        y = _incsfa_on_cpu(state, hyper, samples, starts, lrs, collect)
+    else:
+        no_starts = samples.new_empty(0, dtype=torch.bool)
+        y = torch.ops.torch_incsfa.incsfa_learn(
+            samples,
+            no_starts if starts is None else starts,
+            lrs,
+            **_incsfa_arguments(state, hyper),
+            collect=collect,
+        )
     return y if collect else None

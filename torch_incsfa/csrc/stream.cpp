@@ -1248,10 +1248,9 @@ void ccipca_loop_impl(const at::Tensor& x, CCIPCAState& s, const CCIPCAHyper& h,
 }
 
 void ccipca_loop(const at::Tensor& x, const std::vector<at::Tensor>& state,
-                 const HyperTable& hyper, at::Tensor out_proj, at::Tensor out_norms) {
+                 const CCIPCAHyper& h, at::Tensor out_proj, at::Tensor out_norms) {
   check_cpu_contiguous(x, "x");
   CCIPCAState s = ccipca_state(state, x.scalar_type());
-  const CCIPCAHyper h = ccipca_hyper(hyper);
   AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "ccipca_loop", [&] {
     ccipca_loop_impl<scalar_t>(x, s, h, out_proj, out_norms);
   });
@@ -1534,12 +1533,23 @@ void incsfa_loop_impl(const at::Tensor& x, const at::Tensor& is_init, IncSFAStat
   s.has_previous.fill_(has_previous);
 }
 
-void incsfa_loop(const at::Tensor& x, const at::Tensor& is_init,
+// x is (T, I), or (1, T, I) as the operator lays one stream out (viewed here as (T, I):
+// the views cost ~1 us each in Python, and one-sample calls are the common case); out
+// and is_init likewise.
+void incsfa_loop(const at::Tensor& input, const at::Tensor& input_starts,
                  const std::vector<at::Tensor>& state, const at::Tensor& base_lr,
-                 const HyperTable& hyper, at::Tensor out) {
+                 const IncSFAHyper& h, at::Tensor input_out) {
+  const bool one_of_streams = input.dim() == 3;
+  TORCH_CHECK(input.dim() == 2 || (one_of_streams && input.size(0) == 1),
+              "torch_incsfa native: expected (T, I) or (1, T, I) input");
+  const at::Tensor x = one_of_streams ? input.select(0, 0) : input;
+  const bool has_starts = input_starts.defined() && input_starts.numel() > 0;
+  const at::Tensor is_init =
+      one_of_streams && has_starts ? input_starts.select(0, 0) : input_starts;
+  const bool collect = input_out.defined() && input_out.numel() > 0;
+  at::Tensor out = one_of_streams && collect ? input_out.select(0, 0) : input_out;
   check_cpu_contiguous(x, "x");
   IncSFAState s = incsfa_state(state, x.scalar_type());
-  const IncSFAHyper h = incsfa_hyper(hyper);
   AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "incsfa_loop", [&] {
     incsfa_loop_impl<scalar_t>(x, is_init, s, base_lr, h, out);
   });
@@ -1552,7 +1562,7 @@ void incsfa_loop(const at::Tensor& x, const at::Tensor& is_init,
 // field's loop stays single-threaded).
 void incsfa_fields_loop(const at::Tensor& x, const at::Tensor& is_init,
                         const std::vector<std::vector<at::Tensor>>& states,
-                        const std::vector<at::Tensor>& base_lrs, const HyperTable& hyper,
+                        const std::vector<at::Tensor>& base_lrs, const IncSFAHyper& h,
                         at::Tensor out) {
   check_cpu_contiguous(x, "x");
   TORCH_CHECK(x.dim() == 3, "torch_incsfa native: fields input must be (T, F, I)");
@@ -1563,7 +1573,6 @@ void incsfa_fields_loop(const at::Tensor& x, const at::Tensor& is_init,
   if (collect) check_cpu_contiguous(out, "out");
   std::vector<IncSFAState> field_states;
   for (const auto& state : states) field_states.push_back(incsfa_state(state, x.scalar_type()));
-  const IncSFAHyper h = incsfa_hyper(hyper);
   at::parallel_for(0, fields, 1, [&](int64_t begin, int64_t end) {
     for (int64_t f = begin; f < end; ++f) {
       IncSFAState& s = field_states[size_t(f)];
@@ -1886,11 +1895,10 @@ void incsfa_streams_impl(const at::Tensor& x, const at::Tensor& is_init, IncSFAS
 
 void incsfa_streams_loop(const at::Tensor& x, const at::Tensor& is_init,
                          const std::vector<at::Tensor>& state, const at::Tensor& base_lr,
-                         const HyperTable& hyper, at::Tensor out) {
+                         const IncSFAHyper& h, at::Tensor out) {
   TORCH_CHECK(x.dim() == 3, "torch_incsfa native: expected (B, T, I) input");
   check_cpu_contiguous(x, "x");
   IncSFAState s = incsfa_state(state, x.scalar_type());
-  const IncSFAHyper h = incsfa_hyper(hyper);
   AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "incsfa_streams_loop", [&] {
     incsfa_streams_impl<scalar_t>(x, is_init, s, base_lr, h, out);
   });
@@ -1899,6 +1907,14 @@ void incsfa_streams_loop(const at::Tensor& x, const at::Tensor& is_init,
 }  // namespace
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
+  // The hyperparameters, read by name once per distinct record (_native.py keeps the
+  // parsed ones): a loop call takes the parsed record, not the table, because
+  // converting and checking ~15 named entries cost ~4 us a call, and the layers are
+  // called sample by sample.
+  pybind11::class_<CCIPCAHyper>(m, "CCIPCAHyper");
+  pybind11::class_<IncSFAHyper>(m, "IncSFAHyper");
+  m.def("ccipca_hyper", &ccipca_hyper, "CCIPCAHyper.native()'s table, read and checked");
+  m.def("incsfa_hyper", &incsfa_hyper, "IncSFAHyper.native()'s table, read and checked");
   m.def("ccipca_loop", &ccipca_loop, "CCIPCA._learn over a chunk (in place)");
   m.def("incsfa_loop", &incsfa_loop, "IncSFA._learn over a chunk of one stream (in place)");
   m.def("incsfa_fields_loop", &incsfa_fields_loop,
