@@ -113,22 +113,6 @@ inline T lane_sum(T (&acc)[L], T tail) {
   return acc[0] + tail;
 }
 
-// |v|^2 with exactly the arithmetic of the `nn` sum in component_pass (same lanes,
-// same order): the norm a chunk starts from is bit-identical to the one a longer call
-// would have carried over from its previous sample.
-template <typename T>
-inline T sumsq(const T* __restrict v, int64_t n) {
-  constexpr int L = kPassLanes<T>;
-  T acc[L] = {};
-  int64_t i = 0;
-  for (; i + L <= n; i += L) {
-    for (int l = 0; l < L; ++l) acc[l] += v[i + l] * v[i + l];
-  }
-  T s = T(0);
-  for (; i < n; ++i) s += v[i] * v[i];
-  return lane_sum(acc, s);
-}
-
 // a . b: one vector of partial sums (short vectors, K ~ 40, are the common case here).
 template <typename T>
 inline T dot(const T* __restrict a, const T* __restrict b, int64_t n) {
@@ -141,6 +125,15 @@ inline T dot(const T* __restrict a, const T* __restrict b, int64_t n) {
   T s = T(0);
   for (; i < n; ++i) s += a[i] * b[i];
   return lane_sum(acc, s);
+}
+
+// |v|^2 with exactly the arithmetic of the `nn` sum in component_pass (same lanes,
+// same order): the norm a chunk starts from is bit-identical to the one a longer call
+// would have carried over from its previous sample. (a and b of dot may alias: both
+// are only read.)
+template <typename T>
+inline T sumsq(const T* v, int64_t n) {
+  return dot(v, v, n);
 }
 
 // The one pass over component j of a CCIPCA step: v_j' = w_old v_j + coef r, then the
