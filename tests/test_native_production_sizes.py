@@ -197,6 +197,16 @@ def _row_signs(native: Tensor, reference: Tensor) -> Tensor:
 # PyTorch path does. At I = 130, K = 12 both are equally accurate. (Not the float32
 # Gram of the Cholesky QR: formed in float64 in a scratch build, the frame's deviation
 # only went from 1.1e-2 to 8.4e-3.)
+# Narrowed down since (scratch builds, the sine of each frame row's angle to the float64
+# reference's; the reference float32 path: 3.7e-4 at most): it is the Rayleigh-Ritz
+# reframe. Without it (rayleigh_ritz=False, with or without the subspace statistics) the
+# native and reference float32 vectors are equally close to float64 (1e-4 - 4e-4). With
+# it the native float32 frame's last row is off by ~1e-2; with the Cholesky QR replaced
+# by Gram-Schmidt 9.4e-3; with the change of coordinates V F^T formed in float64 2.0e-3;
+# with T S T^T in float64 5.1e-3; with the Ritz vectors R diag(1/|v|) V in float64
+# unchanged. The native float64 loop agrees with the float64 reference to 3e-8. So the
+# native reframe's float32 products lose more than the reference's same float32
+# products do; why (their order? the padded rows?) is not found yet.
 FLOAT32_CCIPCA_GAP = pytest.mark.xfail(
     strict=True,
     reason="native float32 CCIPCA (Rayleigh-Ritz) at K = 40 is ~40x less accurate than "
