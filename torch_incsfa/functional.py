@@ -130,10 +130,11 @@ def reframe(
     """Re-orthonormalise ``vectors`` and move the subspace statistics into the new frame
     (and to the Ritz vectors, with ``rayleigh_ritz``). Returns the new vectors and the
     change of frame coordinates, for the statistics of an owning layer."""
-    norms = vectors.norm(dim=1)  # (K,)
-    units = orthonormalize(vectors) / norms.clamp_min(TINY)[:, None]  # (K, I)
+    orthogonal = orthonormalize(vectors)  # each row keeps its norm
     if not hyper.track_subspace:
-        return orthonormalize(vectors), Reframe(None)
+        return orthogonal, Reframe(None)
+    norms = vectors.norm(dim=1)  # (K,)
+    units = orthogonal / norms.clamp_min(TINY)[:, None]  # (K, I)
     change = None
     covariance = torch.zeros_like(state.frame_covariance)
     if progress.framed:
