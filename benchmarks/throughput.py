@@ -30,7 +30,7 @@ from pathlib import Path
 
 import torch
 
-from torch_incsfa import CIMCA, IncSFA, reference
+from torch_incsfa import CIMCA, IncSFA, backends, reference
 from torch_incsfa.amnesic import Amnesia
 
 from .common import Pinned, machine, run_isolated, table, time_alternately
@@ -82,15 +82,27 @@ def bench_single(stream: torch.Tensor, mdp_python: str | None) -> dict:
     reference_rate = timings["torch"].rate(len(torch_x))
     forward = time_alternately({"forward": lambda: layers["native"](native_x)}, setup=fresh)
     forward_rate = forward["forward"].rate(len(native_x))
+    # One sample per call, as an agent's loop feeds the layer: each call's validation,
+    # records and dispatch are in the rate.
+    samples = list(native_x[:2000])
+
+    def per_call() -> None:
+        with backends.native.using("native"):
+            for sample in samples:
+                layers["native"].layer.update(sample)
+
+    calls = time_alternately({"per_call": per_call}, setup=fresh)["per_call"].rate(len(samples))
     rows = [
         {"what": "IncSFA native, update() (defaults: rule eigen)", **native},
         {"what": "IncSFA native, forward() (outputs too)", **forward_rate},
+        {"what": "IncSFA native, update() of one sample per call", **calls},
         {"what": "IncSFA native, rule cimca (the previous release's setting)", **cimca},
         {"what": "IncSFA torch reference path (defaults)", **reference_rate},
     ]
     result = {
         "native_updates_per_s": native,
         "native_forward_per_s": forward_rate,
+        "native_one_sample_calls_per_s": calls,
         "native_cimca_updates_per_s": cimca,
         "torch_updates_per_s": reference_rate,
         "speedup_vs_torch_path": native["wall"] / reference_rate["wall"],

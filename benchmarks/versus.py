@@ -4,8 +4,11 @@ both see the same machine load.
 
     python -m benchmarks.versus --rev f1248f1 --rounds 5
     python -m benchmarks.versus --rev f1248f1 --streams 64   # B parallel streams
+    python -m benchmarks.versus --rev f1248f1 --per-call     # one sample per call
 
-With ``--streams B`` each update is one time step of B streams (cut from one room walk,
+With ``--per-call`` every sample is its own ``update()`` call, as in an agent's loop
+(``for frame in stream: sfa(frame)``): the rate then includes each call's validation and
+dispatch. With ``--streams B`` each update is one time step of B streams (cut from one room walk,
 as ``benchmarks.throughput``'s streams section does) and the rate is in samples/s.
 
 The revision is checked out with ``git worktree`` into a temporary folder and its native
@@ -76,6 +79,7 @@ else:
     walk, _ = room_walk(B * 600 + steps + 10, seed=0)
     x = torch.stack([walk[b * 600 : b * 600 + steps + 10] for b in range(B)])
     warm, timed = x[:, :10], x[:, 10:]
+samples = list(timed) if params["per_call"] else [timed]  # one (I,) sample a call
 best = float("inf")
 for _ in range(3):
     torch.manual_seed(0)
@@ -85,14 +89,17 @@ for _ in range(3):
     with learning():
         sfa.update(warm)
         start = time.perf_counter()
-        sfa.update(timed)
+        for chunk in samples:
+            sfa.update(chunk)
         best = min(best, time.perf_counter() - start)
 print(json.dumps(B * steps / best))
 """
 
 
-def rate(root: Path, extensions: Path, config: dict, steps: int, streams: int) -> float:
-    params = {"root": str(root), "steps": steps, "config": config, "streams": streams}
+def rate(root: Path, extensions: Path, config: dict, steps: int, streams: int,
+         per_call: bool) -> float:  # fmt: skip
+    params = {"root": str(root), "steps": steps, "config": config, "streams": streams,
+              "per_call": per_call}  # fmt: skip
     env = {**os.environ, "TORCH_EXTENSIONS_DIR": str(extensions), "PYTHONPATH": str(root)}
     out = subprocess.run([sys.executable, "-c", TIMER, json.dumps(params)], cwd=root, env=env,
                          check=True, capture_output=True, text=True)  # fmt: skip
@@ -112,9 +119,17 @@ def main(argv: list[str] | None = None) -> int:
         help="time steps timed (default 20,000; 400 with --streams)",
     )
     parser.add_argument("--streams", type=int, default=1, help="B parallel streams")
+    parser.add_argument(
+        "--per-call",
+        action="store_true",
+        help="one sample per update() call (the per-call cost: validation, records, "
+        "dispatch) instead of one call for all steps",
+    )
     args = parser.parse_args(argv)
+    if args.per_call and args.streams != 1:
+        parser.error("--per-call times one stream (leave out --streams)")
     old_config, new_config = json.loads(args.old), json.loads(args.new)
-    steps = args.steps or (20_000 if args.streams == 1 else 400)
+    steps = args.steps or (3_000 if args.per_call else 20_000 if args.streams == 1 else 400)
     unit = "updates/s" if args.streams == 1 else "samples/s"
     with tempfile.TemporaryDirectory() as tmp:
         tree = Path(tmp) / "tree"
@@ -128,7 +143,9 @@ def main(argv: list[str] | None = None) -> int:
             rates: dict[str, list[float]] = {name: [] for name in sides}
             for _ in range(args.rounds):
                 for name, (root, extensions, config) in sides.items():
-                    rates[name].append(rate(root, extensions, config, steps, args.streams))
+                    rates[name].append(
+                        rate(root, extensions, config, steps, args.streams, args.per_call)
+                    )
         finally:
             subprocess.run(["git", "worktree", "remove", "--force", str(tree)], cwd=ROOT,
                            check=False, capture_output=True)  # fmt: skip
