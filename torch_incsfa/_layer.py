@@ -119,8 +119,8 @@ class StatefulLayer(nn.Module):
     def _memo(self, name: str, key: tuple, build: Callable[[], Any]) -> Any:
         """``build()``, kept while ``key`` (everything it is built from) stays equal.
         The layers read their records on every learning call, and they are called
-        sample by sample: rebuilding the frozen records each time cost ~10 us a call
-        (a tenth of learning one sample)."""
+        sample by sample (``python -m benchmarks.versus --rev REV --per-call`` measures
+        that rate)."""
         memo = self.__dict__.get("_memos")
         if memo is None:
             memo = self.__dict__["_memos"] = {}

@@ -16,7 +16,7 @@ named after its field (``whitening_orthonormalize_every``, ``cimca_lr``, ...; "o
 The modules call :func:`ccipca_learn` / :func:`incsfa_learn` below, which flatten the
 records into the operator's arguments; on plain CPU tensors in eager mode they call the
 CPU kernel's body on the records directly (what the dispatcher would pick, without
-the ~50 us of flattening and dispatch a call). :func:`torch.library.opcheck` checks
+the flattening and dispatch, which halved the one-sample-per-call rate). :func:`torch.library.opcheck` checks
 the schema against the kernels (``tests/test_ops.py``).
 """
 
@@ -285,8 +285,9 @@ def _eager_cpu(samples: Tensor, buffer: Tensor) -> bool:
     """Whether the modules may call the CPU kernel on the records themselves, as the
     dispatcher would: plain CPU tensors, run eagerly, with nothing that has to see the
     operator (``torch.compile``, fake tensors, a ``TorchDispatchMode``). Flattening the
-    records into ~40 arguments and back, and the dispatch, cost about 50 us a call:
-    as much as learning one sample (the layers are called sample by sample)."""
+    records into ~40 arguments and back, and the dispatch, cost as much as learning one
+    sample: they halved the one-sample-per-call rate (``benchmarks.versus --per-call``,
+    docs/performance.md)."""
     return (
         type(samples) is Tensor
         and type(buffer) is Tensor

@@ -1527,7 +1527,7 @@ void incsfa_loop_impl(const at::Tensor& x, const at::Tensor& is_init, IncSFAStat
 }
 
 // x is (T, I), or (1, T, I) as the operator lays one stream out (viewed here as (T, I):
-// the views cost ~1 us each in Python, and one-sample calls are the common case); out
+// each Python view is a tensor op of its own, and one-sample calls are the common case); out
 // and is_init likewise.
 void incsfa_loop(const at::Tensor& input, const at::Tensor& input_starts,
                  const std::vector<at::Tensor>& state, const at::Tensor& base_lr,
@@ -1902,7 +1902,7 @@ void incsfa_streams_loop(const at::Tensor& x, const at::Tensor& is_init,
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   // The hyperparameters, read by name once per distinct record (_native.py keeps the
   // parsed ones): a loop call takes the parsed record, not the table, because
-  // converting and checking ~15 named entries cost ~4 us a call, and the layers are
+  // converting and checking ~15 named entries each call added up, and the layers are
   // called sample by sample.
   pybind11::class_<CCIPCAHyper>(m, "CCIPCAHyper");
   pybind11::class_<IncSFAHyper>(m, "IncSFAHyper");
