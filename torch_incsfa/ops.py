@@ -15,9 +15,10 @@ named after its field (``whitening_orthonormalize_every``, ``cimca_lr``, ...; "o
 
 The modules call :func:`ccipca_learn` / :func:`incsfa_learn` below, which flatten the
 records into the operator's arguments; on plain CPU tensors in eager mode they call the
-CPU kernel's body on the records directly (what the dispatcher would pick, without
-the flattening and dispatch, which halved the one-sample-per-call rate). :func:`torch.library.opcheck` checks
-the schema against the kernels (``tests/test_ops.py``).
+CPU kernel's body on the records directly (what the dispatcher would pick, without the
+flattening and dispatch, which halved the one-sample-per-call rate).
+:func:`torch.library.opcheck` checks the schema against the kernels
+(``tests/test_ops.py``).
 """
 
 from __future__ import annotations
