@@ -5,11 +5,14 @@ commit 5232a44) with the eval-mode outputs they gave then.
 If a refactor moves constructor arguments, adapt ``_build`` (the stored arguments are
 the few that fix the buffers' shapes and the rule), never the fixture. If the format
 changes, the version-2 checkpoints must load through a migration
-(torch_incsfa/_checkpoint.py) and give the same outputs.
+(torch_incsfa/_checkpoint.py) and give the same outputs: the same buffers bit for bit,
+the same eval outputs to the rounding of a dot product (the machine that wrote them had
+another instruction set, and so another BLAS kernel, than the one reading them).
 """
 
 from __future__ import annotations
 
+import copy
 import json
 from collections import OrderedDict
 from pathlib import Path
@@ -80,14 +83,43 @@ def test_the_fixture_is_what_it_says() -> None:
         assert {checkpoint._metadata[path]["version"] for path in layers} == {2}, name
 
 
+def _affine_reference(layer: nn.Module, x: Tensor) -> tuple[Tensor, Tensor, int]:
+    """The loaded eval map ``y = (x - mean) @ weight.T`` (per field for ReceptiveFields)
+    evaluated in float64 from a float64 copy of the layer's buffers, the scale
+    ``|x - mean| @ |weight|.T`` of each output's dot product, and its length."""
+    ref = copy.deepcopy(layer).double().eval()
+    x = x.double()
+    with torch.no_grad():
+        if isinstance(ref, torch_incsfa.ReceptiveFields):
+            means, weights = ref._affine_maps()  # (F, d), (F, J, d)
+            centred = ref.fields(x) - means  # (N, F, d)
+            y = torch.einsum("nfd,fjd->nfj", centred, weights).reshape(len(x), -1)
+            scale = torch.einsum("nfd,fjd->nfj", centred.abs(), weights.abs())
+            return y, scale.reshape(len(x), -1), ref.field_dim
+        centred = x - ref.mean
+        return centred @ ref.weight.T, centred.abs() @ ref.weight.abs().T, ref.in_features
+
+
 @pytest.mark.parametrize("name", list(LAYERS))
 def test_version_2_checkpoint_gives_the_same_outputs(name) -> None:
     layer = _loaded(name)
-    for key, value in DATA["checkpoints"][name].items():
+    for key, value in DATA["checkpoints"][name].items():  # loading copies: bit-identical
         assert torch.equal(layer.state_dict()[key], value), key
     layer.eval()
+    probe, stored = DATA["probes"][name], DATA["outputs"][name]
     with torch.no_grad():
-        assert torch.equal(layer(DATA["probes"][name]), DATA["outputs"][name])
+        y = layer(probe)
+    assert y.shape == stored.shape and y.dtype == stored.dtype
+    # Not bit for bit: the stored outputs came from another CPU, whose BLAS orders the
+    # products of (x - mean) @ weight.T its own way. Both they and today's outputs must
+    # be the float64 evaluation of the loaded map up to the forward error of a d-term
+    # dot product, gamma_d <= d u (u = eps / 2) in units of |x - mean| @ |weight|.T: twice
+    # that, plus 8 ulps for the rounding of the weight itself (measured: at most 2.6).
+    reference, scale, d = _affine_reference(layer, probe)
+    tolerance = (d + 8) * torch.finfo(stored.dtype).eps * scale
+    for outputs in (y, stored):
+        error = (outputs.double() - reference).abs()
+        assert bool((error <= tolerance).all()), float((error / tolerance).max())
     _continue_training(name, layer)
 
 

@@ -166,10 +166,17 @@ RULES = {"eigen": {}, "cimca": {"rule": RATE}}
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 def test_native_is_chunk_invariant_bit_for_bit(dtype, rule, random_chunks) -> None:
     # The loop tracks row norms between samples; they are carried from one call to the
-    # next, so splitting the stream changes nothing, not even rounding.
+    # next, so splitting the stream changes nothing, not even rounding. Guaranteed by
+    # construction within one build on one machine: every sum runs in fixed lanes and a
+    # fixed order whatever the sample's address (in one call sample t sits at byte
+    # t * I * itemsize, in one-sample calls at a fresh allocation; the input shifted by one
+    # element misaligns every row). Across builds and machines the results differ by
+    # rounding (docs/reliability.md, "Bit-identical, and where not").
     x, is_init = _stream(dtype), _is_init()
+    shifted = torch.empty(x.numel() + 1, dtype=dtype)[1:].view_as(x).copy_(x)
+    assert shifted.is_contiguous() and shifted.data_ptr() % 16 != 0
     layers = []
-    for _ in range(3):
+    for _ in range(4):
         torch.manual_seed(0)
         layers.append(IncSFA(IN, 3, whitening_dim=5, dtype=dtype, **RULES[rule]))
     with backends.native.using("native"):
@@ -177,7 +184,8 @@ def test_native_is_chunk_invariant_bit_for_bit(dtype, rule, random_chunks) -> No
         chunks = random_chunks(STEPS, 2)
         chunked = torch.cat([layers[1](x[a:b], is_init[a:b]) for a, b in chunks])
         single = torch.stack([layers[2](x[t], is_init[t : t + 1]) for t in range(STEPS)])
-    for other, y in [(layers[1], chunked), (layers[2], single)]:
+        misaligned = layers[3](shifted, is_init)
+    for other, y in [(layers[1], chunked), (layers[2], single), (layers[3], misaligned)]:
         assert torch.equal(y, whole)
         for key, value in layers[0].state_dict().items():
             assert torch.equal(value, other.state_dict()[key]), key

@@ -55,6 +55,7 @@ _SOURCE = Path(__file__).resolve().parent / "csrc" / "stream.cpp"
 
 _lock = threading.Lock()
 _module: ModuleType | None = None
+_kind: str | None = None  # the build _module is (see build_kind)
 _error: str | None = None
 _warned: set[str] = set()
 
@@ -101,8 +102,24 @@ BUILDING = "torch_incsfa: compiling the native kernels, once per machine, about 
 """The line written to stderr when a build starts."""
 
 
+BUILDS = ("auto", "native", "portable")
+"""The values of ``TORCH_INCSFA_NATIVE_BUILD``: ``auto`` (or unset/empty) tries the build
+for this CPU (``-march=native``) and then the portable one; ``native`` and ``portable``
+try only that one (``portable``: the compiler's baseline instruction set, what the tests
+run a second time with to stand in for another machine)."""
+_BUILD_ENV = "TORCH_INCSFA_NATIVE_BUILD"
+
+
+def _build_choice() -> str:
+    choice = os.environ.get(_BUILD_ENV, "").strip() or "auto"
+    if choice not in BUILDS:
+        raise ValueError(f"{_BUILD_ENV} must be one of {BUILDS}, got {choice!r}")
+    return choice
+
+
 def _attempts() -> list[tuple[str, list[str]]]:
-    """``(kind, compiler flags)`` of the builds to try, best first."""
+    """``(kind, compiler flags)`` of the builds to try, best first (``$TORCH_INCSFA_NATIVE_BUILD``
+    picks one of them, see :data:`BUILDS`)."""
     # -fno-math-errno: sqrt may not touch errno, so loops around it still vectorise;
     # -ffp-contract=fast: fused multiply-adds (one rounding instead of two).
     base = ["-O3", "-fopenmp-simd", "-ffp-contract=fast", "-fno-math-errno"]
@@ -111,7 +128,17 @@ def _attempts() -> list[tuple[str, list[str]]]:
     native = [*base, "-march=native", "-mprefer-vector-width=512"]
     # -march=native code must not be reused by a machine with other instructions (a
     # shared home directory): the CPU's feature flags are part of its key.
-    return [(f"native_{_cpu_tag()}", native), ("portable", base)]
+    builds = {"native": (f"native_{_cpu_tag()}", native), "portable": ("portable", base)}
+    choice = _build_choice()
+    return list(builds.values()) if choice == "auto" else [builds[choice]]
+
+
+def build_kind() -> str | None:
+    """Which build is loaded: ``"native_<cpu>"`` (``-march=native``, ``<cpu>`` a hash of
+    the CPU's feature flags) or ``"portable"``; ``None`` if none could be built. Builds
+    the extension on first call."""
+    native_module()
+    return _kind
 
 
 def extension_name(kind: str, flags: list[str], source: bytes) -> str:
@@ -180,25 +207,28 @@ def _announce_build() -> None:
         print(BUILDING, file=sys.stderr, flush=True)
 
 
-def _build() -> ModuleType:
+def _build(attempts: list[tuple[str, list[str]]]) -> tuple[ModuleType, str]:
     errors = []
-    for kind, flags in _attempts():
+    for kind, flags in attempts:
         try:
-            return _load_or_build(kind, flags)
+            return _load_or_build(kind, flags), kind
         except Exception as exc:  # any build failure means: try the next, then fall back
             errors.append(f"{kind} build: {type(exc).__name__}: {str(exc).strip()[-400:]}")
     raise RuntimeError("; ".join(errors))
 
 
 def native_module() -> ModuleType | None:
-    """The compiled extension, building it on first call; ``None`` if that failed."""
-    global _module, _error
+    """The compiled extension, building it on first call; ``None`` if that failed. A
+    ``$TORCH_INCSFA_NATIVE_BUILD`` that is none of :data:`BUILDS` raises ``ValueError``
+    (a typo must not silently select the slow path)."""
+    global _module, _kind, _error
     if _module is not None or _error is not None:
         return _module
+    attempts = _attempts()
     with _lock:
         if _module is None and _error is None:
             try:
-                _module = _build()
+                _module, _kind = _build(attempts)
             except Exception as exc:
                 _error = str(exc)
     return _module

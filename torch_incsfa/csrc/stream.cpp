@@ -1113,17 +1113,36 @@ void prepare_sample(const T* __restrict sample, T* __restrict mean, bool center,
                     T* __restrict d, T* rr_out, T* a_out) {
   T w_old = T(1), w_new = T(0);
   if (center) amnesic_weights(T(n), am, &w_old, &w_new);
-  T rr = T(0), a = T(0);
-#pragma omp simd reduction(+ : rr, a)
-  for (int64_t i = 0; i < I; ++i) {
+  // The sums in fixed lanes (as dot), not `omp simd reduction`: that lets the compiler
+  // pick the order, and it peels iterations to align `sample`, which sits at another
+  // offset in every row of a chunk: one call and sample-by-sample calls would round
+  // differently (seen on AVX2, 1e-15 after 63 steps).
+  constexpr int L = kPassLanes<T>;
+  T rr_[L] = {}, a_[L] = {};
+  const auto one = [&](int64_t i) {
     const T m = center ? mean[i] * w_old + w_new * sample[i] : mean[i];
     mean[i] = m;
     const T ui = sample[i] - m;
     u[i] = ui;
     r[i] = ui;
+    return ui;
+  };
+  int64_t i = 0;
+  for (; i + L <= I; i += L) {
+    for (int l = 0; l < L; ++l) {
+      const T ui = one(i + l);
+      rr_[l] += ui * ui;
+      a_[l] += ui * v0[i + l];
+    }
+  }
+  T rr = T(0), a = T(0);
+  for (; i < I; ++i) {
+    const T ui = one(i);
     rr += ui * ui;
     a += ui * v0[i];
   }
+  rr = lane_sum(rr_, rr);
+  a = lane_sum(a_, a);
   if (d != nullptr) {
 #pragma omp simd
     for (int64_t i = 0; i < I; ++i) d[i] = sample[i] - previous[i];
@@ -1823,13 +1842,9 @@ void incsfa_streams_impl(const at::Tensor& x, const at::Tensor& is_init, IncSFAS
     T spread = T(0);  // the largest |u_b|^2 of the step
     for (int64_t b = 0; b < B; ++b) {
       T* __restrict ub = U + b * ld;
-      T sq = T(0);
-#pragma omp simd reduction(+ : sq)
-      for (int64_t i = 0; i < I; ++i) {
-        ub[i] -= m[i];
-        sq += ub[i] * ub[i];
-      }
-      spread = std::max(spread, sq);
+#pragma omp simd
+      for (int64_t i = 0; i < I; ++i) ub[i] -= m[i];
+      spread = std::max(spread, sumsq(ub, I));
     }
     // The Gram form gets the residuals' norms as differences of inner products: exact in
     // exact arithmetic, but a sample orders of magnitude above what the components hold
