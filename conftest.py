@@ -23,3 +23,20 @@ _OPTIONAL = {
 collect_ignore += [
     path for path, package in _OPTIONAL.items() if importlib.util.find_spec(package) is None
 ]
+
+
+def pytest_report_header(config) -> list[str]:
+    """What the numbers of this run depend on: the instruction set of torch's kernels and
+    of the native build (see README, "Tested platforms")."""
+    import os
+
+    import torch
+
+    from torch_incsfa import _native, backends
+
+    mkl = os.environ.get("MKL_ENABLE_INSTRUCTIONS", "the CPU's")
+    return [
+        f"torch {torch.__version__}: CPU capability {torch.backends.cpu.get_cpu_capability()}, "
+        f"MKL instructions {mkl}; torch_incsfa backend {backends.native.mode}, "
+        f"native build {_native.build_kind()}"
+    ]

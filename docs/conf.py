@@ -26,6 +26,9 @@ extensions = [
     "sphinx.ext.autodoc",
     "sphinx.ext.napoleon",
     "sphinx.ext.mathjax",
+    # MathJax from the build's own _static/mathjax, not from a CDN: the pages are read
+    # offline too (docs/check_offline.py, run by .ci/test, checks every page).
+    "sphinx-mathjax-offline",
     "sphinx.ext.viewcode",
     "sphinx.ext.intersphinx",
     "myst_parser",

@@ -192,10 +192,12 @@ def test_native_is_chunk_invariant_bit_for_bit(dtype, rule, random_chunks) -> No
 
 
 @pytest.mark.parametrize("rule", sorted(RULES))
-def test_native_continues_after_a_checkpoint(tmp_path, rule) -> None:
-    # A restored layer recomputes the tracked norms from its vectors: equal to rounding.
-    x = _stream(torch.float64)
-    kwargs = {"dtype": torch.float64, **RULES[rule]}
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_native_continues_after_a_checkpoint(tmp_path, rule, dtype) -> None:
+    # A restored layer recomputes the tracked norms from its vectors with the lanes and
+    # order the loop carries them in (sumsq is dot): bit-identical, as chunking is.
+    x = _stream(dtype)
+    kwargs = {"dtype": dtype, **RULES[rule]}
     with backends.native.using("native"):
         torch.manual_seed(0)
         straight = IncSFA(IN, 2, whitening_dim=4, **kwargs)
@@ -208,7 +210,8 @@ def test_native_continues_after_a_checkpoint(tmp_path, rule) -> None:
         resumed = IncSFA(IN, 2, whitening_dim=4, **kwargs)
         resumed.load_state_dict(torch.load(tmp_path / "sfa.pt", weights_only=True))
         resumed(x[150:])
-    _assert_same_state(straight, resumed, torch.float64)
+    for key, value in straight.state_dict().items():
+        assert torch.equal(value, resumed.state_dict()[key]), key
 
 
 @pytest.mark.parametrize("rule", sorted(RULES))
@@ -240,11 +243,12 @@ def test_unavailable_native_backend_falls_back_with_one_warning(monkeypatch) -> 
     monkeypatch.setattr(_native, "_error", "no compiler (simulated)")
     monkeypatch.setattr(_native, "_warned", set())
     x = _stream(torch.float32)[:30]
-    with pytest.warns(RuntimeWarning, match="could not be built.*no compiler"):
-        IncSFA(IN, 2, whitening_dim=4)(x)
-    with warnings.catch_warnings():
-        warnings.simplefilter("error")
-        CCIPCA(IN, 2)(x)  # only once per process
+    with backends.native.using("auto"):  # the default, whatever TORCH_INCSFA_BACKEND says
+        with pytest.warns(RuntimeWarning, match="could not be built.*no compiler"):
+            IncSFA(IN, 2, whitening_dim=4)(x)
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            CCIPCA(IN, 2)(x)  # only once per process
     with backends.native.using("native"):
         with pytest.raises(RuntimeError, match="native backend could not be built"):
             IncSFA(IN, 2, whitening_dim=4)(x)

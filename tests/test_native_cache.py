@@ -144,3 +144,36 @@ def test_another_checkout_of_the_same_source_shares_the_build(built_entry, tmp_p
     done = _load_in_new_process(built_entry.parent)  # and this checkout still loads it
     assert Path(done.stdout.strip()).parent == built_entry
     assert _snapshot(built_entry) == before
+
+
+# --- which build: TORCH_INCSFA_NATIVE_BUILD ----------------------------------------------
+@pytest.mark.parametrize(
+    ("choice", "kinds"),
+    [("", ["native", "portable"]), ("auto", ["native", "portable"]),
+     ("native", ["native"]), (" portable ", ["portable"])],
+)  # fmt: skip
+def test_the_build_choice_picks_the_attempts(monkeypatch, choice, kinds) -> None:
+    monkeypatch.setenv("TORCH_INCSFA_NATIVE_BUILD", choice)
+    attempts = _native._attempts()
+    assert [kind.split("_")[0] for kind, _ in attempts] == kinds
+    for kind, flags in attempts:  # only the CPU's own build may use its instructions
+        assert ("-march=native" in flags) == kind.startswith("native_"), kind
+
+
+def test_a_wrong_build_choice_raises_and_caches_nothing(monkeypatch) -> None:
+    monkeypatch.setattr(_native, "_module", None)
+    monkeypatch.setattr(_native, "_kind", None)
+    monkeypatch.setattr(_native, "_error", None)
+    monkeypatch.setenv("TORCH_INCSFA_NATIVE_BUILD", "avx512")
+    with pytest.raises(ValueError, match=r"TORCH_INCSFA_NATIVE_BUILD must be one of .*'avx512'"):
+        _native.native_module()
+    assert _native._module is None and _native._error is None  # fixed env: builds then
+
+
+@pytest.mark.skipif(not _native.is_available(), reason="the native kernels could not be built")
+def test_the_loaded_build_is_the_one_chosen() -> None:
+    kind = _native.build_kind()
+    choice = os.environ.get("TORCH_INCSFA_NATIVE_BUILD", "").strip() or "auto"
+    assert kind == "portable" or kind.startswith("native_")
+    if choice != "auto":
+        assert kind.split("_")[0] == choice
