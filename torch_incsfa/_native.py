@@ -110,13 +110,6 @@ run a second time with to stand in for another machine)."""
 _BUILD_ENV = "TORCH_INCSFA_NATIVE_BUILD"
 
 
-def _build_choice() -> str:
-    choice = os.environ.get(_BUILD_ENV, "").strip() or "auto"
-    if choice not in BUILDS:
-        raise ValueError(f"{_BUILD_ENV} must be one of {BUILDS}, got {choice!r}")
-    return choice
-
-
 def _attempts() -> list[tuple[str, list[str]]]:
     """``(kind, compiler flags)`` of the builds to try, best first (``$TORCH_INCSFA_NATIVE_BUILD``
     picks one of them, see :data:`BUILDS`)."""
@@ -129,7 +122,7 @@ def _attempts() -> list[tuple[str, list[str]]]:
     # -march=native code must not be reused by a machine with other instructions (a
     # shared home directory): the CPU's feature flags are part of its key.
     builds = {"native": (f"native_{_cpu_tag()}", native), "portable": ("portable", base)}
-    choice = _build_choice()
+    choice = backends.environment_choice(_BUILD_ENV, BUILDS)
     return list(builds.values()) if choice == "auto" else [builds[choice]]
 
 

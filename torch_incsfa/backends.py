@@ -37,12 +37,18 @@ MODES = ("auto", "native", "torch")
 _ENV = "TORCH_INCSFA_BACKEND"
 
 
+def environment_choice(variable: str, choices: tuple[str, ...]) -> str:
+    """The value of the environment variable ``variable``, one of ``choices`` (whose first
+    is the default: unset, or set but empty as shells use it); anything else raises
+    ``ValueError`` naming the variable."""
+    value = os.environ.get(variable, "").strip() or choices[0]
+    if value not in choices:
+        raise ValueError(f"{variable} must be one of {choices}, got {value!r}")
+    return value
+
+
 def _environment_mode() -> str:
-    # Set but empty (``TORCH_INCSFA_BACKEND=``) means unset, as shells use it.
-    mode = os.environ.get(_ENV, "").strip() or "auto"
-    if mode not in MODES:
-        raise ValueError(f"{_ENV} must be one of {MODES}, got {mode!r}")
-    return mode
+    return environment_choice(_ENV, MODES)
 
 
 class NativeBackend:
