@@ -309,6 +309,29 @@ void ccipca_sample(T* __restrict V, int64_t ld, int64_t* __restrict counts,
 }
 
 // A (rows, cols) view of raw memory whose rows are ld elements apart (no copy).
+// Storage on 64-byte boundaries for the scratch matrices handed to the BLAS inside the
+// loops: a BLAS may choose its kernel, and so its order of additions, by the operands'
+// alignment, and a plain std::vector lands wherever the heap has room, so a stream cut
+// into calls could round differently. (The large operands are torch allocations or the
+// padded workspaces, 64-byte aligned already.)
+template <typename T>
+struct Aligned64 {
+  using value_type = T;
+  Aligned64() = default;
+  template <typename U>
+  Aligned64(const Aligned64<U>&) {}
+  T* allocate(std::size_t n) {
+    return static_cast<T*>(::operator new(n * sizeof(T), std::align_val_t(64)));
+  }
+  void deallocate(T* p, std::size_t) { ::operator delete(p, std::align_val_t(64)); }
+  template <typename U>
+  bool operator==(const Aligned64<U>&) const { return true; }
+  template <typename U>
+  bool operator!=(const Aligned64<U>&) const { return false; }
+};
+template <typename T>
+using AlignedVector = std::vector<T, Aligned64<T>>;
+
 template <typename T>
 at::Tensor wrap(T* data, int64_t rows, int64_t cols, int64_t ld = -1) {
   return at::from_blob(data, {rows, cols}, {ld < 0 ? cols : ld, 1},
@@ -885,7 +908,8 @@ struct Frame {
   int64_t pld;
 
   // The re-orthonormalisation's scratch, and the change of coordinates it leaves.
-  std::vector<T> units_, coef_, change_;
+  std::vector<T> units_, coef_;
+  AlignedVector<T> change_;  // a BLAS operand (carry)
 
   Frame(CCIPCAState& s, const CCIPCAHyper& hyper)
       : h(hyper), F(s.frame.data_ptr<T>()), covariance(s.frame_covariance.data_ptr<T>()),
@@ -1326,7 +1350,7 @@ void cimca_batch(T* W, int64_t J, int64_t K, const T* dz, int64_t m, const T* lr
 // two Gram matrices (both have the same Frobenius norm). For one derivative it is |dz|^2,
 // taken directly (no product to form at every step of one stream).
 template <typename T>
-T derivative_size(const T* dz, int64_t m, int64_t K, std::vector<T>& scratch) {
+T derivative_size(const T* dz, int64_t m, int64_t K, AlignedVector<T>& scratch) {
   if (m == 1) return dot(dz, dz, K);
   const int64_t n = std::min(m, K);
   scratch.resize(size_t(n * n));
@@ -1367,7 +1391,8 @@ struct SlowFeatures {
   const T* lr0;
   int64_t dn, nder;
   T dnorm;
-  std::vector<T> dz, lr, coef, work, gwork;
+  std::vector<T> lr, coef, work;
+  AlignedVector<T> dz, gwork;  // BLAS operands (derivative_size)
 
   SlowFeatures(IncSFAState& s, const IncSFAHyper& hyper, const Amnesia<T>& a,
                const at::Tensor& base_lr)
@@ -1786,9 +1811,11 @@ void incsfa_streams_impl(const at::Tensor& x, const at::Tensor& is_init, IncSFAS
   // may depend on alignment, and a stream cut into calls must give the same bits).
   const int64_t ld = (I + 15) / 16 * 16;
   at::Tensor zbuf = at::zeros({2 * (C + B), ld}, x.options());
-  std::vector<T> r(size_t(B * I)), xbar(I), norms(K), scale(K), dproj(size_t(B * K)),
-      coords(size_t(2 * B * K));
-  std::vector<T> G(K * K), PQ(size_t(B * C)), M(size_t(K * C)), proj(size_t(B * K)), gwork;
+  std::vector<T> r(size_t(B * I)), xbar(I), norms(K), scale(K), coords(size_t(2 * B * K));
+  // The small matrices the GEMMs read or write, on 64-byte boundaries too.
+  AlignedVector<T> G(K * K), PQ(size_t(B * C)), M(size_t(K * C)), proj(size_t(B * K)),
+      dproj(size_t(B * K));
+  std::vector<T> gwork;
   std::vector<int64_t> learners;
   T* Zc = zbuf.data_ptr<T>();
   T* Zo = Zc + (C + B) * ld;
