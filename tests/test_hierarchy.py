@@ -3,6 +3,7 @@ independent reference (explicit loops, slicing, separate layers, closed-form sig
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import itertools
 import json
@@ -426,7 +427,10 @@ def test_independent_fields_native_call_is_bit_identical(threads: int, rule: str
     previous = torch.get_num_threads()
     torch.set_num_threads(threads)
     kwargs = {"out_features": 2, "whitening_dim": 4} | RULES[rule]
-    try:
+    # the native loops whatever TORCH_INCSFA_BACKEND says (the suite also runs with torch)
+    with contextlib.ExitStack() as stack:
+        stack.enter_context(backends.native.using("native"))
+        stack.callback(torch.set_num_threads, previous)
         torch.manual_seed(0)
         rf = ReceptiveFields(IncSFA, image_size=12, field_size=6, stride=3, **kwargs)
         torch.manual_seed(0)
@@ -444,8 +448,6 @@ def test_independent_fields_native_call_is_bit_identical(threads: int, rule: str
                 assert torch.equal(a, b), name
         if rule == "eigen":  # the solves ran: 300 samples, one every whitening_dim = 4
             assert all(bool(layer.slowness.gt(0).all()) for layer in rf.layers)
-    finally:
-        torch.set_num_threads(previous)
 
 
 def test_fields_of_different_rules_learn_through_their_own_calls() -> None:
