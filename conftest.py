@@ -35,8 +35,9 @@ def pytest_report_header(config) -> list[str]:
     from torch_incsfa import _native, backends
 
     mkl = os.environ.get("MKL_ENABLE_INSTRUCTIONS", "the CPU's")
+    build = _native.build_kind() if backends.native.enabled else "not used"
     return [
         f"torch {torch.__version__}: CPU capability {torch.backends.cpu.get_cpu_capability()}, "
         f"MKL instructions {mkl}; torch_incsfa backend {backends.native.mode}, "
-        f"native build {_native.build_kind()}"
+        f"native build {build}"
     ]
