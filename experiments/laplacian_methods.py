@@ -36,6 +36,7 @@ import torch
 from torch import Tensor
 
 from torch_incsfa import IncSFA
+from torch_incsfa.reference import sfa_from_moments
 
 from .cli import checked
 from .envs.gridworld import OBSERVATIONS, Layout, observe, random_walk
@@ -256,28 +257,13 @@ def stream_moments(data: StreamData, obs: str) -> tuple[Tensor, Tensor, Tensor]:
     return mean, second / total - torch.outer(mean, mean), derivative / n_diffs
 
 
-def sfa_from_moments(
-    mean: Tensor, covariance: Tensor, derivative_covariance: Tensor, out_features: int, dim: int
-) -> tuple[Tensor, Tensor]:
-    """Batch SFA from its statistics, the steps of :func:`torch_incsfa.reference.
-    batch_sfa`: whiten with the top ``dim`` principal components, then the
-    ``out_features`` directions of least derivative variance. Returns ``(weight (J, I),
-    mean)``, ``y = (x - mean) @ weight.T``."""
-    values, vectors = torch.linalg.eigh(covariance)  # ascending
-    components, eigenvalues = vectors[:, -dim:].flip(1).T, values[-dim:].flip(0)
-    whitening = components / eigenvalues.clamp_min(1e-12).sqrt()[:, None]  # (K, I)
-    whitened = whitening @ derivative_covariance @ whitening.T  # (K, K)
-    _, slow = torch.linalg.eigh(whitened)  # ascending
-    return slow[:, :out_features].T @ whitening, mean  # (J, K) @ (K, I) -> (J, I)
-
-
 def run_batch_sfa(
     layout: Layout, data: StreamData, obs: str, seed: int, budget: Budget
 ) -> MethodResult:
     """Exact batch SFA on the whole stream (float64, whitening dimension
-    :func:`whitening_dim`): :func:`sfa_from_moments` of :func:`stream_moments`, the
-    computation of :func:`torch_incsfa.reference.batch_sfa` (tested equal) without the
-    ``(T, I)`` stream in memory."""
+    :func:`whitening_dim`): :func:`torch_incsfa.reference.sfa_from_moments` of
+    :func:`stream_moments`, :func:`torch_incsfa.reference.batch_sfa` (tested equal)
+    without the ``(T, I)`` stream in memory."""
     dim = whitening_dim(layout, obs)
     start = time.perf_counter()
     weight, mean = sfa_from_moments(*stream_moments(data, obs), N_SLOW, dim)

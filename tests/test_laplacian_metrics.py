@@ -13,7 +13,6 @@ from experiments.laplacian_methods import (
     Budget,
     empirical_transitions,
     method,
-    sfa_from_moments,
     stream_data,
     stream_moments,
 )
@@ -24,7 +23,7 @@ from experiments.laplacian_metrics import (
     ground_truth,
     with_constant,
 )
-from torch_incsfa.reference import batch_sfa
+from torch_incsfa.reference import batch_sfa, sfa_from_moments
 
 
 def _orthogonal_complement(truth, generator) -> torch.Tensor:

@@ -158,3 +158,70 @@ def test_batch_references_reject_bad_input() -> None:
         reference.batch_sfa(torch.zeros(1, 3), 1, 1)
     with pytest.raises(ValueError, match=r"is_init must have shape \(6,\)"):
         reference.batch_sfa(torch.randn(6, 3), 1, 2, is_init=torch.zeros(5, dtype=torch.bool))
+
+
+# --- exact, rank-deficient inputs (issue 23) ------------------------------------------
+def _exact_toy(dtype: torch.dtype, steps: int = 3_000) -> tuple[torch.Tensor, torch.Tensor]:
+    """Three sines (slowest first) mixed exactly into 10 channels, one of them constant:
+    rank 3, no noise. Returns ``(x (T, 10), sources (T, 3))``."""
+    g = torch.Generator().manual_seed(7)
+    t = torch.arange(steps, dtype=torch.float64)
+    sources = torch.stack([torch.sin(t * w) for w in (0.004, 0.03, 0.2)], 1)
+    mixing = torch.randn(3, 10, generator=g, dtype=torch.float64)
+    mixing[:, 4] = 0.0  # a constant channel (a wall, a background pixel)
+    x = sources @ mixing + torch.randn(10, generator=g, dtype=torch.float64)
+    return x.to(dtype), sources
+
+
+def _corr(a: torch.Tensor, b: torch.Tensor) -> float:
+    return abs(float(torch.corrcoef(torch.stack([a.double(), b.double()]))[0, 1]))
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_pca_makes_up_no_direction_beyond_the_rank(dtype) -> None:
+    x, _ = _exact_toy(dtype)
+    components, eigenvalues, _ = reference.pca(x, 6)
+    assert bool((eigenvalues[:3] > 0).all()) and eigenvalues[3:].tolist() == [0.0] * 3
+    assert components[3:].abs().max() == 0  # zero rows, not arbitrary directions
+    gram = components[:3].double() @ components[:3].double().T
+    torch.testing.assert_close(gram, torch.eye(3, dtype=torch.float64), atol=1e-5, rtol=0)
+    # the three directions are those of the full-rank answer
+    _, values, _ = reference.pca(x, 3)
+    torch.testing.assert_close(eigenvalues[:3], values)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("whitening_dim", range(3, 11))
+def test_batch_sfa_whitens_only_the_directions_the_data_has(dtype, whitening_dim) -> None:
+    # Without rank handling (the earlier reference) the slowest feature's |corr| with the
+    # slowest source was 0.26 at K = 5 and 0.53 at K = 10: the whitening divided
+    # directions of rounding-level variance up to unit variance, and they came out
+    # "slowest". Now K > 3 gives the features of K = 3 and zero rows for the rest.
+    x, sources = _exact_toy(dtype)
+    weight, mean = reference.batch_sfa(x, 5, whitening_dim)
+    y = (x - mean) @ weight.T
+    assert bool(torch.isfinite(y).all())
+    for j in range(3):
+        assert _corr(y[:, j], sources[:, j]) >= 0.99, (j, _corr(y[:, j], sources[:, j]))
+    torch.testing.assert_close(y[:, :3].double().var(0, correction=0),
+                               torch.ones(3, dtype=torch.float64), rtol=1e-4, atol=0)  # fmt: skip
+    assert weight[3:].abs().max() == 0  # features beyond the rank: zero
+    at_rank, _ = reference.batch_sfa(x, 5, 3)
+    signs = torch.sign((weight[:3] * at_rank[:3]).sum(1, keepdim=True))
+    scale = float(at_rank.abs().max())
+    torch.testing.assert_close(weight[:3] * signs / scale, at_rank[:3] / scale,
+                               rtol=0, atol=1e-3 if dtype == torch.float32 else 1e-9)  # fmt: skip
+
+
+def test_batch_sfa_on_full_rank_data_is_unchanged_by_the_rank_rule(sinusoid_mixture) -> None:
+    # The computation without any rank rule, written out: noisy data have every
+    # direction, so nothing is dropped and the features are those of plain batch SFA.
+    x = sinusoid_mixture.x
+    weight, _ = reference.batch_sfa(x, 3, whitening_dim=8)
+    centred = x - x.mean(0)
+    values, vectors = torch.linalg.eigh(centred.T @ centred / len(x))
+    whitening = (vectors[:, -8:] / values[-8:].sqrt()).T  # (8, I)
+    dz = reference.temporal_differences(x) @ whitening.T
+    slow = torch.linalg.eigh(dz.T @ dz / len(dz))[1][:, :3].T @ whitening
+    signs = torch.sign((weight * slow).sum(1, keepdim=True))
+    torch.testing.assert_close(weight * signs, slow, rtol=1e-8, atol=1e-10)

@@ -21,6 +21,25 @@ def _check_samples(name: str, x: Tensor, is_init: Tensor | None = None) -> None:
         )
 
 
+def rank_tolerance(eigenvalues: Tensor, size: int) -> float:
+    """The eigenvalue below which a direction of a ``(size, size)`` covariance is taken
+    as one the data does not have: ``largest * size * eps`` of its dtype, the rounding
+    of a covariance's eigenvalues (the convention of ``numpy.linalg.matrix_rank``)."""
+    largest = float(eigenvalues.abs().max()) if eigenvalues.numel() else 0.0
+    return largest * size * torch.finfo(eigenvalues.dtype).eps
+
+
+def principal_components(covariance: Tensor, k: int) -> tuple[Tensor, Tensor]:
+    """The ``k`` principal components of a ``(I, I)`` covariance, largest first:
+    ``(components (k, I), eigenvalues (k,))``. Components beyond the effective rank
+    (:func:`rank_tolerance`) are zero rows with eigenvalue zero: directions the data
+    does not have are not made up."""
+    values, vectors = torch.linalg.eigh(covariance)  # ascending
+    components, eigenvalues = vectors[:, -k:].flip(1).T, values[-k:].flip(0)
+    present = eigenvalues > rank_tolerance(values, covariance.shape[0])
+    return components * present[:, None], eigenvalues * present
+
+
 def pca(x: Tensor, k: int) -> tuple[Tensor, Tensor, Tensor]:
     """Principal components of the rows of ``x`` (population covariance, ``1/T``).
 
@@ -30,7 +49,9 @@ def pca(x: Tensor, k: int) -> tuple[Tensor, Tensor, Tensor]:
 
     Returns:
         ``(components, eigenvalues, mean)``: ``(k, I)`` unit rows, largest
-        eigenvalue first; ``(k,)``; ``(I,)``.
+        eigenvalue first; ``(k,)``; ``(I,)``. Where the samples span fewer than ``k``
+        directions (:func:`rank_tolerance`), the rows beyond them are zero and their
+        eigenvalues zero.
 
     Examples::
 
@@ -47,8 +68,7 @@ def pca(x: Tensor, k: int) -> tuple[Tensor, Tensor, Tensor]:
     mean = x.mean(0)
     centred = x - mean
     covariance = centred.T @ centred / x.shape[0]  # (I, T) @ (T, I) -> (I, I)
-    values, vectors = torch.linalg.eigh(covariance)  # ascending
-    return vectors[:, -k:].flip(1).T, values[-k:].flip(0), mean
+    return (*principal_components(covariance, k), mean)
 
 
 def temporal_differences(x: Tensor, is_init: Tensor | None = None) -> Tensor:
@@ -57,6 +77,34 @@ def temporal_differences(x: Tensor, is_init: Tensor | None = None) -> Tensor:
     if is_init is not None:
         diffs = diffs[~is_init[1:].to(torch.bool)]
     return diffs
+
+
+def sfa_from_moments(
+    mean: Tensor,
+    covariance: Tensor,
+    derivative_covariance: Tensor,
+    out_features: int,
+    whitening_dim: int,
+) -> tuple[Tensor, Tensor]:
+    """Batch SFA from its sufficient statistics: whiten with the top ``whitening_dim``
+    principal components of ``covariance`` (``(I, I)``), then the ``out_features``
+    directions of least variance of ``derivative_covariance`` (``(I, I)``, the mean
+    outer product of the temporal differences) in the whitened space.
+
+    Only the directions the data has are whitened (:func:`principal_components`): with
+    fewer than ``whitening_dim`` of them the whitening has fewer rows, and features
+    beyond the whitened dimensions are zero rows of ``weight`` (scikit-learn-sfa's
+    ``fill_mode="zero"``). Returns ``(weight (J, I), mean)``, ``y = (x - mean) @ weight.T``.
+    """
+    components, eigenvalues = principal_components(covariance, whitening_dim)
+    kept = eigenvalues > 0
+    whitening = components[kept] / eigenvalues[kept].sqrt()[:, None]  # (r, I)
+    whitened = whitening @ derivative_covariance @ whitening.T  # (r, r)
+    _, slow = torch.linalg.eigh(whitened)  # ascending
+    weight = covariance.new_zeros(out_features, covariance.shape[0])
+    found = min(out_features, whitening.shape[0])
+    weight[:found] = slow[:, :found].T @ whitening  # (J', r) @ (r, I) -> (J', I)
+    return weight, mean
 
 
 def batch_sfa(
@@ -69,7 +117,8 @@ def batch_sfa(
 
     Whitens with the top ``whitening_dim`` principal components, then takes the
     eigenvectors of the derivative second-moment matrix :math:`E[\\dot z \\dot z^\\top]`
-    with the smallest eigenvalues, the same objective IncSFA learns incrementally.
+    with the smallest eigenvalues, the same objective IncSFA learns incrementally
+    (:func:`sfa_from_moments` of the samples' statistics).
 
     Args:
         x: ``(T, I)`` consecutive samples.
@@ -79,7 +128,9 @@ def batch_sfa(
 
     Returns:
         ``(weight, mean)`` with ``y = (x - mean) @ weight.T``, slowest feature first,
-        unit variance on ``x``. Signs are arbitrary.
+        unit variance on ``x``. Signs are arbitrary. Where the samples span fewer than
+        ``whitening_dim`` directions only those are whitened, and features beyond them
+        are zero.
 
     Examples::
 
@@ -92,11 +143,11 @@ def batch_sfa(
         1.0
     """
     _check_samples("batch_sfa", x, is_init)
-    components, eigenvalues, mean = pca(x, whitening_dim)
-    whitening = components / eigenvalues.clamp_min(1e-12).sqrt()[:, None]  # (K, I)
-    dz = temporal_differences(x, is_init) @ whitening.T  # (T-1, I) @ (I, K) -> (T-1, K)
-    _, vectors = torch.linalg.eigh(dz.T @ dz / dz.shape[0])  # ascending
-    return vectors[:, :out_features].T @ whitening, mean  # (J, K) @ (K, I) -> (J, I)
+    mean = x.mean(0)
+    centred = x - mean
+    covariance = centred.T @ centred / x.shape[0]  # (I, T) @ (T, I) -> (I, I)
+    dx = temporal_differences(x, is_init)  # (m, I)
+    return sfa_from_moments(mean, covariance, dx.T @ dx / dx.shape[0], out_features, whitening_dim)
 
 
 def laplacian_eigenmap(adjacency: Tensor, k: int) -> tuple[Tensor, Tensor]:
