@@ -7,7 +7,7 @@ import pytest
 import torch
 from torch import Tensor, nn
 
-from torch_incsfa import CCIPCA, CIMCA, IncSFA, ReceptiveFields, distributed
+from torch_incsfa import CCIPCA, CIMCA, IncSFA, ReceptiveFields, _native, backends, distributed
 
 IN = 6  # in_features of the conftest layers
 
@@ -413,17 +413,21 @@ def test_an_empty_backend_variable_means_unset(monkeypatch, small_stream) -> Non
 def test_a_call_that_would_leave_a_non_finite_buffer_is_undone(unchanged) -> None:
     # Found by tests/test_properties.py: a 1e20 spike after unit samples is within float64's
     # magnitude limit, but the shared fields' residuals drown in rounding and the third
-    # whitening vector ends NaN. The guard puts the state back and says why.
+    # whitening vector ends NaN. The guard puts the state back and says why. (That is the
+    # native loops' rounding: the PyTorch path stays finite on this input, so it is pinned.)
+    if not _native.is_available():
+        pytest.skip("native kernels not available")
     fields = ReceptiveFields(IncSFA, image_size=(2, 3), field_size=2, stride=1,
                              share_weights=True, out_features=2, whitening_dim=3,
                              dtype=torch.float64)  # fmt: skip
     g = torch.Generator().manual_seed(0)
-    fields(torch.randn(30, IN, generator=g, dtype=torch.float64))
     spike = torch.zeros(4, IN, dtype=torch.float64)
     spike[0, 0] = 1e20
-    with unchanged(fields), pytest.raises(ValueError, match="made the statistics non-finite"):
-        fields(spike)
-    fields(torch.randn(30, IN, generator=g, dtype=torch.float64))  # and it goes on learning
+    with backends.native.using("native"):
+        fields(torch.randn(30, IN, generator=g, dtype=torch.float64))
+        with unchanged(fields), pytest.raises(ValueError, match="made the statistics non-finite"):
+            fields(spike)
+        fields(torch.randn(30, IN, generator=g, dtype=torch.float64))  # and it goes on learning
     assert all(bool(torch.isfinite(b).all()) for b in fields.buffers() if b.is_floating_point())
 
 

@@ -22,6 +22,7 @@ from torch_incsfa import (
     IncSFA,
     QuadraticExpansion,
     ReceptiveFields,
+    _native,
     backends,
     quadratic_features,
     reference,
@@ -465,3 +466,44 @@ def test_fields_of_different_rules_learn_through_their_own_calls() -> None:
     expected = [layer(fields[:, f]) for f, layer in enumerate(separate)]
     assert torch.equal(y, torch.stack(expected, 1).reshape(200, -1))
     assert rf.layers[4].rule == "cimca" and int(rf.layers[4].n_derivatives) == 199
+
+
+# --- constant fields (issue 23) ---------------------------------------------------------
+needs_native = pytest.mark.skipif(not _native.is_available(), reason="no native kernels")
+
+
+def _pattern_with_a_wall(steps: int, wall_from: int) -> torch.Tensor:
+    """(T, 24, 24) a smooth moving pattern whose top-left 12 x 12 field is a constant wall
+    from step ``wall_from`` on."""
+    t = torch.arange(steps, dtype=torch.float64)[:, None, None]
+    i = torch.arange(24, dtype=torch.float64)[None, :, None]
+    j = torch.arange(24, dtype=torch.float64)[None, None, :]
+    images = torch.sin(0.3 * i + 0.01 * t) * torch.cos(0.25 * j - 0.013 * t)
+    images = images + 0.5 * torch.sin(0.002 * t)
+    images[wall_from:, :12, :12] = 0.7
+    return images.float()
+
+
+@pytest.mark.parametrize("backend", ["torch", pytest.param("native", marks=needs_native)])
+@pytest.mark.parametrize("wall_from", [0, 1500], ids=["constant", "constant-later"])
+def test_a_stack_learns_over_a_constant_field(backend, wall_from) -> None:
+    # Fields -> quadratic expansion -> IncSFA over an image with a constant wall. Before the
+    # slow solve stayed in the span the frame covariance has, the constant field's slow
+    # features came from directions of rounding-level variance, the expansion squared
+    # them and the top layer refused its input ("input magnitude 8.63e+08 exceeds
+    # 2.26e+08", issue 23).
+    torch.manual_seed(0)
+    fields = ReceptiveFields(
+        IncSFA, image_size=24, field_size=12, stride=12, out_features=3, whitening_dim=6
+    )
+    expansion = QuadraticExpansion(fields.out_features)
+    stack = nn.Sequential(fields, expansion, IncSFA(expansion.out_features, 3, whitening_dim=12))
+    images = _pattern_with_a_wall(3000, wall_from)
+    with backends.native.using(backend):
+        y = stack(images)
+    assert bool(torch.isfinite(y).all())
+    assert all(bool(torch.isfinite(b).all()) for b in stack.buffers() if b.is_floating_point())
+    stack.eval()
+    wall = fields(images[-200:])[:, :3]  # the constant field's features, in eval mode
+    assert bool(torch.isfinite(wall).all()) and float(wall.abs().max()) < 10.0
+    assert float(stack(images[-200:]).abs().max()) < 10.0

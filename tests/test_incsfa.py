@@ -366,3 +366,38 @@ def test_reset_running_stats(small_stream, rule) -> None:
     assert int(sfa.derivative_count) == 0
     gram = sfa.mca_weights @ sfa.mca_weights.T
     torch.testing.assert_close(gram, torch.eye(2), rtol=0, atol=1e-6)
+
+
+# --- exact, rank-deficient inputs (issue 23) ------------------------------------------
+@pytest.mark.parametrize("backend", ["native", "torch"])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_eigen_rule_learns_exact_rank_deficient_data_at_every_whitening_dim(
+    backend, dtype, learn_with
+) -> None:
+    # Three sines mixed exactly into 10 channels, one constant (rank 3). Before the
+    # solve stayed in the span of the frame covariance the slowest feature's |corr| with
+    # the slowest source was 0.20-0.33 at whitening_dim = 5 and 0.65 at 10 (issue 23).
+    from test_reference import _corr, _exact_toy
+
+    if backend == "native":
+        from torch_incsfa import _native
+
+        if not _native.is_available():
+            pytest.skip("native kernels not available")
+    x, sources = _exact_toy(dtype)
+    at_rank = None
+    for k in range(3, 11):
+        torch.manual_seed(0)
+        sfa = IncSFA(10, 2, whitening_dim=k, dtype=dtype)
+        learn_with(backend, sfa, x)
+        sfa.eval()
+        y = sfa(x)
+        assert bool(torch.isfinite(y).all()) and float(y.abs().max()) < 10.0
+        for j in range(2):
+            assert _corr(y[:, j], sources[:, j]) >= 0.99, (k, j, _corr(y[:, j], sources[:, j]))
+        if at_rank is None:
+            at_rank = y
+        else:  # whitening_dim above the rank: the features of whitening_dim = rank, up
+            # to the learner's own spread (measured: |corr| >= 0.99995, scale within 3e-2)
+            for j in range(2):
+                assert _corr(y[:, j], at_rank[:, j]) >= 0.9999, (k, j)

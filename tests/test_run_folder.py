@@ -23,6 +23,7 @@ from experiments import drift_ablation, incsfa_td
 from experiments.agents.incsfa_td import read_checkpoint
 from experiments.protocol import PLACES
 from experiments.run_folder import RunFolderError, Runner, load_checkpoint, save_checkpoint
+from torch_incsfa import backends
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = ["--explore-steps", "300", "--value-steps", "120", "--exploit-steps", "120",
@@ -228,10 +229,18 @@ def test_resume_with_out_or_overwrite_is_a_usage_error(interrupted, capsys, flag
 
 
 def test_resume_accepts_flags_that_do_not_change_results(straight, interrupted) -> None:
-    # The run's own values, and flags that change nothing but speed and output.
+    # The run's own values, and flags that change nothing but speed and output. --threads
+    # changes no result of the native loops (their BLAS calls run on a thread count of
+    # their own); the PyTorch path's products are split over torch's threads, so there
+    # the resumed run keeps the count (docs/reliability.md, "Bit-identical, and where not").
+    previous = torch.get_num_threads()
+    threads = "2" if backends.native.enabled else str(previous)
     flags = ["--whitening-dim", "40", "--seed", "0", "--explore-steps", "300", "--threads",
-             "2", "--no-progress", "--no-tensorboard"]  # fmt: skip
-    assert _run(["--resume", str(interrupted), *flags]) == 0
+             threads, "--no-progress", "--no-tensorboard"]  # fmt: skip
+    try:
+        assert _run(["--resume", str(interrupted), *flags]) == 0
+    finally:
+        torch.set_num_threads(previous)  # --threads sets the process's; later tests expect theirs
     _same_results(straight, interrupted)
 
 

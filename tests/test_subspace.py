@@ -101,3 +101,28 @@ def test_slow_directions_need_a_positive_definite_covariance() -> None:
     assert slow_directions(singular, torch.eye(4, dtype=torch.float64), 2, eps=0.0) is None
     # the eps ridge makes it solvable (directions of no variance get variance eps)
     assert slow_directions(singular, torch.eye(4, dtype=torch.float64), 2, eps=1e-3) is not None
+
+
+def test_slow_directions_stay_in_the_span_the_covariance_has() -> None:
+    # C of rank 3 in a 5-dim frame (exact data: the other two directions have rounding-
+    # level variance in C and in D, an arbitrary ratio that would come out "slowest").
+    g = torch.Generator().manual_seed(6)
+    basis = torch.linalg.qr(torch.randn(5, 5, generator=g, dtype=torch.float64))[0]
+    present, absent = basis[:, :3], basis[:, 3:]
+    covariance = present @ torch.diag(torch.tensor([4.0, 2.0, 1.0], dtype=torch.float64))
+    covariance = covariance @ present.T + 1e-20 * absent @ absent.T
+    b = torch.randn(3, 3, generator=g, dtype=torch.float64)
+    derivative = present @ (b @ b.T) @ present.T + 1e-24 * absent @ absent.T
+    directions, slowness = slow_directions(covariance, derivative, 4, eps=1e-8)
+    assert torch.count_nonzero(directions[:, 3]) == 0 and float(slowness[3]) == 0.0
+    found = directions[:, :3]
+    torch.testing.assert_close(absent.T @ found, torch.zeros(2, 3, dtype=torch.float64),
+                               rtol=0, atol=1e-12)  # fmt: skip
+    torch.testing.assert_close(found.T @ covariance @ found,
+                               torch.eye(3, dtype=torch.float64), rtol=0, atol=1e-10)  # fmt: skip
+    # the slowness: the generalised eigenvalues of the problem restricted to the span
+    restricted = np.linalg.eigvals(
+        np.linalg.solve((present.T @ covariance @ present).numpy(),
+                        (present.T @ derivative @ present).numpy())
+    ).real  # fmt: skip
+    np.testing.assert_allclose(slowness[:3].numpy(), np.sort(restricted), rtol=1e-9)

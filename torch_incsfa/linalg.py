@@ -10,6 +10,16 @@ TINY = 1e-30
 """Floor of a norm before dividing by it (a zero vector stays zero, never NaN)."""
 
 
+def rank_tolerance(eigenvalues: Tensor, size: int, dtype: torch.dtype | None = None) -> float:
+    """The eigenvalue below which a direction of a ``(size, size)`` covariance is taken
+    as one the data does not have: ``largest * size * eps``, with the ``eps`` of
+    ``dtype`` (the dtype the covariance was accumulated in; default the eigenvalues'),
+    the rounding of a covariance's eigenvalues (the convention of
+    ``numpy.linalg.matrix_rank``)."""
+    largest = float(eigenvalues.abs().max()) if eigenvalues.numel() else 0.0
+    return largest * size * torch.finfo(dtype or eigenvalues.dtype).eps
+
+
 def unit_rows(vectors: Tensor) -> Tensor:
     """``vectors`` with each row divided by its norm (zero rows stay zero)."""
     return vectors / vectors.norm(dim=1, keepdim=True).clamp_min(TINY)

@@ -9,6 +9,19 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from .linalg import rank_tolerance
+
+__all__ = [
+    "batch_sfa",
+    "laplacian_eigenmap",
+    "pca",
+    "principal_components",
+    "rank_tolerance",
+    "sfa_from_moments",
+    "subspace_similarity",
+    "temporal_differences",
+]
+
 
 def _check_samples(name: str, x: Tensor, is_init: Tensor | None = None) -> None:
     if not isinstance(x, Tensor) or x.dim() != 2 or not x.is_floating_point():
@@ -19,14 +32,6 @@ def _check_samples(name: str, x: Tensor, is_init: Tensor | None = None) -> None:
         raise ValueError(
             f"{name}: is_init must have shape ({x.shape[0]},), got {tuple(is_init.shape)}"
         )
-
-
-def rank_tolerance(eigenvalues: Tensor, size: int) -> float:
-    """The eigenvalue below which a direction of a ``(size, size)`` covariance is taken
-    as one the data does not have: ``largest * size * eps`` of its dtype, the rounding
-    of a covariance's eigenvalues (the convention of ``numpy.linalg.matrix_rank``)."""
-    largest = float(eigenvalues.abs().max()) if eigenvalues.numel() else 0.0
-    return largest * size * torch.finfo(eigenvalues.dtype).eps
 
 
 def principal_components(covariance: Tensor, k: int) -> tuple[Tensor, Tensor]:

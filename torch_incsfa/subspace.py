@@ -32,6 +32,8 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from .linalg import rank_tolerance
+
 
 def early_reframe(count: int, dim: int, every: int) -> bool:
     """Whether a frame that holds ``count`` samples moves before its regular schedule
@@ -118,6 +120,13 @@ def slow_directions(
             new direction takes the sign that correlates positively with its reference
             (the features keep their signs from one solve to the next).
 
+    Where :math:`C` has fewer directions than ``K`` (exact, rank-deficient data: one-hot
+    codes, rendered frames, constant pixels), the problem is solved only in the span
+    :math:`C` has (eigenvalues above :func:`~torch_incsfa.linalg.rank_tolerance` of the
+    statistics' dtype): a direction the data does not have has rounding-level variance
+    in both :math:`C` and :math:`\\dot C`, so its ratio is arbitrary and would come out
+    "slowest". Directions beyond that span are zero, with slowness zero.
+
     Returns:
         ``(directions, slowness)``: ``(K, J)`` columns :math:`g_i` and ``(J,)``
         :math:`\\lambda_i`, in ``covariance``'s dtype; ``None`` if :math:`C + \\epsilon I` is
@@ -125,17 +134,33 @@ def slow_directions(
     """
     dtype = covariance.dtype
     c = covariance.double()
-    c = (c + c.T) / 2 + eps * torch.eye(c.shape[0], dtype=torch.float64, device=c.device)
+    c = (c + c.T) / 2
     d = derivative_covariance.double()
     d = (d + d.T) / 2
-    factor, info = torch.linalg.cholesky_ex(c)
-    if int(info) != 0:
-        return None
-    # M = L^-1 D L^-T: the derivative covariance of the whitened coordinates L^-1 F u.
-    half = torch.linalg.solve_triangular(factor, d, upper=False)  # L^-1 D
-    whitened = torch.linalg.solve_triangular(factor, half.T, upper=False)  # L^-1 D L^-T
-    values, vectors = torch.linalg.eigh((whitened + whitened.T) / 2)  # ascending
-    directions = torch.linalg.solve_triangular(factor.T, vectors[:, :n_out], upper=True)
+    values, basis = torch.linalg.eigh(c)  # ascending
+    present = values > rank_tolerance(values, c.shape[0], dtype)
+    if bool(present.all()):
+        c = c + eps * torch.eye(c.shape[0], dtype=torch.float64, device=c.device)
+        factor, info = torch.linalg.cholesky_ex(c)
+        if int(info) != 0:
+            return None
+        # M = L^-1 D L^-T: the derivative covariance of the whitened coordinates L^-1 F u.
+        half = torch.linalg.solve_triangular(factor, d, upper=False)  # L^-1 D
+        whitened = torch.linalg.solve_triangular(factor, half.T, upper=False)  # L^-1 D L^-T
+        values, vectors = torch.linalg.eigh((whitened + whitened.T) / 2)  # ascending
+        directions = torch.linalg.solve_triangular(factor.T, vectors[:, :n_out], upper=True)
+    else:
+        if not bool(present.any()):
+            return None
+        # Whiten in the span C has: U = V_r diag(lambda_r)^-1/2, then U^T D U.
+        span = basis[:, present] / values[present].sqrt()  # (K, r)
+        whitened = span.T @ d @ span  # (r, r)
+        slowest, vectors = torch.linalg.eigh((whitened + whitened.T) / 2)  # ascending
+        found = min(n_out, span.shape[1])
+        directions = c.new_zeros(c.shape[0], n_out)
+        directions[:, :found] = span @ vectors[:, :found]
+        values = c.new_zeros(n_out)
+        values[:found] = slowest[:found]
     if reference is not None:
         agreement = (directions * (c @ reference.double())).sum(0)  # (J,) cov(y_new, y_old)
         directions = directions * torch.where(agreement < 0, -1.0, 1.0).to(torch.float64)

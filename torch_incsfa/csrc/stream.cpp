@@ -17,6 +17,7 @@
 #include <algorithm>
 #include <cmath>
 #include <cstdint>
+#include <limits>
 #include <map>
 #include <optional>
 #include <set>
@@ -1066,23 +1067,48 @@ void carry_in_place(T* S, int64_t K, const T* change) {
 // IncSFA._solve_at (subspace.slow_directions): W (J, K) <- the slow directions of
 // (C, dC), coefficients on the whitened coordinates z_j = (F u)_j / root_j; signs agree
 // with the current W; slowness (J) <- their eigenvalues. False (nothing written) if
-// C + eps I is not positive definite.
+// C + eps I is not positive definite. Where C has fewer directions than K (eigenvalues
+// at most linalg.rank_tolerance of T), only its span is whitened and the directions
+// beyond it are zero, slowness zero (see slow_directions).
 template <typename T>
 bool solve_slow(const T* C, const T* dC, int64_t K, int64_t J, double eps, const T* norms,
                 T* W, T* slowness) {
   BlasThreads threads(double(K) * K * K);  // K x K LAPACK: one thread (see BlasThreads)
   at::Tensor c = double_copy(C, K, K);
-  c = (c + c.t()) / 2 + eps * at::eye(K, at::TensorOptions().dtype(at::kDouble));
+  c = (c + c.t()) / 2;
   at::Tensor d = double_copy(dC, K, K);
   d = (d + d.t()) / 2;
-  auto chol = at::linalg_cholesky_ex(c);
-  if (std::get<1>(chol).item<int>() != 0) return false;
-  at::Tensor factor = std::get<0>(chol);
-  at::Tensor half = at::linalg_solve_triangular(factor, d, /*upper=*/false);
-  at::Tensor whitened = at::linalg_solve_triangular(factor, half.t(), /*upper=*/false);
-  auto eig = at::linalg_eigh((whitened + whitened.t()) / 2);
-  at::Tensor lowest = std::get<1>(eig).narrow(1, 0, J);
-  at::Tensor directions = at::linalg_solve_triangular(factor.t(), lowest, /*upper=*/true);
+  auto spectrum = at::linalg_eigh(c);  // ascending
+  const at::Tensor& values = std::get<0>(spectrum);
+  const double largest = values.abs().max().item<double>();
+  const double tolerance = largest * double(K) * double(std::numeric_limits<T>::epsilon());
+  at::Tensor present = values > tolerance;
+  const int64_t rank = present.sum().item<int64_t>();
+  at::Tensor directions, slowest;
+  if (rank == K) {
+    c = c + eps * at::eye(K, at::TensorOptions().dtype(at::kDouble));
+    auto chol = at::linalg_cholesky_ex(c);
+    if (std::get<1>(chol).item<int>() != 0) return false;
+    at::Tensor factor = std::get<0>(chol);
+    at::Tensor half = at::linalg_solve_triangular(factor, d, /*upper=*/false);
+    at::Tensor whitened = at::linalg_solve_triangular(factor, half.t(), /*upper=*/false);
+    auto eig = at::linalg_eigh((whitened + whitened.t()) / 2);
+    at::Tensor lowest = std::get<1>(eig).narrow(1, 0, J);
+    directions = at::linalg_solve_triangular(factor.t(), lowest, /*upper=*/true);
+    slowest = std::get<0>(eig).narrow(0, 0, J);
+  } else {
+    if (rank == 0) return false;
+    // Whiten in the span C has: U = V_r diag(lambda_r)^-1/2, then U^T D U.
+    at::Tensor span = std::get<1>(spectrum).index({at::indexing::Slice(), present}) /
+                      values.index({present}).sqrt();  // (K, r)
+    at::Tensor whitened = at::mm(at::mm(span.t(), d), span);
+    auto eig = at::linalg_eigh((whitened + whitened.t()) / 2);
+    const int64_t found = std::min(J, rank);
+    directions = at::zeros({K, J}, c.options());
+    directions.narrow(1, 0, found).copy_(at::mm(span, std::get<1>(eig).narrow(1, 0, found)));
+    slowest = at::zeros({J}, c.options());
+    slowest.narrow(0, 0, found).copy_(std::get<0>(eig).narrow(0, 0, found));
+  }
   std::vector<double> root(K);
   for (int64_t j = 0; j < K; ++j) root[j] = std::sqrt(std::max(double(norms[j]), eps));
   at::Tensor roots = at::from_blob(root.data(), {K}, at::TensorOptions().dtype(at::kDouble));
@@ -1090,7 +1116,7 @@ bool solve_slow(const T* C, const T* dC, int64_t K, int64_t J, double eps, const
   at::Tensor agreement = (directions * at::mm(c, reference)).sum(0);
   directions = directions * at::where(agreement < 0, -1.0, 1.0);
   store((directions.t() * roots).contiguous(), W);
-  store(std::get<0>(eig).narrow(0, 0, J).contiguous(), slowness);
+  store(slowest.contiguous(), slowness);
   return true;
 }
 
