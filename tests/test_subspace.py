@@ -96,11 +96,12 @@ def test_slow_directions_keep_the_reference_signs() -> None:
     torch.testing.assert_close(again, flipped)
 
 
-def test_slow_directions_need_a_positive_definite_covariance() -> None:
+def test_slow_directions_need_a_direction_the_data_has() -> None:
     singular = torch.zeros(4, 4, dtype=torch.float64)
     assert slow_directions(singular, torch.eye(4, dtype=torch.float64), 2, eps=0.0) is None
-    # the eps ridge makes it solvable (directions of no variance get variance eps)
-    assert slow_directions(singular, torch.eye(4, dtype=torch.float64), 2, eps=1e-3) is not None
+    # Not even with the eps ridge, which once made it solvable by giving directions of no
+    # variance the variance eps: a direction the data does not have is not whitened.
+    assert slow_directions(singular, torch.eye(4, dtype=torch.float64), 2, eps=1e-3) is None
 
 
 def test_slow_directions_stay_in_the_span_the_covariance_has() -> None:
