@@ -137,8 +137,8 @@ def slow_directions(
     c = (c + c.T) / 2
     d = derivative_covariance.double()
     d = (d + d.T) / 2
-    values, basis = torch.linalg.eigh(c)  # ascending
-    present = values > rank_tolerance(values, c.shape[0], dtype)
+    spectrum, basis = torch.linalg.eigh(c)  # ascending
+    present = spectrum > rank_tolerance(spectrum, c.shape[0], dtype)
     if bool(present.all()):
         c = c + eps * torch.eye(c.shape[0], dtype=torch.float64, device=c.device)
         factor, info = torch.linalg.cholesky_ex(c)
@@ -147,21 +147,23 @@ def slow_directions(
         # M = L^-1 D L^-T: the derivative covariance of the whitened coordinates L^-1 F u.
         half = torch.linalg.solve_triangular(factor, d, upper=False)  # L^-1 D
         whitened = torch.linalg.solve_triangular(factor, half.T, upper=False)  # L^-1 D L^-T
-        values, vectors = torch.linalg.eigh((whitened + whitened.T) / 2)  # ascending
+        slowest, vectors = torch.linalg.eigh((whitened + whitened.T) / 2)  # ascending
         directions = torch.linalg.solve_triangular(factor.T, vectors[:, :n_out], upper=True)
+        slowness = slowest[:n_out]
     else:
         if not bool(present.any()):
             return None
-        # Whiten in the span C has: U = V_r diag(lambda_r)^-1/2, then U^T D U.
-        span = basis[:, present] / values[present].sqrt()  # (K, r)
+        # Whiten in the span C has: U = V_r diag(lambda_r)^-1/2, then U^T D U; the
+        # directions beyond it stay zero, with slowness zero.
+        span = basis[:, present] / spectrum[present].sqrt()  # (K, r)
         whitened = span.T @ d @ span  # (r, r)
         slowest, vectors = torch.linalg.eigh((whitened + whitened.T) / 2)  # ascending
         found = min(n_out, span.shape[1])
         directions = c.new_zeros(c.shape[0], n_out)
         directions[:, :found] = span @ vectors[:, :found]
-        values = c.new_zeros(n_out)
-        values[:found] = slowest[:found]
+        slowness = c.new_zeros(n_out)
+        slowness[:found] = slowest[:found]
     if reference is not None:
         agreement = (directions * (c @ reference.double())).sum(0)  # (J,) cov(y_new, y_old)
         directions = directions * torch.where(agreement < 0, -1.0, 1.0).to(torch.float64)
-    return directions.to(dtype), values[:n_out].to(dtype)
+    return directions.to(dtype), slowness.to(dtype)
