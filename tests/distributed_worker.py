@@ -166,7 +166,7 @@ def pooled_frames(rank: int, world: int) -> dict:
     out["IncSFA-after"] = _state(sfa.sync_())
     # Rank 1 with two samples only: no frame yet (its statistics weigh nothing).
     young = CCIPCA(6, 3, amnesia=None, dtype=torch.float64)
-    young(x if rank == 0 else x[:2])
+    young(x if rank == 0 else x[:1])  # one sample: centred, it is zero; nothing starts
     out["young-before"] = _state(young)
     out["young-after"] = _state(young.sync_())
     return out

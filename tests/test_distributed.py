@@ -107,7 +107,8 @@ def test_buffers_bit_identical_across_ranks_after_sync() -> None:
         torch.testing.assert_close(frame, unit, rtol=0, atol=1e-6)
         torch.testing.assert_close(frame @ frame.T, torch.eye(len(frame)), rtol=0, atol=1e-5)
         steps = 80 if key.endswith("streams") else 240
-        assert steps - 10 < int(state[prefix + "frame_count"]) < steps
+        # (the frame comes with the first component, at the first non-zero sample)
+        assert steps - 10 < int(state[prefix + "frame_count"]) <= steps
         if key.startswith("IncSFA-cimca"):
             assert int(state["derivative_count"]) == 0  # CIMCA keeps no such statistic
         elif key.startswith("IncSFA"):
@@ -298,11 +299,14 @@ def test_sync_every_step_is_close_to_parallel_streams(cosines) -> None:
         assert merged.n_derivatives == streams.n_derivatives == 399
         # Measured: whitening directions >= 0.968 (the least for the pair of close
         # eigenvalues, 9.0 and 8.8, whose directions are ill-determined; both rules share
-        # the whitening), maps >= 0.994 (cimca), >= 0.99998 (eigen).
+        # the whitening; 0.986 under the eigen rule, whose components start from what is
+        # new against the frame), maps >= 0.994 (cimca), >= 0.9998 (eigen; 0.99998 when
+        # the components started from the deflation's residual: the ranks and the streams
+        # start them from different samples).
         whitening = cosines(merged.whitening.vectors, streams.whitening.vectors)
         assert (whitening >= 0.96).all(), f"{kind}: {whitening}"
         maps = cosines(merged.weight, streams.weight)
-        assert (maps >= (0.9999 if kind == "IncSFA" else 0.99)).all(), f"{kind}: {maps}"
+        assert (maps >= (0.9995 if kind == "IncSFA" else 0.99)).all(), f"{kind}: {maps}"
         if kind == "IncSFA":
             # The statistics themselves, compared in one frame (each carried to it).
             # Measured: relative errors 0.011 and 0.0056, mostly the first steps (each

@@ -270,21 +270,34 @@ def test_frame_stays_orthonormal_when_the_input_spans_fewer_dims_than_components
     backend, dtype, learn_with
 ) -> None:
     # One-hot samples of 4 of 12 cells span 3 centred dimensions, fewer than the 8
-    # components: the frame must still be an orthonormal basis (Householder QR completes
-    # it on the PyTorch path; the native Gram-Schmidt once left rounding noise or zero
-    # rows there, and the subspace statistics in that frame were corrupted for good).
+    # components: 3 components start, each from a direction new against the frame, and
+    # the frame is an orthonormal basis of exactly the data's span (rows of the others
+    # zero). Before, the other 5 started from rounding-level residuals and QR completed
+    # the frame with directions the data does not have (the constant one among them).
     cells = torch.tensor([0, 1, 2, 3, 2, 1] * 40)
     x = torch.nn.functional.one_hot(cells, 12).to(dtype)
     torch.manual_seed(0)
     pca = CCIPCA(12, 8, whiten=True, orthonormalize_every=16, rayleigh_ritz=False,
                  track_subspace=True, dtype=dtype)  # fmt: skip
-    worst = 0.0
+    # The centred data's span: zero-sum vectors on cells 0..3.
+    seen = torch.eye(12, dtype=torch.float64)[:, :4]  # (12, 4) columns e_0 .. e_3
+    zero_sum = seen - seen.sum(1, keepdim=True) / 4  # e_c - (e_0 + ... + e_3) / 4
+    span = torch.linalg.qr(zero_sum)[0][:, :3].T  # (3, 12)
+    worst = outside = 0.0
     for t in range(x.shape[0]):
         learn_with(backend, pca.update, x[t : t + 1])
-        if bool(pca.frame.abs().sum() > 0):
-            gram = pca.frame.double() @ pca.frame.double().T
-            worst = max(worst, float((gram - torch.eye(8, dtype=torch.float64)).abs().max()))
-    assert worst < (1e-5 if dtype == torch.float32 else 1e-12), worst
+        started = int((pca.counts > 0).sum())
+        frame = pca.frame.double()
+        assert frame[started:].abs().sum() == 0
+        gram = frame[:started] @ frame[:started].T
+        error = (gram - torch.eye(started, dtype=torch.float64)).abs()
+        worst = max(worst, float(error.max()) if started else 0.0)
+        outside = max(outside, float((frame - frame @ span.T @ span).abs().max()))
+    assert pca.counts.tolist()[3:] == [0] * 5 and min(pca.counts.tolist()[:3]) > 0
+    assert pca.vectors[3:].abs().max() == 0
+    tol = 1e-5 if dtype == torch.float32 else 1e-12
+    assert worst < tol, worst
+    assert outside < tol, outside
 
 
 # --- the records the loops take by name ---------------------------------------------------

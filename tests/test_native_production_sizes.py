@@ -232,7 +232,16 @@ def test_parallel_streams_native_match_reference_at_production_size(size, rule, 
 # reference there 5.2e-4 (native build) and 2.6e-2 (portable). So both float32
 # implementations must be within FLOAT32_K40_TOLERANCE of float64, 1.5 x the worst of
 # these; the vectors and the frame covariance (the eigenvalues) within the usual 2e-3.
-FLOAT32_K40_TOLERANCE = {"frame": 3e-2, "output": 3e-2}
+# Since components start from what of a sample is new against the frame (issue 23),
+# this stream's 40th component lands elsewhere in the cluster of small eigenvalues it
+# sits in (true 0.0115 - 0.0208; its estimate 0.0020 at 1,400 samples, 0.0086 before):
+# rows 1 - 39 of the frame still agree with float64 to a cosine of 1 - 3e-4, the 40th to
+# 0.990 (native) and 0.997 (PyTorch), which makes the frame deviate by 1.1e-1 / 6.3e-2
+# and the sorted outputs by 1.7e-1 / 1.2e-1 (plain; whiten the same or less). Over six
+# seeds of this mixture the new start captures the principal subspace as well or
+# better (0.976 - 0.992 of it against 0.972 - 0.997, float64).
+# The vectors then deviate by 2.0e-3 (native), just over the usual 2e-3.
+FLOAT32_K40_TOLERANCE = {"frame": 0.15, "output": 0.25, "vectors": 3e-3}
 CCIPCA_CASES = [(size, dtype) for size in sorted(SIZES) for dtype in DTYPES]
 
 

@@ -78,6 +78,9 @@ def ccipca_step(
         w_old, w_new = amnesic_weights(state.n_samples.to(samples.dtype) + 1, hyper.amnesia)
         state.running_mean.mul_(w_old).add_(w_new * (samples[0] if single else samples.mean(0)))
     centred = samples - state.running_mean  # (B, I)
+    # With subspace statistics a component starts only from a direction new against
+    # the frame, which holds the started components' span (see start_frame_row).
+    basis = state.frame if hyper.track_subspace and not progress.all_started else None
     if single:
         vectors, counts = ccipca_update(
             state.vectors,
@@ -86,28 +89,25 @@ def ccipca_step(
             hyper.amnesia,
             init_tolerance=hyper.init_tolerance,
             all_started=progress.all_started,
+            basis=basis,
         )
     else:
         vectors, counts = ccipca_batch_update(
-            state.vectors, state.counts, centred, hyper.amnesia, init_tolerance=hyper.init_tolerance
-        )
+            state.vectors, state.counts, centred, hyper.amnesia,
+            init_tolerance=hyper.init_tolerance, basis=basis,
+        )  # fmt: skip
     if not progress.all_started:
         # A component starts whenever the residual first carries a new direction,
         # which can be arbitrarily late (e.g. a stream that is constant at first):
         # check every sample until all have started, or the Gram-Schmidt pass and
         # the fast path would depend on how the stream was split into calls.
+        if basis is not None:
+            start_frame_row(state, vectors, counts, progress)
         progress.all_started = bool(counts.min() > 0)
     moved = None
     every = hyper.orthonormalize_every
-    # With subspace statistics the first frame comes as soon as every component has
-    # started, the next ones at doubling sample counts (early_reframe), then every
-    # `every` samples.
-    early = hyper.track_subspace and (
-        not progress.framed
-        or early_reframe(int(state.frame_count), state.vectors.shape[0], every or 0)
-    )
-    if every is not None and progress.all_started and (progress.n % every == 0 or early):
-        vectors, moved = reframe(state, hyper, vectors, progress)
+    if every is not None and reframe_due(state, hyper, progress, counts):
+        vectors, moved = reframe(state, hyper, vectors, counts, progress)
     state.vectors.copy_(vectors)
     state.counts.copy_(counts)
     state.n_samples.add_(1)
@@ -124,15 +124,55 @@ def ccipca_step(
     return moved
 
 
+def start_frame_row(
+    state: CCIPCAState, vectors: Tensor, counts: Tensor, progress: Progress
+) -> None:
+    """The frame follows the components that start: a component that started at this
+    step began from a direction new against the frame (orthogonal to it), whose unit
+    vector becomes the frame's next row. So from the first start on the frame spans the
+    started components, and everything the data has shown so far lies in it: the
+    subspace statistics miss nothing of a direction that enters late, because no sample
+    before had any of it. (The statistics' rows for the new direction are zero, as they
+    should be.)"""
+    began = ((counts > 0) & (state.counts == 0)).nonzero().flatten().tolist()
+    for j in began:
+        state.frame[j] = vectors[j] / vectors[j].norm().clamp_min(TINY)
+        progress.framed = True
+
+
+def reframe_due(state: CCIPCAState, hyper: CCIPCAHyper, progress: Progress, counts: Tensor) -> bool:
+    """Whether this step re-orthonormalises: every ``orthonormalize_every`` samples, and
+    with subspace statistics also at doubling frame counts before that
+    (:func:`~torch_incsfa.subspace.early_reframe`). Without subspace statistics every
+    component must have started (Gram-Schmidt needs ``K`` directions); with them the
+    started ones are re-orthonormalised among themselves, and a state with started
+    components but no frame yet (saved by an earlier version) gets its frame now."""
+    every = hyper.orthonormalize_every
+    if not hyper.track_subspace:
+        return progress.all_started and progress.n % every == 0
+    if not (progress.all_started or bool(counts[0] > 0)):
+        return False
+    count = int(state.frame_count)
+    return (
+        progress.n % every == 0
+        or not progress.framed
+        or early_reframe(count, state.vectors.shape[0], every)
+    )
+
+
 def reframe(
-    state: CCIPCAState, hyper: CCIPCAHyper, vectors: Tensor, progress: Progress
+    state: CCIPCAState, hyper: CCIPCAHyper, vectors: Tensor, counts: Tensor, progress: Progress
 ) -> tuple[Tensor, Reframe]:
     """Re-orthonormalise ``vectors`` and move the subspace statistics into the new frame
     (and to the Ritz vectors, with ``rayleigh_ritz``). Returns the new vectors and the
-    change of frame coordinates, for the statistics of an owning layer."""
-    orthogonal = orthonormalize(vectors)  # each row keeps its norm
+    change of frame coordinates, for the statistics of an owning layer. With subspace
+    statistics only the started components (a prefix) are re-orthonormalised; the rows
+    of the others stay zero, in the vectors and in the frame."""
     if not hyper.track_subspace:
-        return orthogonal, Reframe(None)
+        return orthonormalize(vectors), Reframe(None)  # each row keeps its norm
+    started = len(vectors) if progress.all_started else int((counts > 0).sum())
+    orthogonal = torch.zeros_like(vectors)
+    orthogonal[:started] = orthonormalize(vectors[:started])
     norms = vectors.norm(dim=1)  # (K,)
     units = orthogonal / norms.clamp_min(TINY)[:, None]  # (K, I)
     change = None
@@ -140,7 +180,11 @@ def reframe(
     if progress.framed:
         change = frame_change(units, state.frame)  # (K, K)
         covariance = carry(state.frame_covariance, change)
-        if hyper.rayleigh_ritz and int(state.frame_count) >= state.vectors.shape[0]:
+        if (
+            hyper.rayleigh_ritz
+            and progress.all_started
+            and int(state.frame_count) >= state.vectors.shape[0]
+        ):
             values, rotation = ritz(covariance)
             units = rotation @ units  # (K, K) @ (K, I): the Ritz vectors
             change = rotation @ change

@@ -85,11 +85,16 @@ def ritz(covariance: Tensor) -> tuple[Tensor, Tensor]:
         ``(K, K)`` orthogonal ``rotation`` whose rows are the Ritz vectors in frame
         coordinates, so ``rotation @ frame`` are the Ritz vectors themselves and the
         covariance in that rotated frame is ``diag(values)``. Computed in float64 and
-        returned in ``covariance``'s dtype.
+        returned in ``covariance``'s dtype. Each Ritz vector takes the sign that agrees
+        with the frame's row of the same index (``rotation[i, i] >= 0``): an
+        eigensolver's signs are arbitrary, and may differ between two nearly equal
+        matrices, so a component would otherwise flip whenever rounding decides.
     """
     symmetric = covariance.double()
     values, vectors = torch.linalg.eigh((symmetric + symmetric.T) / 2)  # ascending
-    return values.flip(0).to(covariance.dtype), vectors.flip(1).T.to(covariance.dtype)
+    rotation = vectors.flip(1).T
+    rotation = rotation * torch.where(torch.diagonal(rotation) < 0, -1.0, 1.0)[:, None]
+    return values.flip(0).to(covariance.dtype), rotation.to(covariance.dtype)
 
 
 def slow_directions(

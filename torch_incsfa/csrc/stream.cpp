@@ -255,11 +255,15 @@ template <typename T>
 void ccipca_sample(T* __restrict V, int64_t ld, int64_t* __restrict counts,
                    T* __restrict norms, int64_t K, int64_t I, const T* __restrict u,
                    T* __restrict r, T rr, T a,
-                   const Amnesia<T>& am, T init_tolerance, const PassOutputs<T>& out) {
+                   const Amnesia<T>& am, T init_tolerance, const PassOutputs<T>& out,
+                   bool defer_starts = false) {
   const int frame_sums = out.coords == nullptr ? 0 : (out.dcoords == nullptr ? 1 : 2);
   const T tiny = T(kTiny);
-  // A component starts only on a residual carrying a new direction (ccipca_update).
-  const T floor = init_tolerance * init_tolerance * rr;
+  // A component starts only on a residual carrying a new direction (ccipca_update);
+  // with defer_starts not here at all: Frame::start begins it from what is new against
+  // the frame.
+  const T floor = defer_starts ? std::numeric_limits<T>::infinity()
+                               : init_tolerance * init_tolerance * rr;
   // The components usually share one count: their amnesic weights are computed once.
   int64_t weights_of = -1;
   T cached_old = T(1), cached_new = T(0);
@@ -821,15 +825,26 @@ inline bool early_reframe(int64_t count, int64_t K, int64_t every) {
   return (multiple & (multiple - 1)) == 0;
 }
 
-// CCIPCA._finish_step: whether this sample re-orthonormalises. With subspace statistics
-// the first frame comes as soon as every component has started, the next ones at
-// doubling sample counts, then every orthonormalize_every samples.
-inline bool reframe_due(const CCIPCAHyper& h, int64_t n, bool all_started, bool framed,
+// functional.reframe_due: whether this sample re-orthonormalises (started: how many
+// components have started, a prefix). Without subspace statistics every
+// orthonormalize_every samples once all have started; with them from the first start on
+// (the started ones among themselves), also at doubling frame counts before that, and at
+// once for a state with started components but no frame (saved by an earlier version).
+inline bool reframe_due(const CCIPCAHyper& h, int64_t n, int64_t started, bool framed,
                         int64_t count, int64_t K) {
-  if (!h.orthonormalize_every || !all_started) return false;
+  if (!h.orthonormalize_every) return false;
   const int64_t every = *h.orthonormalize_every;
-  if (n % every == 0) return true;
-  return h.track_subspace && (!framed || early_reframe(count, K, every));
+  if (!h.track_subspace) return started == K && n % every == 0;
+  if (started == 0) return false;
+  return n % every == 0 || !framed || early_reframe(count, K, every);
+}
+
+// How many components have started: they start in order, so the started ones are a
+// prefix.
+inline int64_t started_of(const int64_t* counts, int64_t K) {
+  int64_t started = 0;
+  while (started < K && counts[started] > 0) ++started;
+  return started;
 }
 
 // ------------------------------------------------------------------------------------
@@ -911,6 +926,7 @@ struct Frame {
   // The re-orthonormalisation's scratch, and the change of coordinates it leaves.
   std::vector<T> units_, coef_;
   AlignedVector<T> change_;  // a BLAS operand (carry)
+  AlignedVector<T> fresh_;   // start(): the new direction
 
   Frame(CCIPCAState& s, const CCIPCAHyper& hyper)
       : h(hyper), F(s.frame.data_ptr<T>()), covariance(s.frame_covariance.data_ptr<T>()),
@@ -934,16 +950,47 @@ struct Frame {
   // Whether the frame certainly stays at sample n: it is set (which implies every
   // component has started) and no re-orthonormalisation is due. The single-stream loops
   // then take the sample's frame coordinates in their CCIPCA passes.
-  bool stays(int64_t n) const { return framed && !reframe_due(h, n, true, true, *count, K); }
+  bool stays(int64_t n) const { return framed && !reframe_due(h, n, K, true, *count, K); }
 
   // The re-orthonormalisation of sample n, if due, of the vectors V (K rows ld apart,
   // zero beyond I; counts: theirs) in place; norms (K) follow V.
   Reframe<T> step(int64_t n, T* V, int64_t ld, const int64_t* counts, T* norms) {
-    if (!reframe_due(h, n, *std::min_element(counts, counts + K) > 0, framed, *count, K)) {
-      return {};
-    }
-    const bool has_change = anchor(V, ld, norms);
+    const int64_t started = started_of(counts, K);
+    if (!reframe_due(h, n, started, framed, *count, K)) return {};
+    const bool has_change = anchor(V, ld, norms, started);
     return Reframe<T>{true, has_change ? change_.data() : nullptr};
+  }
+
+  // functional.start_frame_row with ccipca_rules.new_direction: the first component not
+  // started yet (if any) begins with what of u (ld = pld apart, zero beyond I) is new
+  // against the frame (classical Gram-Schmidt, twice), if that is more than tol of |u|
+  // (rr = |u|^2), and its unit vector becomes the frame's next row. Returns the
+  // component that started, or -1.
+  int64_t start(T* V, int64_t ld, int64_t* counts, T* norms, const T* u, T rr, T tol) {
+    const int64_t m = started_of(counts, K);
+    if (!track || m == K) return -1;
+    fresh_.assign(u, u + pld);
+    T* __restrict q = fresh_.data();
+    coef_.resize(size_t(K));
+    for (int pass = 0; pass < 2; ++pass) {
+      for (int64_t i = 0; i < m; ++i) coef_[i] = dot(padded + i * pld, q, pld);
+      for (int64_t i = 0; i < m; ++i) {
+        const T* __restrict f = padded + i * pld;
+        const T c = coef_[i];
+#pragma omp simd
+        for (int64_t k = 0; k < pld; ++k) q[k] -= c * f[k];
+      }
+    }
+    if (!(sumsq(q, pld) > tol * tol * rr)) return -1;
+    T* v = V + m * ld;
+    std::copy(q, q + pld, v);
+    std::fill(v + pld, v + ld, T(0));
+    counts[m] = 1;
+    norms[m] = std::sqrt(sumsq(v, ld));
+    const T inv = T(1) / std::max(norms[m], T(kTiny));
+    for (int64_t i = 0; i < I; ++i) F[m * I + i] = padded[m * pld + i] = v[i] * inv;
+    framed = true;
+    return m;
   }
 
   // F u (and F d, if d): the coordinates of padded (ld >= pld, zero beyond I) vectors in
@@ -968,13 +1015,14 @@ struct Frame {
   // One re-orthonormalisation of V (K rows, ld apart, zero beyond I) in place, then
   // reframe() if the statistics are tracked; norms (K) follow V. Returns whether change_
   // holds a change of frame coordinates.
-  bool anchor(T* V, int64_t ld, T* norms) {
-    orthonormalize_rows(V, K, I, ld, units_.data(), coef_.data());
+  bool anchor(T* V, int64_t ld, T* norms, int64_t started) {
+    // With subspace statistics only the started rows (the others are zero).
+    orthonormalize_rows(V, track ? started : K, I, ld, units_.data(), coef_.data());
     if (!track) {
       row_norms(V, K, ld, norms, ld);
       return false;
     }
-    return reframe(V, ld, norms, change_.data());
+    return reframe(V, ld, norms, change_.data(), started);
   }
 
   // CCIPCA._finish_step's accumulation: the B samples' frame coordinates P (B, K).
@@ -991,7 +1039,7 @@ struct Frame {
   // whether there is one (false on the first frame). norms (K) is updated with V, summed
   // over the padded rows like the row_norms at the start of a call (bit-identical
   // whatever the cut of a stream into calls).
-  bool reframe(T* V, int64_t ld, T* norms, T* change) {
+  bool reframe(T* V, int64_t ld, T* norms, T* change, int64_t started) {
     // Small products and a K x K eigensolver: single-threaded BLAS/LAPACK, as in the
     // loops (threads forked per call cost more than the work, on busy cores 100x more).
     BlasThreads threads(double(K) * K * I);
@@ -1013,12 +1061,14 @@ struct Frame {
       at::Tensor cov = wrap(covariance, K, K);
       cov_new = at::mm(at::mm(t_stats, cov), t_stats.t());
       has_change = true;
-      if (rayleigh_ritz && *count >= K) {
+      if (rayleigh_ritz && started == K && *count >= K) {
         at::Tensor sym = cov_new.to(at::kDouble);
         sym = (sym + sym.t()) / 2;
         auto eig = at::linalg_eigh(sym);
         values = std::get<0>(eig).flip({0});
         rotation = std::get<1>(eig).flip({1}).t().contiguous();
+        // subspace.ritz: each Ritz vector signed like the frame's row of its index.
+        rotation = rotation * at::where(rotation.diagonal() < 0, -1.0, 1.0).unsqueeze(1);
         t_stats = at::mm(rotation.to(t_stats.scalar_type()), t_stats);
         cov_new = at::diag(values).to(t_stats.scalar_type());
       }
@@ -1250,7 +1300,22 @@ Reframe<T> whiten_sample(Frame<T>& fr, T* V, int64_t ld, int64_t* cnt, T* norms,
     want.coords = coords;
     want.dcoords = dcoords;
   }
-  ccipca_sample(V, ld, cnt, norms, K, ld, u, r, rr, a, am, T(fr.h.init_tolerance), want);
+  const T tol = T(fr.h.init_tolerance);
+  // With subspace statistics a component starts from what is new against the frame.
+  const bool defer = fr.track && cnt[K - 1] == 0;
+  ccipca_sample(V, ld, cnt, norms, K, ld, u, r, rr, a, am, tol, want, defer);
+  if (defer) {
+    const int64_t j = fr.start(V, ld, cnt, norms, u, rr, tol);
+    if (j >= 0) {  // its outputs, which the pass took with the zero row
+      const T* v = V + j * ld;
+      if (want.proj != nullptr) want.proj[j] = dot(v, u, ld);
+      if (want.dproj != nullptr) want.dproj[j] = dot(v, want.d, ld);
+      if (fused) {
+        coords[j] = dot(fr.padded + j * fr.pld, u, fr.pld);
+        if (dcoords != nullptr) dcoords[j] = dot(fr.padded + j * fr.pld, want.d, fr.pld);
+      }
+    }
+  }
   const Reframe<T> reframe = fr.step(n, V, ld, cnt, norms);
   if (reframe.done) {
     projections(V, ld, K, I, u, want.dproj != nullptr ? want.d : nullptr, want.proj,
@@ -1667,7 +1732,7 @@ void incsfa_fields_loop(const at::Tensor& x, const at::Tensor& is_init,
 template <typename T>
 void ccipca_batch_explicit(T* V, int64_t ld, int64_t* counts, int64_t K, int64_t I, T* R,
                            int64_t B,
-                           const Amnesia<T>& am, T init_tolerance) {
+                           const Amnesia<T>& am, T init_tolerance, bool defer_starts) {
   const T tiny = T(kTiny);
   std::vector<T> norms(K), floor(B), coef(B);
   for (int64_t j = 0; j < K; ++j) norms[j] = std::max(std::sqrt(dot(V + j * ld, V + j * ld, I)), tiny);
@@ -1688,7 +1753,7 @@ void ccipca_batch_explicit(T* V, int64_t ld, int64_t* counts, int64_t K, int64_t
         for (int64_t i = 0; i < I; ++i) v[i] += c * r[i];
       }
       counts[j] += 1;
-    } else {
+    } else if (!defer_starts) {  // (deferred: Frame::start begins it)
       for (int64_t b = 0; b < B; ++b) {
         const T* r = R + b * I;
         if (dot(r, r, I) > floor[b]) {  // the first stream with a fresh residual
@@ -1917,7 +1982,13 @@ void incsfa_streams_impl(const at::Tensor& x, const at::Tensor& is_init, IncSFAS
     } else {
       for (int64_t j = 0; j < K; ++j) std::copy(Zc + j * ld, Zc + j * ld + I, Zo + j * ld);
       for (int64_t b = 0; b < B; ++b) std::copy(U + b * ld, U + b * ld + I, r.data() + b * I);
-      ccipca_batch_explicit(Zo, ld, cnt, K, I, r.data(), B, am, tol);
+      const bool defer = fr.track && cnt[K - 1] == 0;
+      ccipca_batch_explicit(Zo, ld, cnt, K, I, r.data(), B, am, tol, defer);
+      // Each stream in turn with something new against the frame (grown by the starts
+      // before it) starts a component.
+      for (int64_t b = 0; defer && b < B; ++b) {
+        fr.start(Zo, ld, cnt, norms.data(), U + b * ld, sumsq(U + b * ld, I), tol);
+      }
     }
     const Reframe<T> reframe = fr.step(n, Zo, ld, cnt, norms.data());
     if (reframe.done) outputs_from_gram = false;
