@@ -31,10 +31,12 @@ def _cosine(name: str, steps: int, seed: int, method, **layer) -> float:
     return allo_cosine_similarity(result.features, ground_truth(layout))[0]
 
 
-def _frame_error(backend: str) -> float:
-    """The worst F F^T - I of CCIPCA's frame (IncSFA's whitening settings) over the
-    first 60 steps of a one-hot walk through GridMaze-7 that has seen 5 of the 11 cells
-    when the first frame is set."""
+def _frame_error(backend: str) -> tuple[float, float]:
+    """Over the first 60 steps of a one-hot walk through GridMaze-7 (CCIPCA with
+    IncSFA's whitening settings, ``K = cells - 1``): the worst ``F F^T - I`` of the
+    frame's rows of started components, and the worst part of the frame outside the
+    centred data's span so far (zero-sum vectors on the cells visited). The frame grows
+    by one row per new cell."""
     layout = load_layout("GridMaze-7")
     cells, _ = random_walk(layout, 60, generator=torch.Generator().manual_seed(0))
     x = observe(layout, cells, "onehot", dtype=torch.float64)
@@ -42,19 +44,28 @@ def _frame_error(backend: str) -> float:
     k = layout.n_cells - 1
     pca = CCIPCA(layout.n_cells, k, whiten=True, orthonormalize_every=16 * k,
                  rayleigh_ritz=False, track_subspace=True, dtype=torch.float64)  # fmt: skip
-    worst = 0.0
+    worst = outside = 0.0
     for t in range(x.shape[0]):
         with backends.native.using(backend):
             pca.update(x[t : t + 1])
-        if bool(pca.frame.abs().sum() > 0):
-            gram = pca.frame @ pca.frame.T
-            worst = max(worst, float((gram - torch.eye(k, dtype=gram.dtype)).abs().max()))
-    return worst
+        started = int((pca.counts > 0).sum())
+        seen = torch.unique(cells[: t + 1])
+        assert started == len(seen) - 1  # one direction per cell beyond the first
+        frame = pca.frame[:started]
+        if started:
+            gram = frame @ frame.T
+            worst = max(worst, float((gram - torch.eye(started, dtype=gram.dtype)).abs().max()))
+            indicator = torch.eye(layout.n_cells, dtype=torch.float64)[:, seen]
+            span = torch.linalg.qr(indicator - indicator.sum(1, keepdim=True) / len(seen))[0]
+            span = span[:, : len(seen) - 1].T
+            outside = max(outside, float((frame - frame @ span.T @ span).abs().max()))
+    return worst, outside
 
 
 @pytest.mark.parametrize("backend", ["torch", pytest.param("native", marks=needs_native)])
 def test_frame_is_orthonormal_on_a_one_hot_walk(backend: str) -> None:
-    assert _frame_error(backend) < 1e-10
+    worst, outside = _frame_error(backend)
+    assert worst < 1e-10 and outside < 1e-10, (worst, outside)
 
 
 def test_incsfa_torch_backend_finds_the_eigenvectors_of_gridmaze7() -> None:

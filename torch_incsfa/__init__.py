@@ -4,6 +4,7 @@ from . import backends, distributed, functional, reference
 from .amnesic import NO_AMNESIA, Amnesia
 from .ccipca import CCIPCA, ccipca_batch_update, ccipca_update, orthonormalize
 from .cimca import cimca_batch_update, cimca_update
+from .directions import FewerDirectionsWarning
 from .expansion import QuadraticExpansion, quadratic_features
 from .hyper import CIMCA, CCIPCAHyper, IncSFAHyper
 from .incsfa import IncSFA
@@ -17,6 +18,7 @@ __all__ = [
     "Amnesia",
     "CCIPCAHyper",
     "CCIPCAState",
+    "FewerDirectionsWarning",
     "IncSFA",
     "IncSFAHyper",
     "IncSFAState",

@@ -8,7 +8,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from . import _native, distributed, functional, ops
+from . import _native, directions, distributed, functional, ops
 from ._deprecation import EXECUTION_POLICY, deprecated_arguments
 from ._layer import StatefulLayer
 from ._validation import (
@@ -205,6 +205,28 @@ class CCIPCA(StatefulLayer):
         self.frame.zero_()
         self.frame_covariance.zero_()
         self.frame_count.zero_()
+        self.__dict__.pop("_directions_told", None)
+
+    def _load_from_state_dict(self, state_dict: dict[str, Any], prefix: str, *args: Any) -> None:
+        self.__dict__.pop("_directions_told", None)  # a new state: tell again if need be
+        super()._load_from_state_dict(state_dict, prefix, *args)
+
+    def _tell_directions(self, layer: str, asked: str, features: int | None = None) -> None:
+        """After learning: say once (:class:`~torch_incsfa.directions.FewerDirectionsWarning`)
+        if the data has shown fewer directions than this layer has components, after
+        enough samples to tell (:func:`~torch_incsfa.directions.short_of_directions`).
+        Only components with subspace statistics start by direction; once every one has
+        started (the usual case, after ``K`` samples) this costs a dict lookup."""
+        if self.__dict__.get("_directions_told") or not self.track_subspace:
+            return
+        n = int(self.n_samples)
+        started = directions.short_of_directions(self.counts, n, self.orthonormalize_every)
+        if started is None:
+            if bool(self.counts[-1] > 0):
+                self.__dict__["_directions_told"] = True  # all started: nothing to tell
+            return
+        self.__dict__["_directions_told"] = True
+        directions.tell(layer, started, n, asked, features)
 
     # --- learned quantities --------------------------------------------------------
     @property
@@ -273,8 +295,9 @@ class CCIPCA(StatefulLayer):
         samples = samples.reshape(-1, self.in_features)
         if len(samples) == 0:  # (0, I): nothing to learn, and no buffer changes
             return samples.new_zeros(0, self.n_components) if collect else None
-        return self._guarded(magnitude, len(samples),
-                             lambda: self._learn_checked(samples, collect))  # fmt: skip
+        y = self._guarded(magnitude, len(samples), lambda: self._learn_checked(samples, collect))
+        self._tell_directions("CCIPCA", f"n_components={self.n_components}")
+        return y
 
     def _learn_checked(self, samples: Tensor, collect: bool) -> Tensor | None:
         every = self.sync_every

@@ -20,6 +20,7 @@ def ccipca_update(
     init_tolerance: float = INIT_TOLERANCE,
     all_started: bool = False,
     basis: Tensor | None = None,
+    rounding: float = 0.0,
 ) -> tuple[Tensor, Tensor]:
     """One CCIPCA step on one centred sample (pure: the inputs are not modified).
 
@@ -52,12 +53,18 @@ def ccipca_update(
             subspace statistics). With it a component starts only from what of the
             sample is new against that span (:func:`new_direction`), not from the
             residual of the sequential deflation, see :func:`start_from_basis`.
+        rounding: with ``basis``, the norm of the rounding a centred sample carries (the
+            layers pass ``ROUNDING_ULPS`` eps times the running mean's norm): a new part
+            no larger is no direction of the data (a constant input centred by a
+            running mean is not exactly zero).
 
     Returns:
         The new ``(vectors, counts)``.
     """
     if basis is not None and not all_started:
-        return start_from_basis(vectors, counts, sample[None], amnesia, init_tolerance, basis)
+        return start_from_basis(
+            vectors, counts, sample[None], amnesia, init_tolerance, basis, rounding
+        )
     new_vectors = torch.empty_like(vectors)
     norms = vectors.norm(dim=1).clamp_min(_TINY)  # (K,) row j is untouched until its turn
     n = (counts + 1).to(vectors.dtype)
@@ -96,6 +103,7 @@ def ccipca_batch_update(
     *,
     init_tolerance: float = INIT_TOLERANCE,
     basis: Tensor | None = None,
+    rounding: float = 0.0,
 ) -> tuple[Tensor, Tensor]:
     """One CCIPCA step on the ``B`` centred samples of one time step of ``B`` parallel
     streams (pure: the inputs are not modified).
@@ -123,12 +131,13 @@ def ccipca_batch_update(
         init_tolerance: relative residual norm below which a component is not started.
         basis: as for :func:`ccipca_update`; the streams' samples in turn (lowest ``b``
             first) start the components not started yet (:func:`start_from_basis`).
+        rounding: as for :func:`ccipca_update`.
 
     Returns:
         The new ``(vectors, counts)``.
     """
     if basis is not None and not bool(counts.min() > 0):
-        return start_from_basis(vectors, counts, samples, amnesia, init_tolerance, basis)
+        return start_from_basis(vectors, counts, samples, amnesia, init_tolerance, basis, rounding)
     new_vectors = torch.empty_like(vectors)
     norms = vectors.norm(dim=1).clamp_min(_TINY)  # (K,)
     n = (counts + 1).to(vectors.dtype)
@@ -151,30 +160,32 @@ def ccipca_batch_update(
     return new_vectors, counts + (started | begins).long()
 
 
-def new_direction(sample: Tensor, basis: Tensor, init_tolerance: float) -> Tensor | None:
+def new_direction(
+    sample: Tensor, basis: Tensor, init_tolerance: float, rounding: float = 0.0
+) -> Tensor | None:
     """What of ``sample`` (``(I,)``) is new against the span of ``basis`` (``(K, I)``
     orthonormal rows, zero rows allowed): the residual of its projection on that span,
     orthogonalised twice (once is not enough in floating point, twice is: Giraud et al.
     2005); ``None`` if that residual is no more than ``init_tolerance`` of the sample's
-    norm, as for data the span already holds."""
+    norm, as for data the span already holds, or no more than ``rounding``."""
     residual = sample
     for _ in range(2):
         residual = residual - (basis @ residual) @ basis  # (K,) @ (K, I) -> (I,)
-    if float(residual @ residual) > init_tolerance**2 * float(sample @ sample):
-        return residual
-    return None
+    floor = max(init_tolerance**2 * float(sample @ sample), rounding**2)
+    return residual if float(residual @ residual) > floor else None
 
 
 def start_from_basis(
     vectors: Tensor, counts: Tensor, samples: Tensor, amnesia: Amnesia,
-    init_tolerance: float, basis: Tensor,
+    init_tolerance: float, basis: Tensor, rounding: float = 0.0,
 ) -> tuple[Tensor, Tensor]:  # fmt: skip
     """A start-up step of CCIPCA with a basis of the started components (pure).
 
     The started components (a prefix: components start in order) take the ordinary step
     on the ``(B, I)`` ``samples``; then each sample in turn whose part new against the
     basis (grown by the components started before it) is more than ``init_tolerance``
-    of its norm starts the next component with that part (:func:`new_direction`).
+    of its norm (and more than ``rounding``) starts the next component with that part
+    (:func:`new_direction`).
 
     Why not the residual of the sequential deflation, as Weng's rule and
     :func:`ccipca_update` without a basis do: CCIPCA's estimates are not orthogonal, so
@@ -203,7 +214,7 @@ def start_from_basis(
     for sample in samples:
         if started == len(vectors):
             break
-        fresh = new_direction(sample, grown, init_tolerance)
+        fresh = new_direction(sample, grown, init_tolerance, rounding)
         if fresh is not None:
             new_vectors[started], new_counts[started] = fresh, 1
             grown[started] = fresh / fresh.norm()

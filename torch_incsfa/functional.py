@@ -28,10 +28,18 @@ from torch import Tensor
 from .amnesic import amnesic_weights
 from .ccipca_rules import ccipca_batch_update, ccipca_update
 from .cimca import cimca_batch_update, cimca_update
-from .hyper import CIMCA, CCIPCAHyper, IncSFAHyper
+from .hyper import CIMCA, ROUNDING_ULPS, CCIPCAHyper, IncSFAHyper
 from .linalg import TINY, orthonormalize, unit_rows, whitening_scale
 from .state import CCIPCAState, IncSFAState
-from .subspace import accumulate, carry, early_reframe, frame_change, ritz, slow_directions
+from .subspace import (
+    accumulate,
+    accumulate_centred,
+    carry,
+    early_reframe,
+    frame_change,
+    ritz,
+    slow_directions,
+)
 
 
 class Reframe(NamedTuple):
@@ -74,13 +82,20 @@ def ccipca_step(
     step did, if one took place."""
     progress.n += 1
     single = samples.shape[0] == 1
+    shift = 0.0  # how far the mean moves, for the frame covariance (accumulate_centred)
     if hyper.center:
         w_old, w_new = amnesic_weights(state.n_samples.to(samples.dtype) + 1, hyper.amnesia)
         state.running_mean.mul_(w_old).add_(w_new * (samples[0] if single else samples.mean(0)))
+        if float(w_old) > 0:
+            shift = float(w_new) / float(w_old)
     centred = samples - state.running_mean  # (B, I)
     # With subspace statistics a component starts only from a direction new against
     # the frame, which holds the started components' span (see start_frame_row).
     basis = state.frame if hyper.track_subspace and not progress.all_started else None
+    rounding = 0.0
+    if basis is not None:
+        eps = torch.finfo(samples.dtype).eps
+        rounding = ROUNDING_ULPS * eps * float(state.running_mean.norm())
     if single:
         vectors, counts = ccipca_update(
             state.vectors,
@@ -90,11 +105,12 @@ def ccipca_step(
             init_tolerance=hyper.init_tolerance,
             all_started=progress.all_started,
             basis=basis,
+            rounding=rounding,
         )
     else:
         vectors, counts = ccipca_batch_update(
             state.vectors, state.counts, centred, hyper.amnesia,
-            init_tolerance=hyper.init_tolerance, basis=basis,
+            init_tolerance=hyper.init_tolerance, basis=basis, rounding=rounding,
         )  # fmt: skip
     if not progress.all_started:
         # A component starts whenever the residual first carries a new direction,
@@ -118,7 +134,7 @@ def ccipca_step(
         count = state.frame_count.to(vectors.dtype) + 1
         w_old, w_new = amnesic_weights(count, hyper.amnesia)
         projections = centred @ state.frame.T  # (B, I) @ (I, K) -> (B, K)
-        covariance = accumulate(state.frame_covariance, projections, w_old, w_new)
+        covariance = accumulate_centred(state.frame_covariance, projections, w_old, w_new, shift)
         state.frame_covariance.copy_(covariance)
         state.frame_count.add_(1)
     return moved

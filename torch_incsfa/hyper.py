@@ -17,6 +17,12 @@ from typing import Any
 from ._validation import check_number
 from .amnesic import Amnesia
 
+ROUNDING_ULPS = 16
+"""A centred sample's part new against CCIPCA's frame must exceed this many ``eps`` of
+the running mean's norm to start a component: centring by a running mean leaves
+rounding of about ``eps |mean|`` on a constant input, which is no direction of the
+data (:func:`~torch_incsfa.ccipca_update`'s ``rounding``)."""
+
 INIT_TOLERANCE = 1e-3
 """A CCIPCA component starts from a residual whose squared norm exceeds this share of
 the sample's (:func:`~torch_incsfa.ccipca_update`'s ``init_tolerance``)."""

@@ -461,8 +461,12 @@ class IncSFA(StatefulLayer):
         x, magnitude = checked_samples("IncSFA", x, self._stats_dtype, self.in_features)
         if x.dim() > 1 and x.shape[-2] == 0:  # T = 0: nothing to learn, no buffer changes
             return x.new_zeros(*x.shape[:-1], self.out_features) if collect else None
-        return self._guarded(magnitude, steps,
-                             lambda: self._learn_checked(x, streams, starts, collect))  # fmt: skip
+        y = self._guarded(magnitude, steps,
+                          lambda: self._learn_checked(x, streams, starts, collect))  # fmt: skip
+        self.whitening._tell_directions(
+            "IncSFA", f"whitening_dim={self.whitening_dim}", self.out_features
+        )
+        return y
 
     def _learn_checked(
         self, x: Tensor, streams: int, starts: Tensor | None, collect: bool

@@ -282,7 +282,22 @@ class ReceptiveFields(StatefulLayer):
             learn = lambda: self._learn_shared(fields, lead, starts, collect)  # noqa: E731
         else:
             learn = lambda: self._learn_independent(fields, starts, collect)  # noqa: E731
-        return self._guarded(magnitude, steps, learn)
+        y = self._guarded(magnitude, steps, learn)
+        self._tell_directions()
+        return y
+
+    def _tell_directions(self) -> None:
+        """Each field whose input has fewer directions than its components says so once
+        (a field of constant pixels, a wall; see :mod:`torch_incsfa.directions`), also
+        when the fields learn in one native call rather than through their own."""
+        for index, layer in enumerate(self.layers):
+            stage = getattr(layer, "whitening", layer)
+            if not isinstance(stage, CCIPCA) or stage.__dict__.get("_directions_told"):
+                continue  # (the cheap test first: this runs on every call)
+            name = "whitening_dim" if stage is not layer else "n_components"
+            asked = f"{name}={stage.n_components}"
+            features = getattr(layer, "out_features", None) if stage is not layer else None
+            stage._tell_directions(f"ReceptiveFields field {index}", asked, features)
 
     def _call(self, layer: nn.Module, x: Tensor, starts: Tensor | None, collect: bool):
         kwargs = {"is_init": starts} if self._temporal and starts is not None else {}

@@ -74,6 +74,44 @@ def accumulate(statistic: Tensor, projections: Tensor, w_old: Tensor, w_new: Ten
     return w_old * statistic + w_new * outer
 
 
+def accumulate_centred(
+    statistic: Tensor, projections: Tensor, w_old: Tensor, w_new: Tensor, shift: float
+) -> Tensor:
+    """One step of a running covariance of samples centred by a running mean that moved
+    at this step (Welford's recursion, in frame coordinates):
+
+    .. math::
+
+        C \leftarrow w_1 \left(C + s s^\top\right) + w_2\, \mathrm{mean}_b\, p_b p_b^\top,
+        \qquad s = -\rho\, \bar p,
+
+    where :math:`p_b = F (x_b - \bar x_n)` are the projections of the samples centred
+    by the *updated* mean, :math:`\bar p` their mean, and :math:`\rho = v_2 / v_1` the
+    ratio of the mean's own weights at this step (:math:`\bar x_n = v_1 \bar x_{n-1} +
+    v_2\, \mathrm{mean}_b x_b`, so the mean moved by :math:`\rho\, \mathrm{mean}_b (x_b
+    - \bar x_n)`). :math:`C + s s^\top` re-centres what was held about the old mean on
+    the new one: for plain averages this is the exact covariance of the samples about
+    their current mean, where :func:`accumulate` of the centred projections is biased
+    low by every early sample's distance to a young mean (a bias that decays like
+    ``log n / n``, but on data whose slow eigenvalues are 1e-4 apart, one-hot codes of a
+    large maze, it mixes them). For one sample the two terms are one:
+    :math:`(w_2 + w_1 \rho^2)\, p p^\top`.
+
+    Args:
+        statistic: ``(K, K)`` the running covariance so far.
+        projections: ``(B, K)`` the step's centred samples in frame coordinates.
+        w_old, w_new: the statistic's (amnesic) weights of this step.
+        shift: :math:`\rho`, ``0`` for a mean that did not move (``center=False``, or
+            the first sample).
+    """
+    if projections.shape[0] == 1:
+        return accumulate(statistic, projections, w_old, w_new + w_old * shift * shift)
+    mean = projections.mean(0, keepdim=True)  # (1, K)
+    return accumulate(statistic, projections, w_old, w_new) + (w_old * shift * shift) * (
+        mean.T @ mean
+    )
+
+
 def ritz(covariance: Tensor) -> tuple[Tensor, Tensor]:
     """Rayleigh-Ritz inside the subspace: the eigendecomposition of the frame covariance.
 

@@ -76,6 +76,9 @@ class BlasThreads {
 
 // Same floor as _TINY in ccipca.py / cimca.py (a norm clamp that keeps 0/0 out).
 constexpr double kTiny = 1e-30;
+// hyper.ROUNDING_ULPS: a part of a centred sample new against the frame starts a
+// component only above this many eps of the running mean's norm.
+constexpr double kRoundingUlps = 16;
 
 template <typename T>
 struct Amnesia {
@@ -927,6 +930,7 @@ struct Frame {
   std::vector<T> units_, coef_;
   AlignedVector<T> change_;  // a BLAS operand (carry)
   AlignedVector<T> fresh_;   // start(): the new direction
+  std::vector<T> mean_;      // add(): the mean of the step's coordinates
 
   Frame(CCIPCAState& s, const CCIPCAHyper& hyper)
       : h(hyper), F(s.frame.data_ptr<T>()), covariance(s.frame_covariance.data_ptr<T>()),
@@ -964,9 +968,11 @@ struct Frame {
   // functional.start_frame_row with ccipca_rules.new_direction: the first component not
   // started yet (if any) begins with what of u (ld = pld apart, zero beyond I) is new
   // against the frame (classical Gram-Schmidt, twice), if that is more than tol of |u|
-  // (rr = |u|^2), and its unit vector becomes the frame's next row. Returns the
-  // component that started, or -1.
-  int64_t start(T* V, int64_t ld, int64_t* counts, T* norms, const T* u, T rr, T tol) {
+  // (rr = |u|^2) and more than kRoundingUlps eps of |mean| (mean_sq = |mean|^2: the
+  // rounding of the centring), and its unit vector becomes the frame's next row.
+  // Returns the component that started, or -1.
+  int64_t start(T* V, int64_t ld, int64_t* counts, T* norms, const T* u, T rr, T tol,
+                T mean_sq) {
     const int64_t m = started_of(counts, K);
     if (!track || m == K) return -1;
     fresh_.assign(u, u + pld);
@@ -981,7 +987,9 @@ struct Frame {
         for (int64_t k = 0; k < pld; ++k) q[k] -= c * f[k];
       }
     }
-    if (!(sumsq(q, pld) > tol * tol * rr)) return -1;
+    const T rounding = T(kRoundingUlps) * std::numeric_limits<T>::epsilon();
+    const T floor = std::max(tol * tol * rr, rounding * rounding * mean_sq);
+    if (!(sumsq(q, pld) > floor)) return -1;
     T* v = V + m * ld;
     std::copy(q, q + pld, v);
     std::fill(v + pld, v + ld, T(0));
@@ -1025,11 +1033,25 @@ struct Frame {
     return reframe(V, ld, norms, change_.data(), started);
   }
 
-  // CCIPCA._finish_step's accumulation: the B samples' frame coordinates P (B, K).
-  void add(const T* P, int64_t B, const Amnesia<T>& am) {
-    T w_old, w_new;
+  // CCIPCA._finish_step's accumulation (subspace.accumulate_centred): the B samples'
+  // frame coordinates P (B, K), centred by the mean of sample n, which moved by
+  // rho = v_new / v_old times the mean of the centred samples (0: it did not).
+  void add(const T* P, int64_t B, const Amnesia<T>& am, int64_t n) {
+    T w_old, w_new, v_old = T(1), v_new = T(0);
     amnesic_weights(T(*count + 1), am, &w_old, &w_new);
-    accumulate_outer(covariance, K, P, B, w_old, w_new);
+    if (h.center) amnesic_weights(T(n), am, &v_old, &v_new);
+    const T rho = v_old > T(0) ? v_new / v_old : T(0);
+    if (B == 1) {
+      accumulate_outer(covariance, K, P, B, w_old, w_new + w_old * rho * rho);
+    } else {
+      accumulate_outer(covariance, K, P, B, w_old, w_new);
+      mean_.assign(size_t(K), T(0));
+      for (int64_t b = 0; b < B; ++b) {
+        for (int64_t j = 0; j < K; ++j) mean_[j] += P[b * K + j];
+      }
+      for (int64_t j = 0; j < K; ++j) mean_[j] /= T(B);
+      accumulate_outer(covariance, K, mean_.data(), 1, T(1), w_old * rho * rho);
+    }
     *count += 1;
   }
 
@@ -1292,7 +1314,7 @@ struct AlignedRows {
 // on the new vectors.
 template <typename T>
 Reframe<T> whiten_sample(Frame<T>& fr, T* V, int64_t ld, int64_t* cnt, T* norms, int64_t K,
-                         int64_t I, int64_t n, const T* u, T* r, T rr, T a,
+                         int64_t I, int64_t n, const T* mean, const T* u, T* r, T rr, T a,
                          const Amnesia<T>& am, PassOutputs<T> want, T* coords, T* dcoords) {
   const bool fused = fr.stays(n);
   if (fused) {
@@ -1305,7 +1327,7 @@ Reframe<T> whiten_sample(Frame<T>& fr, T* V, int64_t ld, int64_t* cnt, T* norms,
   const bool defer = fr.track && cnt[K - 1] == 0;
   ccipca_sample(V, ld, cnt, norms, K, ld, u, r, rr, a, am, tol, want, defer);
   if (defer) {
-    const int64_t j = fr.start(V, ld, cnt, norms, u, rr, tol);
+    const int64_t j = fr.start(V, ld, cnt, norms, u, rr, tol, sumsq(mean, I));
     if (j >= 0) {  // its outputs, which the pass took with the zero row
       const T* v = V + j * ld;
       if (want.proj != nullptr) want.proj[j] = dot(v, u, ld);
@@ -1323,7 +1345,7 @@ Reframe<T> whiten_sample(Frame<T>& fr, T* V, int64_t ld, int64_t* cnt, T* norms,
   }
   if (fr.framed) {
     if (!fused) fr.coordinates(u, dcoords != nullptr ? want.d : nullptr, coords, dcoords);
-    fr.add(coords, 1, am);
+    fr.add(coords, 1, am, n);
   }
   return reframe;
 }
@@ -1360,7 +1382,7 @@ void ccipca_loop_impl(const at::Tensor& x, CCIPCAState& s, const CCIPCAHyper& h,
                    static_cast<T*>(nullptr), &rr, &a);
     PassOutputs<T> want;
     want.proj = collect ? proj.data() : nullptr;
-    whiten_sample(fr, V, ld, cnt, norms.data(), K, I, n, u, r, rr, a, am, want, coords.data(),
+    whiten_sample(fr, V, ld, cnt, norms.data(), K, I, n, m, u, r, rr, a, am, want, coords.data(),
                   static_cast<T*>(nullptr));
     if (collect) {
       T* op = out_proj.data_ptr<T>() + t * K;
@@ -1646,7 +1668,7 @@ void incsfa_loop_impl(const at::Tensor& x, const at::Tensor& is_init, IncSFAStat
     want.d = learns ? d : nullptr;
     want.dproj = learns && !h.eigen() ? dproj.data() : nullptr;
     const Reframe<T> reframe =
-        whiten_sample(fr, V, ld, cnt, norms.data(), K, I, n, u, r, rr, a, am, want,
+        whiten_sample(fr, V, ld, cnt, norms.data(), K, I, n, m, u, r, rr, a, am, want,
                       coords.data(), learns && h.eigen() ? dcoords.data() : nullptr);
     sf.step(reframe, n, norms.data(), dproj.data(), dcoords.data(), learns ? 1 : 0, fr,
             scale.data());
@@ -1986,8 +2008,9 @@ void incsfa_streams_impl(const at::Tensor& x, const at::Tensor& is_init, IncSFAS
       ccipca_batch_explicit(Zo, ld, cnt, K, I, r.data(), B, am, tol, defer);
       // Each stream in turn with something new against the frame (grown by the starts
       // before it) starts a component.
+      const T mean_sq = defer ? sumsq(m, I) : T(0);
       for (int64_t b = 0; defer && b < B; ++b) {
-        fr.start(Zo, ld, cnt, norms.data(), U + b * ld, sumsq(U + b * ld, I), tol);
+        fr.start(Zo, ld, cnt, norms.data(), U + b * ld, sumsq(U + b * ld, I), tol, mean_sq);
       }
     }
     const Reframe<T> reframe = fr.step(n, Zo, ld, cnt, norms.data());
@@ -2012,7 +2035,7 @@ void incsfa_streams_impl(const at::Tensor& x, const at::Tensor& is_init, IncSFAS
     if (fr.framed) {  // CCIPCA._finish_step: the B samples in the frame's coordinates
       // (and, for the eigen rule, the derivatives: [U; D] F^T in one product)
       fr.coordinates(U, h.eigen() ? B + mcount : B, ld, coords.data());
-      fr.add(coords.data(), B, am);
+      fr.add(coords.data(), B, am, n);
     }
     sf.step(reframe, n, norms.data(), dproj.data(), dcoords, mcount, fr, scale.data());
     if (collect) sf.outputs(scale.data(), proj.data(), B, out.data_ptr<T>() + t * J, steps * J);

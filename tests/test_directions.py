@@ -1,0 +1,105 @@
+"""A layer with more components than the data has directions: components start only
+from directions the data has shown, and the layer says so once (issue 23)."""
+
+from __future__ import annotations
+
+import warnings
+
+import pytest
+import torch
+from test_reference import _exact_toy
+
+from torch_incsfa import CCIPCA, FewerDirectionsWarning, IncSFA, ReceptiveFields
+from torch_incsfa.directions import short_of_directions
+
+
+def _told(learn) -> list[str]:
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        learn()
+    return [str(w.message) for w in caught if issubclass(w.category, FewerDirectionsWarning)]
+
+
+@pytest.mark.parametrize("backend", ["native", "torch"])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_components_beyond_the_rank_never_start(backend, dtype, learn_with) -> None:
+    # Rank 3 (three sines mixed exactly into 10 channels): 3 components start, each from a
+    # direction of the data, the other 5 stay zero; the frame spans the data's span.
+    x, _ = _exact_toy(dtype)
+    torch.manual_seed(0)
+    sfa = IncSFA(10, 2, whitening_dim=8, dtype=dtype)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", FewerDirectionsWarning)
+        learn_with(backend, sfa, x)
+    w = sfa.whitening
+    assert (w.counts[:3] > 0).all() and w.counts[3:].tolist() == [0] * 5
+    assert w.vectors[3:].abs().sum() == 0 and w.frame[3:].abs().sum() == 0
+    centred = (x - x.mean(0)).double()
+    span = torch.linalg.svd(centred, full_matrices=False)[2][:3]  # (3, 10) the data's
+    frame = w.frame[:3].double()
+    outside = (frame - frame @ span.T @ span).abs().max()
+    assert float(outside) < (1e-4 if dtype == torch.float32 else 1e-10), float(outside)
+
+
+@pytest.mark.parametrize("backend", ["native", "torch"])
+def test_the_layer_says_so_once(backend, learn_with) -> None:
+    x, _ = _exact_toy(torch.float64)
+    torch.manual_seed(0)
+    sfa = IncSFA(10, 4, whitening_dim=6, dtype=torch.float64)
+    told = _told(lambda: [learn_with(backend, sfa, chunk) for chunk in x.split(50)])
+    assert len(told) == 1, told
+    assert "IncSFA" in told[0] and "3 direction(s)" in told[0] and "whitening_dim=6" in told[0]
+    assert "slow feature 4 is zero" in told[0]
+    # Once: not again on later calls; again after a reset, which forgets what was seen.
+    assert _told(lambda: learn_with(backend, sfa, x[:200])) == []
+    sfa.reset_running_stats()
+    assert len(_told(lambda: learn_with(backend, sfa, x))) == 1
+    # A layer loaded from a checkpoint tells again if the stream still has too few.
+    other = IncSFA(10, 4, whitening_dim=6, dtype=torch.float64)
+    other.load_state_dict(sfa.state_dict())
+    assert len(_told(lambda: learn_with(backend, other, x[:50]))) == 1
+
+
+def test_nothing_is_said_while_the_data_keeps_showing_directions() -> None:
+    # A one-hot walk that reaches a new cell every 40 steps: the components keep starting
+    # (each new cell is a new direction), so there is nothing to say until the walk stops.
+    cells = torch.arange(30).repeat_interleave(40)
+    x = torch.nn.functional.one_hot(cells, 30).double()
+    pca = CCIPCA(30, 29, orthonormalize_every=29, dtype=torch.float64)
+    assert _told(lambda: pca(x)) == []
+    assert (pca.counts > 0).all()  # 29 = the centred code's rank: all started, no copy
+    stalled = CCIPCA(30, 29, orthonormalize_every=29, dtype=torch.float64)
+    told = _told(lambda: stalled(x[:400].repeat(4, 1)))  # 10 cells, 1,600 samples
+    assert len(told) == 1 and "9 direction(s)" in told[0] and "n_components=29" in told[0]
+
+
+def test_full_rank_data_is_not_told() -> None:
+    torch.manual_seed(0)
+    x = torch.randn(2000, 12, dtype=torch.float64).cumsum(0)
+    assert _told(lambda: IncSFA(12, 2, whitening_dim=6, dtype=torch.float64)(x)) == []
+
+
+def test_a_constant_field_says_so_by_name() -> None:
+    # A field over a constant wall starts no component (its centred pixels are rounding of
+    # the running mean, below ROUNDING_ULPS of it): its features are zero, and it says so.
+    torch.manual_seed(0)
+    t = torch.arange(600.0)[:, None]
+    images = torch.sin(0.01 * t + torch.arange(64.0)[None] * 0.3).reshape(600, 8, 8)
+    images[:, :4, :4] = 0.8  # the top-left field is a wall
+    fields = ReceptiveFields(
+        IncSFA, image_size=8, field_size=4, stride=4, out_features=2, whitening_dim=3
+    )
+    told = _told(lambda: fields(images.reshape(600, 64)))
+    assert any(m.startswith("ReceptiveFields field 0") and "0 direction(s)" in m for m in told)
+    assert int(fields.layers[0].whitening.counts.max()) == 0
+    fields.eval()
+    assert fields(images.reshape(600, 64)[-10:])[:, :2].abs().max() == 0
+
+
+def test_short_of_directions_waits_for_the_stream_to_stall() -> None:
+    counts = torch.tensor([100, 60, 0, 0])
+    assert short_of_directions(counts, 100, patience=50) == 2  # newest: 60 >= 100 / 2
+    assert short_of_directions(counts, 130, patience=50) is None  # 60 < 130 / 2
+    assert short_of_directions(counts, 40, patience=50) is None  # too early to tell
+    assert short_of_directions(torch.tensor([5, 5]), 10, patience=1) is None  # all started
+    assert short_of_directions(torch.zeros(3, dtype=torch.long), 60, patience=50) == 0
