@@ -77,7 +77,7 @@ def accumulate(statistic: Tensor, projections: Tensor, w_old: Tensor, w_new: Ten
 def accumulate_centred(
     statistic: Tensor, projections: Tensor, w_old: Tensor, w_new: Tensor, shift: float
 ) -> Tensor:
-    """One step of a running covariance of samples centred by a running mean that moved
+    r"""One step of a running covariance of samples centred by a running mean that moved
     at this step (Welford's recursion, in frame coordinates):
 
     .. math::
