@@ -47,8 +47,12 @@ class CCIPCA(StatefulLayer):
     covariance of the centred samples' coordinates in an orthonormal frame of that
     subspace (``frame``, ``frame_covariance``, ``frame_count``; same amnesic weights),
     carried into the new frame at each re-orthonormalisation (see
-    :mod:`torch_incsfa.subspace`); the first frame is set as soon as every component
-    has started. With ``rayleigh_ritz`` the estimates are then rotated, at each
+    :mod:`torch_incsfa.subspace`). The frame grows with the components: each starts
+    only from what of a sample is new against the frame, whose unit vector becomes the
+    frame's next row (:func:`~torch_incsfa.ccipca_rules.start_from_basis`), so on data
+    with fewer directions than components the frame holds exactly the directions seen
+    and the components beyond the data's rank never start (their rows stay zero; see
+    :doc:`exact_inputs`). With ``rayleigh_ritz`` the estimates are then rotated, at each
     re-orthonormalisation, to the eigenvectors of that covariance (the Ritz vectors,
     exact within the subspace) and their norms set to its eigenvalues, so right after
     each re-orthonormalisation the components are sorted and the whitening is exact
