@@ -103,3 +103,32 @@ def test_short_of_directions_waits_for_the_stream_to_stall() -> None:
     assert short_of_directions(counts, 40, patience=50) is None  # too early to tell
     assert short_of_directions(torch.tensor([5, 5]), 10, patience=1) is None  # all started
     assert short_of_directions(torch.zeros(3, dtype=torch.long), 60, patience=50) == 0
+
+
+@pytest.mark.parametrize("backend", ["native", "torch"])
+def test_the_frame_statistics_are_exact_on_a_one_hot_walk(backend, learn_with) -> None:
+    # The frame holds every direction the walk has shown, from the first sample on, and
+    # the frame covariance follows the running mean (Welford): it is the exact
+    # covariance of all samples seen, in the frame (measured: 3e-14 at 2,000 samples,
+    # 3e-13 at 20,000; before, 2.4e-3 and 2.8e-4: the first sample was missing and the
+    # mean's moves were not recentred). The derivative covariance is exact up to its
+    # scale (it averages from the first start on; the derivatives before it are zero).
+    from experiments.envs.gridworld import load_layout, observe, random_walk
+
+    layout = load_layout("GridMaze-17")
+    cells, starts = random_walk(layout, 3000, generator=torch.Generator().manual_seed(0))
+    x = observe(layout, cells, "onehot", dtype=torch.float64)
+    n = layout.n_cells
+    torch.manual_seed(0)
+    sfa = IncSFA(n, 3, whitening_dim=n - 1, dtype=torch.float64)
+    learn_with(backend, sfa, x, starts)
+    frame = sfa.whitening.frame
+    exact = frame @ torch.cov(x.T, correction=0) @ frame.T
+    error = (sfa.whitening.frame_covariance - exact).norm() / exact.norm()
+    assert float(error) < 1e-12, float(error)
+    keep = ~starts[1:]
+    d = (x[1:] - x[:-1])[keep]
+    exact_d = frame @ (d.T @ d / len(d)) @ frame.T
+    held_d = sfa.derivative_covariance * (int(sfa.derivative_count) / len(d))
+    error_d = (held_d - exact_d).norm() / exact_d.norm()
+    assert float(error_d) < 1e-12, float(error_d)

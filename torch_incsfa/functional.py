@@ -151,6 +151,12 @@ def start_frame_row(
     before had any of it. (The statistics' rows for the new direction are zero, as they
     should be.)"""
     began = ((counts > 0) & (state.counts == 0)).nonzero().flatten().tolist()
+    if began and not progress.framed:
+        # The first row: every earlier sample had no new direction, so they were all
+        # the same point, the mean's; counted as samples of the statistic (whose
+        # weights are then the mean's), the recentring of accumulate_centred makes it
+        # the exact covariance of everything seen, the first sample included.
+        state.frame_count.fill_(progress.n - 1)
     for j in began:
         state.frame[j] = vectors[j] / vectors[j].norm().clamp_min(TINY)
         progress.framed = True

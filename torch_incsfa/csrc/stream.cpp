@@ -972,7 +972,7 @@ struct Frame {
   // rounding of the centring), and its unit vector becomes the frame's next row.
   // Returns the component that started, or -1.
   int64_t start(T* V, int64_t ld, int64_t* counts, T* norms, const T* u, T rr, T tol,
-                T mean_sq) {
+                T mean_sq, int64_t n) {
     const int64_t m = started_of(counts, K);
     if (!track || m == K) return -1;
     fresh_.assign(u, u + pld);
@@ -997,6 +997,9 @@ struct Frame {
     norms[m] = std::sqrt(sumsq(v, ld));
     const T inv = T(1) / std::max(norms[m], T(kTiny));
     for (int64_t i = 0; i < I; ++i) F[m * I + i] = padded[m * pld + i] = v[i] * inv;
+    // The first row: the n - 1 samples before were all the mean's point; counted as
+    // the statistic's samples (functional.start_frame_row).
+    if (!framed) *count = n - 1;
     framed = true;
     return m;
   }
@@ -1327,7 +1330,7 @@ Reframe<T> whiten_sample(Frame<T>& fr, T* V, int64_t ld, int64_t* cnt, T* norms,
   const bool defer = fr.track && cnt[K - 1] == 0;
   ccipca_sample(V, ld, cnt, norms, K, ld, u, r, rr, a, am, tol, want, defer);
   if (defer) {
-    const int64_t j = fr.start(V, ld, cnt, norms, u, rr, tol, sumsq(mean, I));
+    const int64_t j = fr.start(V, ld, cnt, norms, u, rr, tol, sumsq(mean, I), n);
     if (j >= 0) {  // its outputs, which the pass took with the zero row
       const T* v = V + j * ld;
       if (want.proj != nullptr) want.proj[j] = dot(v, u, ld);
@@ -2010,7 +2013,7 @@ void incsfa_streams_impl(const at::Tensor& x, const at::Tensor& is_init, IncSFAS
       // before it) starts a component.
       const T mean_sq = defer ? sumsq(m, I) : T(0);
       for (int64_t b = 0; defer && b < B; ++b) {
-        fr.start(Zo, ld, cnt, norms.data(), U + b * ld, sumsq(U + b * ld, I), tol, mean_sq);
+        fr.start(Zo, ld, cnt, norms.data(), U + b * ld, sumsq(U + b * ld, I), tol, mean_sq, n);
       }
     }
     const Reframe<T> reframe = fr.step(n, Zo, ld, cnt, norms.data());
