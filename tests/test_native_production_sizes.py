@@ -260,7 +260,11 @@ def test_ccipca_native_matches_reference_at_production_size(size, whiten, dtype)
     reference, native = _pair(lambda **kw: CCIPCA(in_features, k, whiten=whiten, dtype=dtype, **kw))
     y_reference, y_native = _learn_pair(reference, native, x.to(dtype))
     if (size, dtype) != ("I900-K40", torch.float32):
-        _assert_ccipca_close(native, reference, y_native, y_reference, {})
+        # Whitened, float64, K = 40: the 40th component's eigenvalue estimate (0.0020, in
+        # a cluster of 0.0115 - 0.0208, see FLOAT32_K40_TOLERANCE) scales its output by
+        # 22, and the two implementations' rounding there by as much: measured 4.1e-8.
+        loose = {"output": 1e-7} if size == "I900-K40" and whiten else {}
+        _assert_ccipca_close(native, reference, y_native, y_reference, loose)
     else:  # both float32 implementations against float64 (see FLOAT32_K40_TOLERANCE)
         torch.manual_seed(0)
         exact = CCIPCA(in_features, k, whiten=whiten, dtype=torch.float64)
