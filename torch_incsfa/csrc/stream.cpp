@@ -346,6 +346,20 @@ at::Tensor wrap(T* data, int64_t rows, int64_t cols, int64_t ld = -1) {
                        at::TensorOptions().dtype(c10::CppTypeToScalarType<T>::value));
 }
 
+// One pass of classical Gram-Schmidt: q (n) minus its projections on the `rows`
+// orthonormal vectors of basis (stride apart); coef (rows) is scratch.
+template <typename T>
+void project_out(T* __restrict q, const T* basis, int64_t rows, int64_t stride, int64_t n,
+                 T* coef) {
+  for (int64_t i = 0; i < rows; ++i) coef[i] = dot(basis + i * stride, q, n);
+  for (int64_t i = 0; i < rows; ++i) {
+    const T* __restrict b = basis + i * stride;
+    const T c = coef[i];
+#pragma omp simd
+    for (int64_t k = 0; k < n; ++k) q[k] -= c * b[k];
+  }
+}
+
 // Classical Gram-Schmidt of the rows, reorthogonalised when a row lost much of its
 // length (Daniel et al. 1976). K passes over V: only the fallback of the one below.
 template <typename T>
@@ -360,13 +374,7 @@ void gram_schmidt_rows(T* __restrict V, int64_t K, int64_t I, int64_t ld, T* __r
     T left = length;
     bool converged = j == 0;
     for (int pass = 0; pass < 2 && j > 0; ++pass) {
-      for (int64_t i = 0; i < j; ++i) coef[i] = dot(units + i * I, q, I);
-      for (int64_t i = 0; i < j; ++i) {
-        const T* __restrict qi = units + i * I;
-        const T c = coef[i];
-#pragma omp simd
-        for (int64_t k = 0; k < I; ++k) q[k] -= c * qi[k];
-      }
+      project_out(q, units, j, I, I, coef);
       const T before = left;
       left = std::sqrt(dot(q, q, I));
       if (left > T(0.7071) * before) {
@@ -978,15 +986,7 @@ struct Frame {
     fresh_.assign(u, u + pld);
     T* __restrict q = fresh_.data();
     coef_.resize(size_t(K));
-    for (int pass = 0; pass < 2; ++pass) {
-      for (int64_t i = 0; i < m; ++i) coef_[i] = dot(padded + i * pld, q, pld);
-      for (int64_t i = 0; i < m; ++i) {
-        const T* __restrict f = padded + i * pld;
-        const T c = coef_[i];
-#pragma omp simd
-        for (int64_t k = 0; k < pld; ++k) q[k] -= c * f[k];
-      }
-    }
+    for (int pass = 0; pass < 2; ++pass) project_out(q, padded, m, pld, pld, coef_.data());
     const T rounding = T(kRoundingUlps) * std::numeric_limits<T>::epsilon();
     const T floor = std::max(tol * tol * rr, rounding * rounding * mean_sq);
     if (!(sumsq(q, pld) > floor)) return -1;
