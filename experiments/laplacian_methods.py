@@ -234,7 +234,13 @@ def stream_moments(data: StreamData, obs: str) -> tuple[Tensor, Tensor, Tensor]:
     ``(mean (I,), covariance (I, I), derivative_covariance (I, I))``, the population
     covariance (``1/T``) of the observations and the mean outer product of their
     temporal differences, none into an episode start (those of
-    :func:`torch_incsfa.reference.batch_sfa`, without holding the stream in memory)."""
+    :func:`torch_incsfa.reference.batch_sfa`, without holding the stream in memory).
+
+    When every observation is a function of its cell (no pixel noise), the same sums are
+    taken over the cells instead of the samples (:func:`cell_moments`): ``O(n I^2)``
+    instead of ``O(T I^2)``, which makes exact batch SFA on rendered frames affordable."""
+    if obs != "pixels" or data.budget.noise == 0:
+        return cell_moments(data, obs)
     total = torch.zeros((), dtype=torch.float64)
     sums = second = derivative = None
     n_diffs, previous = 0, None
@@ -255,6 +261,26 @@ def stream_moments(data: StreamData, obs: str) -> tuple[Tensor, Tensor, Tensor]:
         previous = x[-1:]
     mean = sums / total
     return mean, second / total - torch.outer(mean, mean), derivative / n_diffs
+
+
+def cell_moments(data: StreamData, obs: str) -> tuple[Tensor, Tensor, Tensor]:
+    r""":func:`stream_moments` of a stream whose observation is a function of the cell,
+    :math:`x_t = X_{c_t}` (no pixel noise), from the visits and the transitions instead of
+    the samples: with :math:`k` the visit counts and :math:`N` the transition counts
+    (never into an episode start), the mean is :math:`k^\top X / T`, the covariance
+    :math:`X^\top \mathrm{diag}(k) X / T - m m^\top`, and the derivative covariance
+    :math:`\sum_{ij} N_{ij} (X_j - X_i)(X_j - X_i)^\top / \sum N =
+    X^\top (\mathrm{diag}(N 1 + N^\top 1) - N - N^\top) X / \sum N`. Exact in
+    float64; equal to the sample sums to rounding."""
+    x = data.cell_observations(obs, torch.float64)  # (n, I)
+    visits = torch.bincount(data.cells, minlength=data.layout.n_cells).double()
+    both_ways = transition_counts(data.layout, data)  # S = N + N^T
+    total = visits.sum()
+    mean = visits @ x / total
+    covariance = (x.T * visits) @ x / total - torch.outer(mean, mean)  # (I, n) @ (n, I)
+    laplacian = torch.diag(both_ways.sum(1)) - both_ways  # diag(N 1 + N^T 1) - N - N^T
+    derivative = x.T @ (laplacian @ x) / (both_ways.sum() / 2)  # (I, n) @ (n, I)
+    return mean, covariance, derivative
 
 
 def run_batch_sfa(

@@ -176,6 +176,23 @@ def test_stream_moments_give_exactly_reference_batch_sfa() -> None:
         assert torch.allclose(agreement, torch.ones(5, dtype=torch.float64), atol=1e-8), obs
 
 
+def _sample_moments(x: torch.Tensor, is_init: torch.Tensor) -> tuple[torch.Tensor, ...]:
+    diffs = (x[1:] - x[:-1])[~is_init[1:]]
+    return x.mean(0), torch.cov(x.T, correction=0), diffs.T @ diffs / diffs.shape[0]
+
+
+def test_cell_moments_are_the_sample_moments_of_exact_observations() -> None:
+    # Noise-free observations are functions of the cell: the sums over visits and
+    # transitions are the sums over the samples, to rounding.
+    layout = load_layout("GridRoom-4")
+    data = stream_data(layout, 2, Budget(n_steps=5_000, episode_length=30, noise=0.0, tile_px=2))
+    for obs in ("pixels", "onehot"):
+        expected = _sample_moments(data.observations(obs, torch.float64), data.is_init)
+        got = stream_moments(data, obs)
+        for name, a, b in zip(("mean", "covariance", "derivative"), got, expected, strict=True):
+            assert float((a - b).abs().max()) < 1e-12, (obs, name)
+
+
 def test_pixel_noise_is_the_same_on_every_pass() -> None:
     data = stream_data(load_layout("GridMaze-7"), 0, Budget(n_steps=500, chunk=128))
     first = data.observations("pixels")
