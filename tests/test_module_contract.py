@@ -49,8 +49,16 @@ def _n_samples(layer: nn.Module) -> int:
     return int((layer.whitening if isinstance(layer, IncSFA) else layer).n_samples)
 
 
+def _moment_names(layer: nn.Module) -> set[str]:
+    """The K x K subspace statistics, float64 whatever the layer's dtype."""
+    return {f"{path}.{name}" if path else name for path, module in layer.named_modules()
+            for name in getattr(module, "_moment_buffers", ())}  # fmt: skip
+
+
 def _float_buffers(layer: nn.Module) -> dict[str, Tensor]:
-    return {k: v for k, v in layer.named_buffers() if v.is_floating_point()}
+    """The floating buffers in the layer's dtype (all but the moments)."""
+    moments = _moment_names(layer)
+    return {k: v for k, v in layer.named_buffers() if v.is_floating_point() and k not in moments}
 
 
 @pytest.fixture
@@ -107,6 +115,19 @@ def test_float32_and_float64_learn_the_same(request, make_layer, small_stream) -
     single.eval(), double.eval()
     probe = small_stream[N_TRAIN:]
     torch.testing.assert_close(double(probe.double()).float(), single(probe), rtol=1e-3, atol=1e-3)
+
+
+@pytest.mark.parametrize("convert", ["float", "double", "half", "to_bfloat16"])
+def test_the_subspace_moments_stay_float64(trained, snapshot, convert) -> None:
+    before = snapshot(trained)
+    moments = _moment_names(trained)
+    if not moments:
+        pytest.skip("no subspace statistics")
+    trained.to(torch.bfloat16) if convert == "to_bfloat16" else getattr(trained, convert)()
+    state = trained.state_dict()
+    for name in moments:
+        assert state[name].dtype == torch.float64, name
+        assert torch.equal(state[name], before[name]), f"{name} was rounded"
 
 
 @pytest.mark.parametrize("convert", ["to_float64", "double"])

@@ -10,6 +10,7 @@ from torch import Tensor, nn
 
 from . import _checkpoint
 from ._validation import is_reduced_precision
+from .subspace import moments_dtype
 
 
 class NonFiniteStatistics(ValueError):
@@ -142,7 +143,20 @@ class StatefulLayer(nn.Module):
     def _reference_buffer(self) -> Tensor:
         return next(b for b in self.buffers() if b.is_floating_point())
 
+    _moment_buffers: tuple[str, ...] = ()
+    """Buffers held in :func:`~torch_incsfa.subspace.moments_dtype` whatever the layer's
+    dtype (the ``K x K`` subspace statistics): ``.to(dtype)``, ``.float()`` and the like
+    move them to the new device and leave their dtype alone."""
+
     def _apply(self, fn: Any, recurse: bool = True) -> StatefulLayer:
+        # The moments are converted apart, from the original: a float32 round trip would
+        # round them.
+        moments = [(module, name, module._buffers[name]) for module in self.modules()
+                   if isinstance(module, StatefulLayer) for name in module._moment_buffers
+                   if module._buffers.get(name) is not None]  # fmt: skip
+        for module, name, _ in moments:
+            module._buffers[name] = None  # nn.Module._apply skips it
+
         def keep_precision(t: Tensor) -> Tensor:
             # Upcast from the original, not from fn's half-precision result: a round trip
             # through float16 would round every statistic (and overflow above 65504).
@@ -151,11 +165,18 @@ class StatefulLayer(nn.Module):
                 return t.to(device=out.device, dtype=torch.float32)
             return out
 
-        super()._apply(keep_precision, recurse)
+        try:
+            super()._apply(keep_precision, recurse)
+        finally:
+            for module, name, buf in moments:
+                module._buffers[name] = buf
         for module in self.modules():
             for name, buf in module._buffers.items():
                 if buf is not None and is_reduced_precision(buf.dtype):
                     module._buffers[name] = buf.float()
+        for module, name, buf in moments:
+            device = fn(buf[:0]).device  # where fn moves tensors, on an empty view
+            module._buffers[name] = buf.to(device=device, dtype=moments_dtype(device))
         return self
 
     # --- checkpoints ------------------------------------------------------------------

@@ -23,6 +23,7 @@ from .ccipca_rules import ccipca_batch_update, ccipca_update
 from .hyper import CCIPCAHyper
 from .linalg import orthonormalize, whitening_scale
 from .state import CCIPCAState
+from .subspace import moments_dtype
 
 _pick_state = itemgetter(*CCIPCAState._fields)
 
@@ -192,10 +193,12 @@ class CCIPCA(StatefulLayer):
         self.register_buffer("n_samples", torch.zeros((), dtype=torch.long, device=device))
         # The subspace statistics: zero until the first re-orthonormalisation sets a frame.
         self.register_buffer("frame", torch.zeros(k, in_features, **factory_kwargs))
-        self.register_buffer("frame_covariance", torch.zeros(k, k, **factory_kwargs))
+        moments = {"dtype": moments_dtype(device), "device": device}  # float64 (subspace.py)
+        self.register_buffer("frame_covariance", torch.zeros(k, k, **moments))
         self.register_buffer("frame_count", torch.zeros((), dtype=torch.long, device=device))
 
     _added_in_version_2 = ("frame", "frame_covariance", "frame_count")
+    _moment_buffers = ("frame_covariance",)
 
     def _reference_buffer(self) -> Tensor:
         return self.running_mean  # what the generic search would find, without the search

@@ -131,9 +131,9 @@ def ccipca_step(
         # Coordinates in the frame itself, fixed between re-orthonormalisations: the
         # statistic then holds one basis exactly, however the vectors move meanwhile
         # (the drift would mix fast directions into the slowest ones).
-        count = state.frame_count.to(vectors.dtype) + 1
-        w_old, w_new = amnesic_weights(count, hyper.amnesia)
-        projections = centred @ state.frame.T  # (B, I) @ (I, K) -> (B, K)
+        moments = state.frame_covariance.dtype  # float64 (subspace.MOMENTS_DTYPE)
+        w_old, w_new = amnesic_weights(state.frame_count.to(moments) + 1, hyper.amnesia)
+        projections = (centred @ state.frame.T).to(moments)  # (B, I) @ (I, K) -> (B, K)
         covariance = accumulate_centred(state.frame_covariance, projections, w_old, w_new, shift)
         state.frame_covariance.copy_(covariance)
         state.frame_count.add_(1)
@@ -200,7 +200,7 @@ def reframe(
     change = None
     covariance = torch.zeros_like(state.frame_covariance)
     if progress.framed:
-        change = frame_change(units, state.frame)  # (K, K)
+        change = frame_change(units, state.frame)  # (K, K), in the statistics dtype
         covariance = carry(state.frame_covariance, change)
         if (
             hyper.rayleigh_ritz
@@ -208,12 +208,13 @@ def reframe(
             and int(state.frame_count) >= state.vectors.shape[0]
         ):
             values, rotation = ritz(covariance)
+            rotation = rotation.to(units.dtype)
             units = rotation @ units  # (K, K) @ (K, I): the Ritz vectors
             change = rotation @ change
             covariance = torch.diag(values)
             # A Ritz value of zero (no variance at all along a direction) would turn the
             # component into a zero vector that CCIPCA can never move again.
-            norms = values.clamp_min(TINY)
+            norms = values.to(units.dtype).clamp_min(TINY)
     state.frame.copy_(units)
     state.frame_covariance.copy_(covariance)
     progress.framed = True
@@ -288,6 +289,7 @@ def solve_slow_features(state: IncSFAState, hyper: IncSFAHyper) -> None:
         state.mca_weights.shape[0],
         eps=eps,
         reference=(state.mca_weights / root).T,  # (K, J): the current features
+        precision=state.mca_weights.dtype,  # the samples' rounding, not the moments'
     )
     if solved is not None:
         directions, slowness = solved  # (K, J), (J,)
@@ -344,9 +346,9 @@ def derivative_step(
     amnesia = hyper.whitening.amnesia
     if hyper.eigen:
         if progress.framed:
-            coordinates = differences @ w.frame.T  # (m, K): F d, as CCIPCA's statistic
-            count = state.derivative_count.to(differences.dtype) + 1
-            w_old, w_new = amnesic_weights(count, amnesia)
+            moments = state.derivative_covariance.dtype  # float64 (subspace.MOMENTS_DTYPE)
+            coordinates = (differences @ w.frame.T).to(moments)  # (m, K): F d, as CCIPCA's
+            w_old, w_new = amnesic_weights(state.derivative_count.to(moments) + 1, amnesia)
             covariance = accumulate(state.derivative_covariance, coordinates, w_old, w_new)
             state.derivative_covariance.copy_(covariance)
             state.derivative_count.add_(1)

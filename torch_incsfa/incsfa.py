@@ -24,6 +24,7 @@ from .amnesic import Amnesia, as_amnesia
 from .ccipca import CCIPCA
 from .hyper import CIMCA, CIMCA_KNOBS, RULES, IncSFAHyper, rule_record
 from .state import IncSFAState
+from .subspace import moments_dtype
 
 _pick_own = itemgetter(*IncSFAState._fields[2:])  # the buffers of its own
 
@@ -278,11 +279,13 @@ class IncSFA(StatefulLayer):
         self.register_buffer("n_derivatives", torch.zeros((), dtype=torch.long, device=device))
         # rule='eigen': the temporal differences' covariance in the whitening's frame.
         k = whitening_dim
-        self.register_buffer("derivative_covariance", torch.zeros(k, k, **factory_kwargs))
+        moments = {"dtype": moments_dtype(device), "device": device}  # float64 (subspace.py)
+        self.register_buffer("derivative_covariance", torch.zeros(k, k, **moments))
         self.register_buffer("derivative_count", torch.zeros((), dtype=torch.long, device=device))
         self.reset_running_stats()
 
     _added_in_version_2 = ("derivative_covariance", "derivative_count")
+    _moment_buffers = ("derivative_covariance",)
 
     def _reference_buffer(self) -> Tensor:
         return self.mca_weights  # what the generic search would find, without the search

@@ -25,6 +25,12 @@ Rayleigh-Ritz step, :func:`ritz`) and the slow directions (:func:`slow_direction
 generalised eigenproblem). Everything here is ``O(K^2)`` or ``O(K^3)``; the only
 ``O(I K^2)`` product, :func:`frame_change`, runs once per re-orthonormalisation, so per
 sample the cost stays ``O(I K)`` amortised.
+
+The statistics are held in float64 whatever the layer's dtype (:func:`moments_dtype`):
+they are averages of hundreds of thousands of samples, and in float32 their rounding
+drifts by more than the gaps between the slowest eigenvalues of, say, the one-hot codes
+of a large maze. At ``O(K^2)`` per sample against the ``O(I K)`` of the rest, the cost
+is small.
 """
 
 from __future__ import annotations
@@ -33,6 +39,15 @@ import torch
 from torch import Tensor
 
 from .linalg import rank_tolerance
+
+MOMENTS_DTYPE = torch.float64
+"""The dtype of the ``K x K`` subspace statistics (CCIPCA's ``frame_covariance``,
+IncSFA's ``derivative_covariance``), whatever the layer's statistics dtype."""
+
+
+def moments_dtype(device: torch.device | str | None) -> torch.dtype:
+    """:data:`MOMENTS_DTYPE`, or float32 on a device without float64 (Apple's MPS)."""
+    return torch.float32 if torch.device(device or "cpu").type == "mps" else MOMENTS_DTYPE
 
 
 def early_reframe(count: int, dim: int, every: int) -> bool:
@@ -57,7 +72,8 @@ def frame_change(new_frame: Tensor, frame: Tensor) -> Tensor:
 
 def carry(statistic: Tensor, change: Tensor) -> Tensor:
     """A second moment expressed in the old frame, expressed in the new one:
-    :math:`T S T^\\top`."""
+    :math:`T S T^\\top`, in the statistic's dtype (the change may be in the layer's)."""
+    change = change.to(statistic.dtype)
     return change @ statistic @ change.T  # (K, K) @ (K, K) @ (K, K)
 
 
@@ -142,6 +158,7 @@ def slow_directions(
     *,
     eps: float,
     reference: Tensor | None = None,
+    precision: torch.dtype | None = None,
 ) -> tuple[Tensor, Tensor] | None:
     """Linear SFA inside the subspace: the generalised eigenproblem
     :math:`\\dot C g = \\lambda C g`, smallest :math:`\\lambda` first.
@@ -162,20 +179,23 @@ def slow_directions(
         reference: optional ``(K, J)`` earlier directions in the same coordinates; each
             new direction takes the sign that correlates positively with its reference
             (the features keep their signs from one solve to the next).
+        precision: the dtype the data was rounded in (the layer's, when the moments are
+            float64 from float32 samples); ``None``: ``covariance``'s. It sets the rank
+            tolerance and the dtype of the result.
 
     Where :math:`C` has fewer directions than ``K`` (exact, rank-deficient data: one-hot
     codes, rendered frames, constant pixels), the problem is solved only in the span
     :math:`C` has (eigenvalues above :func:`~torch_incsfa.linalg.rank_tolerance` of the
-    statistics' dtype): a direction the data does not have has rounding-level variance
+    data's dtype, ``precision``): a direction the data does not have has rounding-level variance
     in both :math:`C` and :math:`\\dot C`, so its ratio is arbitrary and would come out
     "slowest". Directions beyond that span are zero, with slowness zero.
 
     Returns:
         ``(directions, slowness)``: ``(K, J)`` columns :math:`g_i` and ``(J,)``
-        :math:`\\lambda_i`, in ``covariance``'s dtype; ``None`` if :math:`C + \\epsilon I` is
+        :math:`\\lambda_i`, in ``precision``; ``None`` if :math:`C + \\epsilon I` is
         not positive definite (too few samples yet).
     """
-    dtype = covariance.dtype
+    dtype = covariance.dtype if precision is None else precision
     c = covariance.double()
     c = (c + c.T) / 2
     d = derivative_covariance.double()

@@ -714,6 +714,8 @@ class StateReader {
     }
   }
   at::Tensor stats(size_t slot) const { return take(slot, stats_); }
+  // The K x K subspace moments: float64 whatever the statistics dtype (subspace.py).
+  at::Tensor moments(size_t slot) const { return take(slot, at::kDouble); }
   at::Tensor count(size_t slot) const { return take(slot, at::kLong); }
   at::Tensor flag(size_t slot) const { return take(slot, at::kBool); }
 
@@ -761,7 +763,7 @@ CCIPCAState read_ccipca_state(const StateReader& in, const CCIPCASlots& at) {
   s.counts = in.count(at.counts);
   s.n_samples = in.count(at.n_samples);
   s.frame = in.stats(at.frame);
-  s.frame_covariance = in.stats(at.frame_covariance);
+  s.frame_covariance = in.moments(at.frame_covariance);
   s.frame_count = in.count(at.frame_count);
   return s;
 }
@@ -824,7 +826,7 @@ IncSFAState incsfa_state(const std::vector<at::Tensor>& tensors, at::ScalarType 
   s.has_previous = in.flag(at.has_previous);
   s.running_slowness = in.stats(at.running_slowness);
   s.n_derivatives = in.count(at.n_derivatives);
-  s.derivative_covariance = in.stats(at.derivative_covariance);
+  s.derivative_covariance = in.moments(at.derivative_covariance);
   s.derivative_count = in.count(at.derivative_count);
   return s;
 }
@@ -861,8 +863,10 @@ inline int64_t started_of(const int64_t* counts, int64_t K) {
 // ------------------------------------------------------------------------------------
 // The subspace statistics (subspace.py): K x K running second moments in an orthonormal
 // frame F (K, I) of CCIPCA's subspace, carried into the new frame at every
-// re-orthonormalisation. The K x K linear algebra goes through ATen in float64, as the
-// Python reference does.
+// re-orthonormalisation. The moments are held in float64 whatever the statistics dtype T
+// (subspace.MOMENTS_DTYPE: a float32 running average of 200,000 one-hot samples drifts
+// by more than the gaps between the slowest eigenvalues of a large maze), and the K x K
+// linear algebra goes through ATen in float64, as the Python reference does.
 // ------------------------------------------------------------------------------------
 
 // subspace.accumulate: S = w_old S + w_new mean_b p_b p_b^T for the B rows of P (B, K),
@@ -871,19 +875,19 @@ inline int64_t started_of(const int64_t* counts, int64_t K) {
 // the lower one before anything reads the matrix and at the end of a call, so the state
 // is symmetric and does not depend on how a stream is cut into calls.
 template <typename T>
-void accumulate_outer(T* __restrict S, int64_t K, const T* __restrict P, int64_t B, T w_old,
-                      T w_new) {
-  const T c = w_new / T(B);
+void accumulate_outer(double* __restrict S, int64_t K, const T* __restrict P, int64_t B,
+                      double w_old, double w_new) {
+  const double c = w_new / double(B);
   for (int64_t i = 0; i < K; ++i) {
-    T* __restrict row = S + i * K;
-    const T pi = c * P[i];
+    double* __restrict row = S + i * K;
+    const double pi = c * double(P[i]);
 #pragma omp simd
-    for (int64_t j = 0; j < K; ++j) row[j] = w_old * row[j] + pi * P[j];
+    for (int64_t j = 0; j < K; ++j) row[j] = w_old * row[j] + pi * double(P[j]);
     for (int64_t b = 1; b < B; ++b) {
       const T* __restrict p = P + b * K;
-      const T qi = c * p[i];
+      const double qi = c * double(p[i]);
 #pragma omp simd
-      for (int64_t j = 0; j < K; ++j) row[j] += qi * p[j];
+      for (int64_t j = 0; j < K; ++j) row[j] += qi * double(p[j]);
     }
   }
 }
@@ -922,7 +926,7 @@ template <typename T>
 struct Frame {
   CCIPCAHyper h;
   T* F;             // (K, I) orthonormal rows, contiguous
-  T* covariance;    // (K, K)
+  double* covariance;  // (K, K), float64 (subspace.MOMENTS_DTYPE)
   int64_t* count;   // samples averaged into it
   int64_t K, I;
   bool framed;      // a frame has been set (its rows are non-zero)
@@ -939,13 +943,14 @@ struct Frame {
   AlignedVector<T> change_;  // a BLAS operand (carry)
   AlignedVector<T> fresh_;   // start(): the new direction
   std::vector<T> mean_;      // add(): the mean of the step's coordinates
+  Amnesia<double> moment_weights_;  // add(): the statistic's weights, in float64
 
   Frame(CCIPCAState& s, const CCIPCAHyper& hyper)
-      : h(hyper), F(s.frame.data_ptr<T>()), covariance(s.frame_covariance.data_ptr<T>()),
+      : h(hyper), F(s.frame.data_ptr<T>()), covariance(s.frame_covariance.data_ptr<double>()),
         count(s.frame_count.data_ptr<int64_t>()), K(s.frame.size(0)), I(s.frame.size(1)),
         rayleigh_ritz(h.rayleigh_ritz), track(h.track_subspace), pld((I + 15) / 16 * 16),
         units_(h.orthonormalize_every ? size_t(K * I) : 0), coef_(size_t(K)),
-        change_(size_t(K * K)) {
+        change_(size_t(K * K)), moment_weights_(amnesia_of<double>(h)) {
     framed = track && K > 0 && dot(F, F, I) > T(0);
     padded_storage = at::zeros({track ? K : 1, pld}, s.frame.options());
     padded = padded_storage.data_ptr<T>();
@@ -1040,10 +1045,11 @@ struct Frame {
   // frame coordinates P (B, K), centred by the mean of sample n, which moved by
   // rho = v_new / v_old times the mean of the centred samples (0: it did not).
   void add(const T* P, int64_t B, const Amnesia<T>& am, int64_t n) {
-    T w_old, w_new, v_old = T(1), v_new = T(0);
-    amnesic_weights(T(*count + 1), am, &w_old, &w_new);
+    double w_old, w_new;
+    amnesic_weights(double(*count + 1), moment_weights_, &w_old, &w_new);
+    T v_old = T(1), v_new = T(0);  // the mean's own weights, as the mean moved
     if (h.center) amnesic_weights(T(n), am, &v_old, &v_new);
-    const T rho = v_old > T(0) ? v_new / v_old : T(0);
+    const double rho = v_old > T(0) ? double(v_new) / double(v_old) : 0.0;
     if (B == 1) {
       accumulate_outer(covariance, K, P, B, w_old, w_new + w_old * rho * rho);
     } else {
@@ -1053,7 +1059,7 @@ struct Frame {
         for (int64_t j = 0; j < K; ++j) mean_[j] += P[b * K + j];
       }
       for (int64_t j = 0; j < K; ++j) mean_[j] /= T(B);
-      accumulate_outer(covariance, K, mean_.data(), 1, T(1), w_old * rho * rho);
+      accumulate_outer(covariance, K, mean_.data(), 1, 1.0, w_old * rho * rho);
     }
     *count += 1;
   }
@@ -1081,21 +1087,21 @@ struct Frame {
     if (framed) {
       at::Tensor vf = at::mm(rows, wrap(F, K, I).t());  // (K, K) V F^T
       at::Tensor t = vf.to(at::kDouble) * wrap(inv.data(), K, 1).to(at::kDouble);  // Q F^T
-      // Carried in the statistics dtype, like subspace.carry in the reference.
+      // The change in the statistics dtype (an owning layer carries its moments with
+      // it), the moments carried in float64, like subspace.carry in the reference.
       at::Tensor t_stats = t.to(c10::CppTypeToScalarType<T>::value);
-      at::Tensor cov = wrap(covariance, K, K);
-      cov_new = at::mm(at::mm(t_stats, cov), t_stats.t());
+      const at::Tensor t_moments = t_stats.to(at::kDouble);
+      cov_new = at::mm(at::mm(t_moments, wrap(covariance, K, K)), t_moments.t());
       has_change = true;
       if (rayleigh_ritz && started == K && *count >= K) {
-        at::Tensor sym = cov_new.to(at::kDouble);
-        sym = (sym + sym.t()) / 2;
+        const at::Tensor sym = (cov_new + cov_new.t()) / 2;
         auto eig = at::linalg_eigh(sym);
         values = std::get<0>(eig).flip({0});
         rotation = std::get<1>(eig).flip({1}).t().contiguous();
         // subspace.ritz: each Ritz vector signed like the frame's row of its index.
         rotation = rotation * at::where(rotation.diagonal() < 0, -1.0, 1.0).unsqueeze(1);
         t_stats = at::mm(rotation.to(t_stats.scalar_type()), t_stats);
-        cov_new = at::diag(values).to(t_stats.scalar_type());
+        cov_new = at::diag(values);
       }
       store(t_stats, change);
     }
@@ -1123,7 +1129,7 @@ struct Frame {
     if (cov_new.defined()) {
       store(cov_new, covariance);
     } else {
-      std::fill(covariance, covariance + K * K, T(0));
+      std::fill(covariance, covariance + K * K, 0.0);
     }
     framed = true;
     repad();
@@ -1133,9 +1139,9 @@ struct Frame {
 
 // subspace.carry on a statistic of an owning layer (IncSFA's derivative covariance).
 template <typename T>
-void carry_in_place(T* S, int64_t K, const T* change) {
+void carry_in_place(double* S, int64_t K, const T* change) {
   BlasThreads threads(double(K) * K * K);
-  at::Tensor t = wrap(const_cast<T*>(change), K, K);
+  const at::Tensor t = double_copy(change, K, K);
   store(at::mm(at::mm(t, wrap(S, K, K)), t.t()), S);
 }
 
@@ -1146,8 +1152,8 @@ void carry_in_place(T* S, int64_t K, const T* change) {
 // at most linalg.rank_tolerance of T), only its span is whitened and the directions
 // beyond it are zero, slowness zero (see slow_directions).
 template <typename T>
-bool solve_slow(const T* C, const T* dC, int64_t K, int64_t J, double eps, const T* norms,
-                T* W, T* slowness) {
+bool solve_slow(const double* C, const double* dC, int64_t K, int64_t J, double eps,
+                const T* norms, T* W, T* slowness) {
   BlasThreads threads(double(K) * K * K);  // K x K LAPACK: one thread (see BlasThreads)
   at::Tensor c = double_copy(C, K, K);
   c = (c + c.t()) / 2;
@@ -1502,13 +1508,14 @@ struct SlowFeatures {
   T* slow;
   T* dv;
   int64_t* dcnt;
-  T* dcov;
+  double* dcov;  // float64 (subspace.MOMENTS_DTYPE)
   int64_t* dcov_count;
   const T* lr0;
   int64_t dn, nder;
   T dnorm;
   std::vector<T> lr, coef, work;
   AlignedVector<T> dz, gwork;  // BLAS operands (derivative_size)
+  Amnesia<double> moment_weights;  // dcov's weights, in float64
 
   SlowFeatures(IncSFAState& s, const IncSFAHyper& hyper, const Amnesia<T>& a,
                const at::Tensor& base_lr)
@@ -1517,10 +1524,10 @@ struct SlowFeatures {
         W(s.mca_weights.data_ptr<T>()), slow(s.running_slowness.data_ptr<T>()),
         dv(s.derivative_pca.vectors.data_ptr<T>()),
         dcnt(s.derivative_pca.counts.data_ptr<int64_t>()),
-        dcov(s.derivative_covariance.data_ptr<T>()),
+        dcov(s.derivative_covariance.data_ptr<double>()),
         dcov_count(s.derivative_count.data_ptr<int64_t>()), lr0(base_lr.data_ptr<T>()),
         dn(s.derivative_pca.n_samples.item<int64_t>()), nder(s.n_derivatives.item<int64_t>()),
-        lr(size_t(J)) {
+        lr(size_t(J)), moment_weights(amnesia_of<double>(h.whitening)) {
     dnorm = std::sqrt(dot(dv, dv, K));
   }
 
@@ -1542,8 +1549,8 @@ struct SlowFeatures {
     if (m > 0) {
       if (h.eigen()) {
         if (fr.framed) {
-          T w_old, w_new;
-          amnesic_weights(T(*dcov_count + 1), am, &w_old, &w_new);
+          double w_old, w_new;
+          amnesic_weights(double(*dcov_count + 1), moment_weights, &w_old, &w_new);
           accumulate_outer(dcov, K, dcoords, m, w_old, w_new);
           *dcov_count += 1;
         }
