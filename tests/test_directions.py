@@ -132,3 +132,29 @@ def test_the_frame_statistics_are_exact_on_a_one_hot_walk(backend, learn_with) -
     held_d = sfa.derivative_covariance * (int(sfa.derivative_count) / len(d))
     error_d = (held_d - exact_d).norm() / exact_d.norm()
     assert float(error_d) < 1e-12, float(error_d)
+
+
+@pytest.mark.parametrize("backend", ["native", "torch"])
+def test_a_float32_layer_keeps_its_frame_statistics_in_float64(backend, learn_with) -> None:
+    # The K x K moments are float64 whatever the layer's dtype: on a float32 layer what
+    # is left is the rounding of the float32 frame and projections, which does not pile
+    # up with the samples as a float32 running average does (measured on the native
+    # loops, 60,000 samples: 1.9e-6 relative, 9.9e-6 with float32 moments; at 20,000:
+    # 1.2e-6 and 3.3e-6). The PyTorch reference runs the same steps ~100x slower: a
+    # shorter walk there, with the bound it meets by a margin (5,000 samples: 9.2e-7,
+    # 2.4e-6 with float32 moments).
+    from experiments.envs.gridworld import load_layout, observe, random_walk
+
+    layout = load_layout("GridMaze-17")
+    steps, bound = (60_000, 4e-6) if backend == "native" else (5_000, 1.6e-6)
+    cells, starts = random_walk(layout, steps, generator=torch.Generator().manual_seed(0))
+    x = observe(layout, cells, "onehot")
+    torch.manual_seed(0)
+    sfa = IncSFA(layout.n_cells, 3, whitening_dim=layout.n_cells - 1)
+    learn_with(backend, sfa, x, starts)
+    assert sfa.whitening.frame_covariance.dtype == torch.float64
+    assert sfa.derivative_covariance.dtype == torch.float64
+    frame = sfa.whitening.frame.double()
+    exact = frame @ torch.cov(x.double().T, correction=0) @ frame.T
+    error = (sfa.whitening.frame_covariance - exact).norm() / exact.norm()
+    assert float(error) < bound, float(error)
