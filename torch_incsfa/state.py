@@ -33,7 +33,8 @@ class CCIPCAState(NamedTuple):
     frame: Tensor
     """``(K, I)`` orthonormal frame of the subspace statistics (zeros before the first)."""
     frame_covariance: Tensor
-    """``(K, K)`` covariance of the centred input in :attr:`frame` coordinates."""
+    """``(K, K)`` float64 (:func:`~torch_incsfa.subspace.moments_dtype`) covariance of
+    the centred input in :attr:`frame` coordinates."""
     frame_count: Tensor
     """``()`` int64 samples in :attr:`frame_covariance`."""
 
@@ -60,7 +61,8 @@ class IncSFAState(NamedTuple):
     n_derivatives: Tensor
     """``()`` int64 time steps with at least one temporal difference."""
     derivative_covariance: Tensor
-    """``(K, K)`` ``rule='eigen'``: the differences' covariance in the whitening's frame."""
+    """``(K, K)`` float64 (:func:`~torch_incsfa.subspace.moments_dtype`), ``rule='eigen'``:
+    the differences' covariance in the whitening's frame."""
     derivative_count: Tensor
     """``()`` int64 time steps in :attr:`derivative_covariance`."""
 
