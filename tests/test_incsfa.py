@@ -401,3 +401,40 @@ def test_eigen_rule_learns_exact_rank_deficient_data_at_every_whitening_dim(
             # to the learner's own spread (measured: |corr| >= 0.99995, scale within 3e-2)
             for j in range(2):
                 assert _corr(y[:, j], at_rank[:, j]) >= 0.9999, (k, j)
+
+
+@pytest.mark.parametrize("backend", ["native", "torch"])
+def test_solve_now_gives_batch_sfa_of_every_sample_seen(backend, learn_with) -> None:
+    # The eigen rule solves at re-orthonormalisations (every 16 K = 1,376 samples here,
+    # the last at 2,752 of 3,000), so the features lag; solve_() re-orthonormalises and
+    # solves from the statistics of all samples, which on exact data are batch SFA's
+    # (measured: |corr| 0.95-0.98 before, 1.0 to 10 digits after).
+    from experiments.envs.gridworld import load_layout, observe, random_walk
+
+    layout = load_layout("GridMaze-17")
+    cells, starts = random_walk(layout, 3000, generator=torch.Generator().manual_seed(0))
+    x = observe(layout, cells, "onehot", dtype=torch.float64)
+    n = layout.n_cells
+    torch.manual_seed(0)
+    sfa = IncSFA(n, 3, whitening_dim=n - 1, dtype=torch.float64)
+    learn_with(backend, sfa, x, starts)
+    weight, mean = reference.batch_sfa(x, 3, n - 1, starts)
+    batch = (x - mean) @ weight.T
+
+    def agreement() -> torch.Tensor:
+        ours = (x - sfa.mean) @ sfa.weight.T
+        return torch.stack([torch.corrcoef(torch.stack([ours[:, i], batch[:, i]]))[0, 1].abs()
+                            for i in range(3)])  # fmt: skip
+
+    assert float(agreement().min()) < 0.99  # the lag
+    assert sfa.solve_() is sfa
+    assert float(agreement().min()) > 1 - 1e-9
+
+
+def test_solve_now_is_for_the_eigen_rule() -> None:
+    fresh = IncSFA(4, 2, whitening_dim=3)
+    before = {k: v.clone() for k, v in fresh.state_dict().items()}
+    fresh.solve_()  # nothing to solve yet: nothing changes
+    assert all(torch.equal(v, before[k]) for k, v in fresh.state_dict().items())
+    with pytest.raises(ValueError, match="rule='cimca' keeps no subspace statistics"):
+        IncSFA(4, 2, whitening_dim=3, rule=CIMCA()).solve_()

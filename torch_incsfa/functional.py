@@ -297,6 +297,21 @@ def solve_slow_features(state: IncSFAState, hyper: IncSFAHyper) -> None:
         state.running_slowness.copy_(slowness)
 
 
+def solve_now(state: IncSFAState, hyper: IncSFAHyper) -> None:
+    """``rule='eigen'``, between the rule's own solves: re-orthonormalise the whitening
+    (its frame moves to its current vectors, the statistics with it) and solve, as at a
+    scheduled re-orthonormalisation. The solve alone would not do: the features map the
+    input through the current vectors, which have moved since the frame was set."""
+    w = state.whitening
+    progress = Progress.of(w)
+    if not progress.framed:
+        return
+    vectors, moved = reframe(w, hyper.whitening, w.vectors.clone(), w.counts, progress)
+    w.vectors.copy_(vectors)
+    follow_frame(state, moved)
+    solve_slow_features(state, hyper)
+
+
 def follow_frame(state: IncSFAState, moved: Reframe | None) -> None:
     """Carry the derivative statistics along when the whitening's frame moved."""
     if moved is not None and moved.change is not None:

@@ -505,6 +505,34 @@ class IncSFA(StatefulLayer):
         return ops.incsfa_learn(self.state, hyper, samples, starts, lrs, collect=collect)
 
     @torch.no_grad()
+    @torch.no_grad()
+    def solve_(self) -> IncSFA:
+        """Re-orthonormalise the whitening and solve the slow features now, from the
+        statistics of every sample seen (``rule='eigen'``), and return ``self``.
+
+        The eigen rule solves at each re-orthonormalisation of the whitening, every
+        ``orthonormalize_every`` samples (``16 * whitening_dim`` by default), so between
+        two solves the features lag the statistics by up to that many samples. Call this
+        at the end of a stream to have the features of all of it: on exact data they are
+        then batch SFA of the same samples (``docs/laplacian.md``). Nothing changes while
+        a solve is not possible yet (fewer than ``whitening_dim`` samples, or not past
+        ``mca_start``). The next solve of the rule comes at the next
+        re-orthonormalisation, as before.
+
+        Raises:
+            ValueError: under ``rule='cimca'``, whose features are learned step by step
+                and keep no statistics to solve.
+        """
+        hyper = self.hyper
+        if not hyper.eigen:
+            raise ValueError(
+                "IncSFA.solve_: rule='cimca' keeps no subspace statistics to solve; its "
+                "features are learned step by step (rule='eigen' solves)"
+            )
+        if int(self.whitening.n_samples) > hyper.mca_start:
+            functional.solve_now(self.state, hyper)
+        return self
+
     def sync_(self, group: Any = None) -> IncSFA:
         """Merge the statistics with the other ranks of ``group`` (default: the layer's
         ``sync_group``), in place; every rank of the group must call it. A no-op without
