@@ -99,15 +99,17 @@ class StreamData:
         self, obs: str, dtype: torch.dtype = torch.float32
     ) -> Iterator[tuple[Tensor, Tensor]]:
         """``(x, is_init)`` chunks of the stream's observations in order: ``x`` flat
-        ``(t, I)``, noisy for ``pixels`` (the same noise on every call)."""
+        ``(t, I)``, noisy for ``pixels`` (the same noise on every call and in every
+        ``dtype``: it is drawn in float32 and cast, so that a float64 reference sees the
+        very samples a float32 learner does)."""
         generator = torch.Generator().manual_seed(self.noise_seed)
         noise = self.budget.noise if obs == "pixels" else 0.0
         step = self.budget.chunk
         for start in range(0, self.cells.numel(), step):
             cells = self.cells[start : start + step]
             x = observe(self.layout, cells, obs, tile_px=self.budget.tile_px, noise=noise,
-                        generator=generator, dtype=dtype)  # fmt: skip
-            yield x.reshape(cells.numel(), -1), self.is_init[start : start + step]
+                        generator=generator, dtype=torch.float32)  # fmt: skip
+            yield x.reshape(cells.numel(), -1).to(dtype), self.is_init[start : start + step]
 
     def observations(self, obs: str, dtype: torch.dtype = torch.float32) -> Tensor:
         """The whole stream's observations ``(T, I)`` (:meth:`chunks` concatenated)."""

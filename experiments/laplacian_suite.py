@@ -56,6 +56,7 @@ from .laplacian_methods import (
     run_batch_sfa,
     run_incsfa,
     stream_data,
+    stream_moments,
     transition_counts,
     whitening_dim,
 )
@@ -347,6 +348,77 @@ def diagnose_pixel_noise(layout_name: str, budget: Budget, noises: tuple[float, 
     return out
 
 
+def diagnose_frame_statistics(
+    layout_name: str, seed: int, budget: Budget, checkpoints: tuple[int, ...] = ()
+) -> dict:
+    """Where IncSFA and batch SFA part on the pixels of ``budget`` (its tile and noise):
+    IncSFA as :func:`~experiments.laplacian_methods.run_incsfa` runs it, batch SFA, batch
+    SFA of the stream's exact moments projected into IncSFA's final frame :math:`F`
+    (the frame's limit), the exact solve of the statistics IncSFA holds in that frame
+    (the statistics' limit), their relative difference from the exact covariance in
+    :math:`F`, and the share of the noise-free images' variance inside :math:`F`
+    (visit-weighted). At each of ``checkpoints`` (sample counts, chunk boundaries) the
+    frame covariance's error against the exact covariance of the samples so far."""
+    from torch_incsfa import IncSFA
+    from torch_incsfa.reference import sfa_from_moments
+
+    layout = load_layout(layout_name)
+    truth = ground_truth(layout)
+    data = stream_data(layout, seed, budget)
+    cells = data.cell_observations("pixels", torch.float64)
+    dim = whitening_dim(layout, "pixels")
+
+    def score(weight: torch.Tensor, mean: torch.Tensor) -> float:
+        features = with_constant(_cell_slow_features(weight, mean, cells))
+        return round(allo_cosine_similarity(features, truth)[0], 4)
+
+    torch.manual_seed(seed)
+    sfa = IncSFA(cells.shape[1], N_SLOW, whitening_dim=dim)
+    sums = second = None
+    seen, errors = 0, {}
+    for x, is_init in data.chunks("pixels"):
+        sfa.update(x, is_init)
+        if not checkpoints:
+            continue
+        xd = x.double()
+        sums = xd.sum(0) if sums is None else sums + xd.sum(0)
+        second = xd.T @ xd if second is None else second + xd.T @ xd
+        seen += x.shape[0]
+        if seen in checkpoints:
+            m = sums / seen
+            frame = sfa.whitening.frame.double()
+            exact = frame @ (second / seen - torch.outer(m, m)) @ frame.T
+            held = sfa.whitening.frame_covariance
+            errors[str(seen)] = round(float((held - exact).norm() / exact.norm()), 5)
+    mean, covariance, derivative = stream_moments(data, "pixels")
+    frame = sfa.whitening.frame.double()  # (K, I)
+    origin = torch.zeros(dim, dtype=torch.float64)
+    in_frame, _ = sfa_from_moments(origin, frame @ covariance @ frame.T,
+                                   frame @ derivative @ frame.T, N_SLOW, dim)  # fmt: skip
+    held = sfa.whitening.frame_covariance
+    held_solve, _ = sfa_from_moments(origin, held, sfa.derivative_covariance, N_SLOW, dim)
+    exact = frame @ covariance @ frame.T
+    visits = torch.bincount(data.cells, minlength=layout.n_cells).double()
+    signal = cells - visits @ cells / visits.sum()
+    signal_covariance = (signal.T * visits) @ signal / visits.sum()  # (I, I)
+    top = torch.linalg.eigvalsh(signal_covariance)[-dim:].sum()
+    return {
+        "layout": layout_name,
+        "seed": seed,
+        "tile_px": budget.tile_px,
+        "noise": budget.noise,
+        "incsfa": score(sfa.weight, sfa.mean),
+        "batch_sfa": score(*sfa_from_moments(mean, covariance, derivative, N_SLOW, dim)),
+        "batch_sfa_in_incsfa_frame": score(in_frame @ frame, mean),
+        "incsfa_statistics_solved": score(held_solve @ frame, mean),
+        "frame_covariance_error": round(float((held - exact).norm() / exact.norm()), 6),
+        "signal_variance_in_frame": round(
+            float(torch.trace(frame @ signal_covariance @ frame.T) / top), 4
+        ),
+        "frame_covariance_error_at": errors,
+    }
+
+
 def diagnostics_plan(budget: Budget) -> dict[str, Any]:
     """name -> zero-argument function of each diagnostic."""
     noises = (0.0, 0.001, 0.01, 0.05)
@@ -363,6 +435,10 @@ def diagnostics_plan(budget: Budget) -> dict[str, Any]:
         "pixel_noise_GridRoom-4": lambda: diagnose_pixel_noise("GridRoom-4", budget, noises),
         "pixel_noise_GridMaze-19": lambda: diagnose_pixel_noise("GridMaze-19", budget, noises),
         "pixel_noise_GridMaze-32": lambda: diagnose_pixel_noise("GridMaze-32", budget, noises),
+        # IncSFA's worst seed on the noisy pixels of GridMaze-19 (docs/laplacian.md).
+        "frame_statistics_GridMaze-19_seed1": lambda: diagnose_frame_statistics(
+            "GridMaze-19", 1, budget, checkpoints=(10_000, 20_000, 50_000, 100_000, 200_000)
+        ),
     }
 
 

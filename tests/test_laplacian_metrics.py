@@ -198,6 +198,8 @@ def test_pixel_noise_is_the_same_on_every_pass() -> None:
     first = data.observations("pixels")
     assert torch.equal(first, data.observations("pixels"))
     assert abs(float((first - data.observations("pixels").round()).std())) > 0.01
+    # Every dtype sees the same noise: a float64 reference learns from the very samples.
+    assert torch.equal(data.observations("pixels", torch.float64), first.double())
 
 
 def test_empirical_transitions_converge_to_the_model() -> None:
