@@ -172,6 +172,27 @@ def learn_with() -> Callable[..., object]:
     return _learn_with
 
 
+def _one_hot_walk_sfa(mode: str, steps: int, dtype: torch.dtype = torch.float32):
+    """``(sfa, x, starts)``: ``IncSFA(n, 3, whitening_dim=n - 1)`` after one call on the
+    one-hot codes of a ``steps``-sample random walk of GridMaze-17 (walk seed 0, layer
+    seed 0), learned with the loops of ``mode``: exact data of rank ``n - 1``."""
+    from experiments.envs.gridworld import load_layout, observe, random_walk
+
+    layout = load_layout("GridMaze-17")
+    cells, starts = random_walk(layout, steps, generator=torch.Generator().manual_seed(0))
+    x = observe(layout, cells, "onehot", dtype=dtype)
+    torch.manual_seed(0)
+    sfa = IncSFA(layout.n_cells, 3, whitening_dim=layout.n_cells - 1, dtype=dtype)
+    _learn_with(mode, sfa, x, starts)
+    return sfa, x, starts
+
+
+@pytest.fixture(scope="session")
+def one_hot_walk_sfa() -> Callable[..., object]:
+    """``one_hot_walk_sfa(mode, steps, dtype)``: see ``_one_hot_walk_sfa``."""
+    return _one_hot_walk_sfa
+
+
 # --- state helpers (exposed as fixtures returning functions) ---------------------------
 def _snapshot(module: nn.Module) -> dict[str, Tensor]:
     # state_dict tensors share storage with the module: clone them.

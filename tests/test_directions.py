@@ -106,22 +106,14 @@ def test_short_of_directions_waits_for_the_stream_to_stall() -> None:
 
 
 @pytest.mark.parametrize("backend", ["native", "torch"])
-def test_the_frame_statistics_are_exact_on_a_one_hot_walk(backend, learn_with) -> None:
+def test_the_frame_statistics_are_exact_on_a_one_hot_walk(backend, one_hot_walk_sfa) -> None:
     # The frame holds every direction the walk has shown, from the first sample on, and
     # the frame covariance follows the running mean (Welford): it is the exact
     # covariance of all samples seen, in the frame (measured: 3e-14 at 2,000 samples,
     # 3e-13 at 20,000; before, 2.4e-3 and 2.8e-4: the first sample was missing and the
     # mean's moves were not recentred). The derivative covariance is exact up to its
     # scale (it averages from the first start on; the derivatives before it are zero).
-    from experiments.envs.gridworld import load_layout, observe, random_walk
-
-    layout = load_layout("GridMaze-17")
-    cells, starts = random_walk(layout, 3000, generator=torch.Generator().manual_seed(0))
-    x = observe(layout, cells, "onehot", dtype=torch.float64)
-    n = layout.n_cells
-    torch.manual_seed(0)
-    sfa = IncSFA(n, 3, whitening_dim=n - 1, dtype=torch.float64)
-    learn_with(backend, sfa, x, starts)
+    sfa, x, starts = one_hot_walk_sfa(backend, 3000, torch.float64)
     frame = sfa.whitening.frame
     exact = frame @ torch.cov(x.T, correction=0) @ frame.T
     error = (sfa.whitening.frame_covariance - exact).norm() / exact.norm()
@@ -135,7 +127,7 @@ def test_the_frame_statistics_are_exact_on_a_one_hot_walk(backend, learn_with) -
 
 
 @pytest.mark.parametrize("backend", ["native", "torch"])
-def test_a_float32_layer_keeps_its_frame_statistics_in_float64(backend, learn_with) -> None:
+def test_a_float32_layer_keeps_its_frame_statistics_in_float64(backend, one_hot_walk_sfa) -> None:
     # The K x K moments are float64 whatever the layer's dtype: on a float32 layer what
     # is left is the rounding of the float32 frame and projections, which does not pile
     # up with the samples as a float32 running average does (measured on the native
@@ -143,15 +135,8 @@ def test_a_float32_layer_keeps_its_frame_statistics_in_float64(backend, learn_wi
     # 1.2e-6 and 3.3e-6). The PyTorch reference runs the same steps ~100x slower: a
     # shorter walk there, with the bound it meets by a margin (5,000 samples: 9.2e-7,
     # 2.4e-6 with float32 moments).
-    from experiments.envs.gridworld import load_layout, observe, random_walk
-
-    layout = load_layout("GridMaze-17")
     steps, bound = (60_000, 4e-6) if backend == "native" else (5_000, 1.6e-6)
-    cells, starts = random_walk(layout, steps, generator=torch.Generator().manual_seed(0))
-    x = observe(layout, cells, "onehot")
-    torch.manual_seed(0)
-    sfa = IncSFA(layout.n_cells, 3, whitening_dim=layout.n_cells - 1)
-    learn_with(backend, sfa, x, starts)
+    sfa, x, _ = one_hot_walk_sfa(backend, steps)
     assert sfa.whitening.frame_covariance.dtype == torch.float64
     assert sfa.derivative_covariance.dtype == torch.float64
     frame = sfa.whitening.frame.double()

@@ -404,21 +404,13 @@ def test_eigen_rule_learns_exact_rank_deficient_data_at_every_whitening_dim(
 
 
 @pytest.mark.parametrize("backend", ["native", "torch"])
-def test_solve_now_gives_batch_sfa_of_every_sample_seen(backend, learn_with) -> None:
+def test_solve_now_gives_batch_sfa_of_every_sample_seen(backend, one_hot_walk_sfa) -> None:
     # The eigen rule solves at re-orthonormalisations (every 16 K = 1,376 samples here,
     # the last at 2,752 of 3,000), so the features lag; solve_() re-orthonormalises and
     # solves from the statistics of all samples, which on exact data are batch SFA's
     # (measured: |corr| 0.95-0.98 before, 1.0 to 10 digits after).
-    from experiments.envs.gridworld import load_layout, observe, random_walk
-
-    layout = load_layout("GridMaze-17")
-    cells, starts = random_walk(layout, 3000, generator=torch.Generator().manual_seed(0))
-    x = observe(layout, cells, "onehot", dtype=torch.float64)
-    n = layout.n_cells
-    torch.manual_seed(0)
-    sfa = IncSFA(n, 3, whitening_dim=n - 1, dtype=torch.float64)
-    learn_with(backend, sfa, x, starts)
-    weight, mean = reference.batch_sfa(x, 3, n - 1, starts)
+    sfa, x, starts = one_hot_walk_sfa(backend, 3000, torch.float64)
+    weight, mean = reference.batch_sfa(x, 3, sfa.whitening_dim, starts)
     batch = (x - mean) @ weight.T
 
     def agreement() -> torch.Tensor:

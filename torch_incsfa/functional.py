@@ -306,7 +306,7 @@ def solve_now(state: IncSFAState, hyper: IncSFAHyper) -> None:
     progress = Progress.of(w)
     if not progress.framed:
         return
-    vectors, moved = reframe(w, hyper.whitening, w.vectors.clone(), w.counts, progress)
+    vectors, moved = reframe(w, hyper.whitening, w.vectors, w.counts, progress)
     w.vectors.copy_(vectors)
     follow_frame(state, moved)
     solve_slow_features(state, hyper)
