@@ -8,7 +8,7 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from . import _checkpoint
+from . import _checkpoint, lineage
 from ._validation import is_reduced_precision
 from .subspace import moments_dtype
 
@@ -25,6 +25,10 @@ def _all_finite(tensors: list[Tensor]) -> bool:
         return True
     zeros = torch._foreach_mul(tensors, 0.0)
     return bool(torch.stack(torch._foreach_norm(zeros)).eq(0).all())
+
+
+_VERSION_KEYS = ("_input_version", "_map_version", "_map_reference")
+"""A layer's lineage (:mod:`torch_incsfa.lineage`): process state, outside the buffers."""
 
 
 class StatefulLayer(nn.Module):
@@ -53,7 +57,16 @@ class StatefulLayer(nn.Module):
     _GUARD_RANGE = 10.0
     _seen_magnitude: float = 0.0  # per process, not state: a loaded layer starts at 0
 
-    def _guarded(self, magnitude: float, steps: int, learn: Any) -> Any:
+    def _guarded(self, magnitude: float, steps: int, learn_call: Any) -> Any:
+        def learn() -> Any:  # a restart for a moved input is part of the call, and undone with it
+            versions = {key: self.__dict__.get(key) for key in _VERSION_KEYS}
+            try:
+                self._follow_input()
+                return learn_call()
+            except BaseException:
+                self.__dict__.update(versions)
+                raise
+
         # Against the least any nested layer has seen: a container (ReceptiveFields)
         # guards whenever one of the layers it calls would, so that it can undo the
         # steps its layers took before one of them refused.
@@ -103,6 +116,71 @@ class StatefulLayer(nn.Module):
             if isinstance(module, StatefulLayer):
                 module._seen_magnitude = max(module._seen_magnitude, magnitude)
         return result
+
+    # --- versions of the output map (torch_incsfa.lineage) ------------------------------
+    map_tolerance: float | None = lineage.DEFAULT_TOLERANCE
+    """Drift of the output span (:func:`~torch_incsfa.lineage.subspace_drift`) at which the
+    layer publishes a new version of its map, restarting the layers that learn from its
+    outputs; ``None``: never (a class default, settable per layer)."""
+
+    def _map_layers(self) -> list[StatefulLayer]:
+        """The layers whose output maps make this one's output (averaged drift)."""
+        return [self]
+
+    def _map_geometry(self) -> tuple[Tensor, Tensor, Tensor] | None:
+        """``(weight (J, I), basis (K, I), covariance (K, K))``: the output map and the
+        input's covariance in a basis of its principal subspace; ``None``: no linear map."""
+        return None
+
+    def _map_clock(self) -> tuple[int, int]:
+        """``(samples learned, samples between two checks of the map)``."""
+        raise NotImplementedError
+
+    def _note_input(self, x: object) -> None:
+        """Remember the version ``x`` carries until the learning call follows it."""
+        self.__dict__["_pending_input"] = lineage.version_of(x)
+
+    def _follow_input(self) -> None:
+        version = self.__dict__.pop("_pending_input", None)
+        if version is None:
+            return
+        seen = self.__dict__.get("_input_version")
+        self.__dict__["_input_version"] = version
+        if seen is not None and version != seen and self._map_clock()[0] > 0:
+            # What was learned is of a map of the input that no longer exists.
+            self.reset_running_stats()
+            self.__dict__["_map_version"] = self.__dict__.get("_map_version", 0) + 1
+            self.__dict__["_map_reference"] = None  # taken at the next check
+
+    def _check_map(self) -> None:
+        """Publish a new version once the output span has drifted past the tolerance."""
+        tolerance = self.map_tolerance
+        if tolerance is None:
+            return
+        seen, period = self._map_clock()
+        tick = seen // max(period, 1)
+        if tick == self.__dict__.get("_map_tick"):
+            return
+        self.__dict__["_map_tick"] = tick
+        maps = [layer._map_geometry() for layer in self._map_layers()]
+        if not maps or any(m is None for m in maps):
+            return
+        reference = self.__dict__.get("_map_reference")
+        weights = [weight.detach().clone() for weight, _, _ in maps]  # type: ignore[misc]
+        if reference is None or [r.shape for r in reference] != [w.shape for w in weights]:
+            self.__dict__["_map_reference"] = weights
+            return
+        drift = sum(
+            lineage.subspace_drift(weight, old.to(weight.device), basis, covariance)
+            for (weight, basis, covariance), old in zip(maps, reference, strict=True)  # type: ignore[misc]
+        ) / len(maps)
+        if drift > tolerance:
+            self.__dict__["_map_version"] = self.__dict__.get("_map_version", 0) + 1
+            self.__dict__["_map_reference"] = weights
+
+    def _publish(self, y: Tensor, x: object) -> Tensor:
+        """``y`` carrying the version of the map that made it from ``x``."""
+        return lineage.tag(y, (self.__dict__.get("_map_version", 0), lineage.version_of(x)))
 
     def __prepare_scriptable__(self) -> StatefulLayer:
         # torch.jit.script calls this first: say so plainly instead of a TorchScript

@@ -295,6 +295,7 @@ class CCIPCA(StatefulLayer):
         self._learn(x)
 
     def _learn(self, x: Tensor, collect: bool = False) -> Tensor | None:
+        self._note_input(x)
         check_not_vmapped("CCIPCA", x)  # first: under vmap the shape is not the real one
         check_not_meta("CCIPCA", self._device)
         check_stream_input("CCIPCA", x, self.in_features, self._device)
@@ -304,6 +305,7 @@ class CCIPCA(StatefulLayer):
             return samples.new_zeros(0, self.n_components) if collect else None
         y = self._guarded(magnitude, len(samples), lambda: self._learn_checked(samples, collect))
         self._tell_directions("CCIPCA", f"n_components={self.n_components}")
+        self._check_map()
         return y
 
     def _learn_checked(self, samples: Tensor, collect: bool) -> Tensor | None:
@@ -342,12 +344,26 @@ class CCIPCA(StatefulLayer):
         if not self.training:
             # Row by row over any leading dims, values never read: safe under torch.vmap.
             check_stream_input("CCIPCA", x, self.in_features, self._device, batch_dims=True)
-            return self._project(x.to(self._stats_dtype)).to(x.dtype)  # (..., K)
+            return self._publish(self._project(x.to(self._stats_dtype)).to(x.dtype), x)
         with torch.no_grad():
             y = self._learn(x, collect=True)
         assert y is not None
         y = y.to(x.dtype)
-        return y.squeeze(0) if x.dim() == 1 else y
+        return self._publish(y.squeeze(0) if x.dim() == 1 else y, x)
+
+    def _covariance_basis(self) -> tuple[Tensor, Tensor]:
+        """``(basis (K, I), covariance (K, K))`` of the centred input: the frame and its
+        exact statistics when tracked, else the components and their eigenvalues."""
+        if self.track_subspace and int(self.frame_count) > 0:
+            return self.frame, self.frame_covariance
+        precise = self.frame_covariance.dtype
+        return self.components, torch.diag(self.eigenvalues.to(precise))
+
+    def _map_geometry(self) -> tuple[Tensor, Tensor, Tensor]:
+        return (self.weight, *self._covariance_basis())
+
+    def _map_clock(self) -> tuple[int, int]:
+        return int(self.n_samples), self.orthonormalize_every or self.n_components
 
     def extra_repr(self) -> str:
         return (

@@ -5,6 +5,8 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
+from . import lineage
+
 
 def quadratic_features(n: int) -> int:
     """Output size of :class:`QuadraticExpansion` for ``n`` inputs: ``n + n (n + 1) / 2``."""
@@ -88,7 +90,10 @@ class QuadraticExpansion(nn.Module):
             )
         rows, cols = self._indices(n, x.device)
         products = x[..., rows] * x[..., cols]  # (*, n (n + 1) / 2)
-        return torch.cat([x, products], dim=-1)  # (*, n + n (n + 1) / 2)
+        # The expansion is fixed: its output stands for the same version of the layers
+        # below as its input (torch_incsfa.lineage).
+        expanded = torch.cat([x, products], dim=-1)  # (*, n + n (n + 1) / 2)
+        return lineage.tag(expanded, lineage.version_of(x))
 
     def extra_repr(self) -> str:
         return f"in_features={self.in_features}"

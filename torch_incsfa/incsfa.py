@@ -450,6 +450,7 @@ class IncSFA(StatefulLayer):
 
     def _learn(self, x: Tensor, is_init: Tensor | None, collect: bool) -> Tensor | None:
         # Validate everything before the first buffer changes.
+        self._note_input(x)
         check_not_vmapped("IncSFA", x)  # first: under vmap the shape is not the real one
         check_not_meta("IncSFA", self._device)
         check_stream_input("IncSFA", x, self.in_features, self._device, streams=True)
@@ -469,6 +470,7 @@ class IncSFA(StatefulLayer):
         self.whitening._tell_directions(
             "IncSFA", f"whitening_dim={self.whitening_dim}", self.out_features
         )
+        self._check_map()
         return y
 
     def _learn_checked(
@@ -562,7 +564,13 @@ class IncSFA(StatefulLayer):
             centred = x.to(self._stats_dtype) - self.mean
             y = centred @ self.weight.T  # (..., T, I) @ (I, J) -> (..., T, J)
         y = y.to(x.dtype)
-        return y.squeeze(0) if x.dim() == 1 and y.dim() == 2 else y
+        return self._publish(y.squeeze(0) if x.dim() == 1 and y.dim() == 2 else y, x)
+
+    def _map_geometry(self) -> tuple[Tensor, Tensor, Tensor]:
+        return (self.weight, *self.whitening._covariance_basis())
+
+    def _map_clock(self) -> tuple[int, int]:
+        return int(self.whitening.n_samples), self.orthonormalize_every or self.whitening_dim
 
     def extra_repr(self) -> str:
         text = (

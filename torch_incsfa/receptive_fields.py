@@ -264,6 +264,7 @@ class ReceptiveFields(StatefulLayer):
 
     def _learn(self, x: Tensor, is_init: Tensor | None, collect: bool) -> Tensor | None:
         # Validate everything before the first layer learns.
+        self._note_input(x)
         check_not_vmapped("ReceptiveFields", x)  # first: under vmap the shape is not the real one
         check_not_meta("ReceptiveFields", self._device)
         flat, lead = self._split(x)
@@ -284,6 +285,7 @@ class ReceptiveFields(StatefulLayer):
             learn = lambda: self._learn_independent(fields, starts, collect)  # noqa: E731
         y = self._guarded(magnitude, steps, learn)
         self._tell_directions()
+        self._check_map()
         return y
 
     def _tell_directions(self) -> None:
@@ -438,7 +440,17 @@ class ReceptiveFields(StatefulLayer):
                 steps, streams = (lead[-1], lead[:-1] or None) if lead else (1, None)
                 check_is_init("ReceptiveFields", is_init, steps, self._device, streams)
             y = self._map(self._gather(flat))
-        return y.reshape(*lead, self.out_features).to(x.dtype)
+        return self._publish(y.reshape(*lead, self.out_features).to(x.dtype), x)
+
+    # --- versions of the output map (torch_incsfa.lineage) --------------------------
+    def _map_layers(self) -> list[StatefulLayer]:
+        # One field of F turning moves 1/F of the input above: the drift is averaged.
+        layers = list(self.layers)
+        return layers if all(isinstance(layer, StatefulLayer) for layer in layers) else []
+
+    def _map_clock(self) -> tuple[int, int]:
+        layer = self.layers[0]
+        return layer._map_clock() if isinstance(layer, StatefulLayer) else (0, 1)
 
     def extra_repr(self) -> str:
         return (

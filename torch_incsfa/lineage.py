@@ -1,0 +1,97 @@
+"""Which version of the layers below an output came from: how a stack trains all at once.
+
+A stack such as ``nn.Sequential(ReceptiveFields(IncSFA, ...), QuadraticExpansion(n),
+IncSFA(...))`` in training mode trains every layer at once, each on the training output
+of the one below. While the lower layers are young their output maps move, and the
+layer above would keep the statistics of maps that no longer exist for good (plain
+averages; ``rule='eigen'`` then solves for all of it). So every stateful layer
+*publishes a version* of its output map, and a layer whose input's version changed
+*starts again* (``reset_running_stats``): it learns only from inputs of the map as it
+now is.
+
+* **Publishing.** A layer bumps its version when its output map has moved by more than
+  :data:`DEFAULT_TOLERANCE` (the layer's ``map_tolerance``) since the last bump, by
+  :func:`subspace_drift`: one minus the mean squared canonical correlation between the
+  outputs of the two maps over the layer's input distribution (held in its whitening's
+  frame). A rotation, a sign flip or an offset of the outputs does not count: an affine
+  change inside the output span loses no information, and the layers above centre their
+  inputs and span the same space after a linear (or quadratic) expansion. Containers of
+  several layers (:class:`~torch_incsfa.ReceptiveFields`) average the drift of their
+  layers: one field of 25 turning moves a twenty-fifth of the input above. The check
+  runs once every ``orthonormalize_every`` samples (when the eigen rule solves), so it
+  costs ``O(I J K)`` per ``16 K`` samples.
+* **Carrying.** The version rides on the output tensor as an attribute
+  (:func:`tag`, :func:`version_of`): ``nn.Sequential`` passes the tensor on as it is,
+  :class:`~torch_incsfa.QuadraticExpansion` copies it to its output, and a layer's own
+  version is combined with its input's, so a change anywhere below reaches the top.
+  Other operations (``y * 2``, ``torch.cat``) make new tensors without it; their
+  consumer then sees raw data and never restarts.
+* **Following.** A training call whose input carries a version other than the last one
+  the layer saw restarts the layer before it learns from that input, inside the
+  finiteness guard (a rejected call restarts nothing). The first version seen, and
+  inputs with none, restart nothing.
+
+Versions are process state, not checkpoint state: a loaded stack starts counting again
+from its loaded maps (both sides forget together, so loading never restarts a layer).
+Setting a layer's ``map_tolerance = None`` keeps its version fixed (its consumers never
+restart on its account). Measured in ``docs/hierarchy.md``: the room's online stack.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+from torch import Tensor
+
+__all__ = ["DEFAULT_TOLERANCE", "subspace_drift", "tag", "version_of"]
+
+DEFAULT_TOLERANCE = 0.1
+"""A layer's version moves once its outputs' span has drifted this far
+(:func:`subspace_drift`). On the room's stack (``docs/hierarchy.md``) the fields cross
+it a few times in their first few thousand samples and then not again; at 0.02 they
+still do late in the stream, and every late restart of the top costs it all it learned."""
+
+_ATTRIBUTE = "_incsfa_version"
+
+
+def version_of(x: object) -> Any:
+    """The version an input carries (``None`` for raw data)."""
+    return getattr(x, _ATTRIBUTE, None)
+
+
+def tag(y: Tensor, version: Any) -> Tensor:
+    """``y`` carrying ``version`` (``None``: nothing to carry); returns ``y`` itself."""
+    if version is not None:
+        setattr(y, _ATTRIBUTE, version)
+    return y
+
+
+def subspace_drift(weight: Tensor, reference: Tensor, basis: Tensor, covariance: Tensor) -> float:
+    """How far the outputs of ``y = weight x`` have left the span of ``reference x``.
+
+    ``1 - (1/J) sum_i rho_i^2``, where :math:`\\rho_i` are the canonical correlations
+    between the ``J`` outputs of the two maps when ``x`` has the covariance
+    ``basis.T @ covariance @ basis`` (a ``(K, I)`` orthonormal basis and the ``(K, K)``
+    covariance of the input in it): 0 when ``weight = A reference`` for an invertible
+    ``A``, 1 when the outputs are uncorrelated with the old ones. A map with degenerate
+    outputs (all zero before a layer has learned) is 1 away from everything.
+
+    Args:
+        weight: ``(J, I)`` the map now.
+        reference: ``(J, I)`` the map it is compared with.
+        basis: ``(K, I)`` rows spanning the input's principal subspace.
+        covariance: ``(K, K)`` the input's covariance in ``basis`` coordinates.
+    """
+    precise = covariance.dtype
+    now = weight.to(precise) @ basis.to(precise).T  # (J, K)
+    then = reference.to(precise) @ basis.to(precise).T
+    gram_now = now @ covariance @ now.T
+    gram_then = then @ covariance @ then.T
+    cross = now @ covariance @ then.T
+    # Canonical correlations through pseudo-inverses: a zero or rank-deficient map has
+    # fewer than J non-zero ones, and counts as moved by what it lacks.
+    inverse_now = torch.linalg.pinv(gram_now, hermitian=True, rtol=1e-10)
+    inverse_then = torch.linalg.pinv(gram_then, hermitian=True, rtol=1e-10)
+    shared = torch.trace(inverse_now @ cross @ inverse_then @ cross.T)
+    return float(1.0 - shared.clamp(0.0, weight.shape[0]) / weight.shape[0])
