@@ -10,11 +10,13 @@ differ):
 * ``hierarchy``: :class:`~torch_incsfa.ReceptiveFields` of IncSFA (overlapping fields of
   ``--field-size`` pixels, ``--stride`` apart, ``--field-features`` slow features each),
   :class:`~torch_incsfa.QuadraticExpansion` of their concatenated outputs, then a top
-  IncSFA giving the ``--out-features`` features of the value basis. ``--training greedy``
-  (default) trains the fields alone on the first ``--greedy-fraction`` of the
-  exploration, freezes them (``.eval()``), then trains the top layer on their outputs;
-  ``--training online`` trains every layer at once from the previous layer's training
-  output.
+  IncSFA giving the ``--out-features`` features of the value basis. ``--training online``
+  (default) trains every layer at once from the previous layer's training output (a
+  layer restarts whenever the map of its input has moved, :mod:`torch_incsfa.lineage`);
+  ``--training greedy`` trains the fields alone on the first ``--greedy-fraction`` of
+  the exploration, freezes them (``.eval()``), then trains the top layer on their
+  outputs. Under either, the fields are frozen in the reward phases and the top layer
+  keeps learning.
 * ``flat``: one IncSFA on all the pixels (14,400 at scale 4), the learner of
   :mod:`experiments.incsfa_td` at the higher resolution.
 
@@ -80,8 +82,9 @@ class HierConfig(Config):
     """Whitening dimension of the top IncSFA (``whitening_dim`` is the flat model's)."""
     share_weights: bool = False
     """One IncSFA for all fields (the fields are its parallel streams)."""
-    training: str = checked("greedy", choices=("online", "greedy"))
-    """``online`` (all layers learn at once) or ``greedy`` (fields first, then frozen)."""
+    training: str = checked("online", choices=("online", "greedy"))
+    """``online`` (all layers learn at once; a layer restarts when the map of its input
+    moves, :mod:`torch_incsfa.lineage`) or ``greedy`` (fields first, then frozen)."""
     greedy_fraction: float = checked(0.25, ge=0, le=1)
     """Share of the exploration spent training the fields alone (``greedy`` only)."""
     explore_chunk: int = checked(100, ge=1)
@@ -142,7 +145,15 @@ class HierarchyFeatures(CellTableFeatures):
     def __init__(self, config: HierConfig) -> None:
         self.stack = build_hierarchy(config)
         self.greedy = config.training == "greedy"
-        self.switch_at = int(config.greedy_fraction * config.explore_steps)
+        # Greedy: the fields stop learning at switch_at. Either way they stop when the
+        # exploration ends: in the reward phases the agent's own visits are far from
+        # uniform, and the top layer (which keeps learning) must not lose its statistics
+        # to a drift of the fields towards them.
+        self.switch_at = (
+            int(config.greedy_fraction * config.explore_steps)
+            if self.greedy
+            else config.explore_steps
+        )
         self.steps = 0
         self._codes: Tensor | None = None  # frozen fields' outputs of the clean images
         self._apply_schedule()
@@ -152,8 +163,9 @@ class HierarchyFeatures(CellTableFeatures):
         return self.stack[-1].out_features
 
     def _apply_schedule(self) -> None:
-        # Greedy: the fields learn alone until switch_at, then are frozen for good.
-        if self.greedy and self.steps >= self.switch_at:
+        # The fields are frozen for good from switch_at (greedy: until then they learn
+        # alone; online: with the rest of the stack).
+        if self.steps >= self.switch_at:
             self.stack[0].eval()
 
     def _forward(self, x: Tensor, is_init: Tensor) -> Tensor:
@@ -188,6 +200,7 @@ class HierarchyFeatures(CellTableFeatures):
             return x.new_zeros(self.out_features)
         y = self._forward(x.reshape(1, -1), torch.tensor([is_init]))  # (1, J)
         self.steps += 1
+        self._apply_schedule()
         return y[0]
 
     @torch.no_grad()

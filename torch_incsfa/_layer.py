@@ -314,6 +314,10 @@ class StatefulLayer(nn.Module):
         super()._load_from_state_dict(
             state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs
         )
+        # The loaded map is the reference from here on, and the input's version is taken
+        # afresh: loading never restarts a layer (torch_incsfa.lineage).
+        self.__dict__.pop("_map_reference", None)
+        self.__dict__.pop("_input_version", None)
 
     def _fit_to_checkpoint(self, state_dict: dict[str, Any], prefix: str) -> None:
         """Resize this layer's buffers to a (checked) checkpoint's, for buffers whose shape

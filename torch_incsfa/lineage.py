@@ -31,8 +31,9 @@ now is.
   finiteness guard (a rejected call restarts nothing). The first version seen, and
   inputs with none, restart nothing.
 
-Versions are process state, not checkpoint state: a loaded stack starts counting again
-from its loaded maps (both sides forget together, so loading never restarts a layer).
+Versions are process state, not checkpoint state (the ``state_dict`` is unchanged): a
+loaded layer takes its loaded map as the reference and its next input's version afresh,
+so loading never restarts a layer.
 Setting a layer's ``map_tolerance = None`` keeps its version fixed (its consumers never
 restart on its account). Measured in ``docs/hierarchy.md``: the room's online stack.
 """
