@@ -1,0 +1,207 @@
+"""Versions of the output map (torch_incsfa.lineage): a stack that trains all at once.
+
+The drift measure against closed forms, a layer that publishes a new version when its
+map moves (and not when it has settled), a layer that restarts when its input's version
+changes (and equals a fresh layer fed the same samples afterwards), the guard (a
+rejected call restarts nothing), checkpoints (loading never restarts), and the versions
+travelling through nn.Sequential, ReceptiveFields and QuadraticExpansion.
+"""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+from torch import nn
+
+from torch_incsfa import CCIPCA, IncSFA, QuadraticExpansion, ReceptiveFields, lineage
+
+
+def _mixed_stream(steps: int, seed: int, dim: int = 6, mixing: torch.Tensor | None = None):
+    """Slowly varying sources (random walks kept bounded) through a fixed random mixing."""
+    g = torch.Generator().manual_seed(seed)
+    t = torch.arange(steps, dtype=torch.float32)[:, None]
+    freqs = torch.linspace(0.002, 0.05, dim)[None, :]
+    sources = torch.sin(t * freqs + torch.rand(dim, generator=g)) + 0.05 * torch.randn(
+        steps, dim, generator=g
+    )
+    if mixing is None:
+        mixing = torch.randn(dim, dim, generator=g)
+    return sources @ mixing.T
+
+
+# --- the drift measure --------------------------------------------------------------------
+def test_drift_is_zero_for_any_invertible_change_inside_the_span():
+    g = torch.Generator().manual_seed(0)
+    reference = torch.randn(3, 8, generator=g, dtype=torch.float64)
+    mixing = torch.randn(3, 3, generator=g, dtype=torch.float64)  # invertible (a.s.)
+    basis = torch.linalg.qr(torch.randn(8, 5, generator=g, dtype=torch.float64))[0].T
+    factor = torch.randn(5, 5, generator=g, dtype=torch.float64)
+    covariance = factor @ factor.T + 0.1 * torch.eye(5, dtype=torch.float64)
+    weight = mixing @ reference
+    assert lineage.subspace_drift(weight, reference, basis, covariance) == pytest.approx(0, abs=1e-10)
+    assert lineage.subspace_drift(-weight, reference, basis, covariance) == pytest.approx(0, abs=1e-10)
+
+
+@pytest.mark.parametrize("angle", [0.1, 0.7, math.pi / 2])
+def test_drift_of_one_output_turned_out_of_the_span(angle):
+    # Identity covariance: outputs e1, e2 against e1, cos a e2 + sin a e3; the canonical
+    # correlations are 1 and cos a, so the drift is 1 - (1 + cos^2 a) / 2 = sin^2 a / 2.
+    eye = torch.eye(4, dtype=torch.float64)
+    reference = eye[:2]
+    weight = torch.stack([eye[0], math.cos(angle) * eye[1] + math.sin(angle) * eye[2]])
+    drift = lineage.subspace_drift(weight, reference, eye, eye)
+    assert drift == pytest.approx(math.sin(angle) ** 2 / 2, abs=1e-12)
+
+
+def test_a_map_that_has_learned_nothing_is_as_far_as_can_be():
+    eye = torch.eye(4, dtype=torch.float64)
+    assert lineage.subspace_drift(torch.zeros(2, 4), eye[:2], eye, eye) == pytest.approx(1.0)
+    assert lineage.subspace_drift(eye[:2], torch.zeros(2, 4), eye, eye) == pytest.approx(1.0)
+
+
+# --- publishing -----------------------------------------------------------------------
+def test_a_layer_publishes_while_it_moves_and_stops_once_settled():
+    x = _mixed_stream(24_000, seed=1)
+    layer = IncSFA(6, 3, whitening_dim=6)
+    versions = []
+    for chunk in x.split(500):
+        versions.append(lineage.version_of(layer(chunk))[0])
+    assert versions[0] == 0
+    assert versions[-1] >= 1  # it moved while young
+    assert versions[-1] == versions[len(versions) // 2]  # and not in the second half
+    # A new mixing is a new map of the same inputs' sources: the layer moves again.
+    moved = _mixed_stream(6_000, seed=2)
+    for chunk in moved.split(500):
+        version = lineage.version_of(layer(chunk))[0]
+    assert version > versions[-1]
+
+
+def test_no_tolerance_no_new_version():
+    layer = IncSFA(6, 3, whitening_dim=6)
+    layer.map_tolerance = None
+    for chunk in _mixed_stream(4_000, seed=1).split(500):
+        assert lineage.version_of(layer(chunk)) == (0, None)
+
+
+# --- following ------------------------------------------------------------------------
+def _tagged(x: torch.Tensor, version) -> torch.Tensor:
+    return lineage.tag(x.clone(), version)
+
+
+@pytest.mark.parametrize("make", [
+    lambda: IncSFA(6, 3, whitening_dim=5),
+    lambda: CCIPCA(6, 4),
+], ids=["IncSFA", "CCIPCA"])  # fmt: skip
+def test_a_new_input_version_restarts_the_layer(make):
+    first, second = _mixed_stream(3_000, seed=3).split(1_500)
+    layer = make()
+    layer(_tagged(first, 0))
+    layer(_tagged(second[:10], 0))  # the same version: learning goes on
+    assert int(layer.state_dict()["n_samples" if isinstance(layer, CCIPCA) else
+                                   "whitening.n_samples"]) == 1_510  # fmt: skip
+    torch.manual_seed(7)
+    layer(_tagged(second, 1))
+    torch.manual_seed(7)  # the restart draws what a new layer draws
+    fresh = make()
+    fresh(second)
+    for key, value in fresh.state_dict().items():
+        torch.testing.assert_close(layer.state_dict()[key], value, rtol=0, atol=0, msg=key)
+
+
+def test_raw_inputs_and_the_first_version_restart_nothing():
+    x = _mixed_stream(2_000, seed=4)
+    layer = IncSFA(6, 3, whitening_dim=5)
+    layer(x[:1_000])
+    layer(_tagged(x[1_000:1_500], 5))  # first version seen
+    layer(x[1_500:])  # raw again
+    assert int(layer.whitening.n_samples) == 2_000
+
+
+def test_a_rejected_call_restarts_nothing():
+    x = _mixed_stream(2_000, seed=5)
+    layer = IncSFA(6, 3, whitening_dim=5)
+    layer(_tagged(x[:1_000], 0))
+    before = {k: v.clone() for k, v in layer.state_dict().items()}
+    bad = x[1_000:1_100].clone()
+    bad[50, 2] = float("nan")
+    with pytest.raises(ValueError, match="NaN|finite"):
+        layer(_tagged(bad, 1))
+    for key, value in layer.state_dict().items():
+        assert torch.equal(value, before[key]), key  # nothing was computed: bit-identical
+    layer(_tagged(x[1_000:1_100], 1))  # the version it refused is still new
+    assert int(layer.whitening.n_samples) == 100
+
+
+# --- stacks -----------------------------------------------------------------------------
+def _images(steps: int, seed: int) -> torch.Tensor:
+    """A blob walking on a ring, rendered on 8 x 8 pixels, plus a little noise."""
+    g = torch.Generator().manual_seed(seed)
+    position = torch.randint(-1, 2, (steps,), generator=g).cumsum(0) % 16
+    angle = position.float() * (2 * math.pi / 16)
+    rows, cols = torch.meshgrid(torch.arange(8.0), torch.arange(8.0), indexing="ij")
+    centre_r, centre_c = 3.5 + 2.5 * torch.sin(angle), 3.5 + 2.5 * torch.cos(angle)
+    blob = torch.exp(-((rows - centre_r[:, None, None]) ** 2 + (cols - centre_c[:, None, None]) ** 2) / 2)
+    return (blob + 0.05 * torch.randn(steps, 8, 8, generator=g)).reshape(steps, 64)
+
+
+def _stack() -> nn.Sequential:
+    fields = ReceptiveFields(IncSFA, image_size=8, field_size=4, stride=4, out_features=2,
+                             whitening_dim=4)  # fmt: skip
+    n = fields.out_features
+    return nn.Sequential(fields, QuadraticExpansion(n),
+                         IncSFA(QuadraticExpansion.out_features_for(n), 3, whitening_dim=10))  # fmt: skip
+
+
+def _version(module: nn.Module, x: torch.Tensor):
+    """The version ``module`` gives its output, read in eval mode (nothing learns)."""
+    module.eval()
+    try:
+        return lineage.version_of(module(x))
+    finally:
+        module.train()
+
+
+def test_versions_travel_up_a_stack_and_the_top_restarts_when_the_fields_move():
+    torch.manual_seed(0)
+    stack = _stack()
+    fields, expand, top = stack
+    x = _images(6_000, seed=6)
+    for chunk in x.split(200):
+        y = stack(chunk)
+    # (the top's own, (the fields' own, None: raw pixels)), through the expansion.
+    fields_version = _version(fields, x[:1])
+    top_own = _version(top, torch.zeros(1, top.in_features))[0]
+    assert lineage.version_of(y) == (top_own, fields_version)
+    assert lineage.version_of(expand(lineage.tag(x[:1, :8].clone(), "v"))) == "v"
+    learned = int(top.whitening.n_samples)
+    # Another scene moves the fields' maps (re-learning the same one would not): the
+    # top starts again.
+    shuffled = x[:, torch.randperm(64, generator=torch.Generator().manual_seed(0))]
+    for chunk in shuffled.split(200):
+        stack(chunk)
+    assert _version(fields, x[:1])[0] > fields_version[0]
+    assert int(top.whitening.n_samples) < learned + 6_000
+
+
+def test_loading_a_checkpoint_never_restarts():
+    torch.manual_seed(0)
+    stack = _stack()
+    x = _images(6_000, seed=7)
+    for chunk in x[:4_000].split(200):
+        stack(chunk)
+    state = stack.state_dict()
+    loaded = _stack()
+    loaded.load_state_dict(state)
+    loaded[2].map_tolerance = None  # its fields cannot move it, whatever they do
+    top = loaded[2]
+    before = int(top.whitening.n_samples)
+    loaded(x[4_000:4_100])
+    assert int(top.whitening.n_samples) == before + 100
+    # The same for the layers that can restart: the fields' loaded map is the
+    # reference, the version the top saw is taken afresh.
+    again = _stack()
+    again.load_state_dict(state)
+    again(x[4_000:4_100])
+    assert int(again[2].whitening.n_samples) == before + 100
