@@ -266,17 +266,25 @@ def stream_moments(data: StreamData, obs: str) -> tuple[Tensor, Tensor, Tensor]:
 
 
 def cell_moments(data: StreamData, obs: str) -> tuple[Tensor, Tensor, Tensor]:
-    r""":func:`stream_moments` of a stream whose observation is a function of the cell,
-    :math:`x_t = X_{c_t}` (no pixel noise), from the visits and the transitions instead of
-    the samples: with :math:`k` the visit counts and :math:`N` the transition counts
-    (never into an episode start), the mean is :math:`k^\top X / T`, the covariance
+    """:func:`stream_moments` of a stream whose observation is a function of the cell (no
+    pixel noise): :func:`table_moments` of the cells' observations."""
+    x = data.cell_observations(obs, torch.float64)  # (n, I)
+    return table_moments(x, data.cells, data.is_init)
+
+
+def table_moments(x: Tensor, states: Tensor, is_init: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    r"""The sufficient statistics of batch SFA (:func:`stream_moments`) of a stream whose
+    observation is a function of a discrete state, :math:`x_t = X_{s_t}` with ``x`` the
+    ``(n, I)`` table :math:`X`, from the visits and the transitions instead of the
+    samples: with :math:`k` the visit counts and :math:`N` the transition counts (never
+    into an episode start), the mean is :math:`k^\top X / T`, the covariance
     :math:`X^\top \mathrm{diag}(k) X / T - m m^\top`, and the derivative covariance
     :math:`\sum_{ij} N_{ij} (X_j - X_i)(X_j - X_i)^\top / \sum N =
     X^\top (\mathrm{diag}(N 1 + N^\top 1) - N - N^\top) X / \sum N`. Exact in
-    float64; equal to the sample sums to rounding."""
-    x = data.cell_observations(obs, torch.float64)  # (n, I)
-    visits = torch.bincount(data.cells, minlength=data.layout.n_cells).double()
-    both_ways = transition_counts(data.layout, data)  # S = N + N^T
+    float64; equal to the sample sums to rounding; ``O(n I^2)`` instead of ``O(T I^2)``."""
+    x = x.double()
+    visits = torch.bincount(states, minlength=x.shape[0]).double()
+    both_ways = state_transition_counts(x.shape[0], states, is_init)  # S = N + N^T
     total = visits.sum()
     mean = visits @ x / total
     covariance = (x.T * visits) @ x / total - torch.outer(mean, mean)  # (I, n) @ (n, I)
@@ -306,9 +314,15 @@ def transition_counts(layout: Layout, data: StreamData) -> Tensor:
     r"""``(n, n)`` float64 symmetrised counts :math:`S = N + N^\top` of the stream's
     transitions (``N_ij``: moves from cell ``i`` to ``j``, never into an episode start):
     each transition counted both ways, as the true chain is reversible."""
-    n = layout.n_cells
-    keep = ~data.is_init[1:]
-    source, target = data.cells[:-1][keep], data.cells[1:][keep]
+    return state_transition_counts(layout.n_cells, data.cells, data.is_init)
+
+
+def state_transition_counts(n: int, states: Tensor, is_init: Tensor) -> Tensor:
+    r"""``(n, n)`` float64 :math:`N + N^\top`, ``N_ij`` the transitions of the stream
+    ``states`` (indices in ``0..n-1``) from ``i`` to ``j``, none into an episode start
+    (symmetrised: the derivative covariance counts a transition and its reverse alike)."""
+    keep = ~is_init[1:]
+    source, target = states[:-1][keep], states[1:][keep]
     counts = torch.zeros(n * n, dtype=torch.float64)
     counts.index_add_(0, source * n + target, torch.ones(source.numel(), dtype=torch.float64))
     counts = counts.reshape(n, n)
