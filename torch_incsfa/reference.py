@@ -12,7 +12,10 @@ from torch import Tensor
 from .linalg import rank_tolerance
 
 __all__ = [
+    "apply_fields",
     "batch_sfa",
+    "batch_sfa_fields",
+    "fields_sfa_from_moments",
     "laplacian_eigenmap",
     "pca",
     "principal_components",
@@ -153,6 +156,89 @@ def batch_sfa(
     covariance = centred.T @ centred / x.shape[0]  # (I, T) @ (T, I) -> (I, I)
     dx = temporal_differences(x, is_init)  # (m, I)
     return sfa_from_moments(mean, covariance, dx.T @ dx / dx.shape[0], out_features, whitening_dim)
+
+
+def fields_sfa_from_moments(
+    mean: Tensor,
+    covariance: Tensor,
+    derivative_covariance: Tensor,
+    index: Tensor,
+    out_features: int,
+    whitening_dim: int,
+) -> tuple[Tensor, Tensor]:
+    """Batch SFA of every receptive field from the statistics of the whole input: a
+    field's statistics are the rows and columns of its pixels, so one ``(I, I)``
+    covariance serves every field (:func:`sfa_from_moments` of each block).
+
+    Args:
+        mean: ``(I,)`` mean of the input.
+        covariance: ``(I, I)`` its covariance.
+        derivative_covariance: ``(I, I)`` the mean outer product of its temporal
+            differences.
+        index: ``(F, P)`` long, the input indices of every field
+            (:func:`torch_incsfa.field_index`).
+        out_features: slow features per field :math:`J`.
+        whitening_dim: principal components kept by each field's whitening.
+
+    Returns:
+        ``(weight (F, J, P), mean (F, P))``: field ``f``'s features are ``(x[..., index[f]]
+        - mean[f]) @ weight[f].T`` (see :func:`apply_fields`).
+    """
+    weights, means = [], []
+    for pixels in index:
+        block = (pixels[:, None], pixels[None, :])
+        weight, field_mean = sfa_from_moments(mean[pixels], covariance[block],
+                                              derivative_covariance[block], out_features,
+                                              whitening_dim)  # fmt: skip
+        weights.append(weight)
+        means.append(field_mean)
+    return torch.stack(weights), torch.stack(means)
+
+
+def batch_sfa_fields(
+    x: Tensor,
+    index: Tensor,
+    out_features: int,
+    whitening_dim: int,
+    is_init: Tensor | None = None,
+) -> tuple[Tensor, Tensor]:
+    """Batch SFA (:func:`batch_sfa`) of every receptive field of a stream, each field on
+    its own pixels: the first stage of a hierarchy trained layer by layer.
+
+    Args:
+        x: ``(T, I)`` consecutive samples (images flattened row-major).
+        index: ``(F, P)`` long, the input indices of every field.
+        out_features: slow features per field :math:`J`.
+        whitening_dim: principal components kept by each field's whitening.
+        is_init: optional ``(T,)`` bool, no derivative is taken into an episode start.
+
+    Returns:
+        ``(weight (F, J, P), mean (F, P))`` as :func:`fields_sfa_from_moments`.
+
+    Examples::
+
+        >>> t = torch.arange(2_000.0)
+        >>> slow, fast = torch.sin(t / 300), torch.sin(t / 3)
+        >>> x = torch.stack([slow + fast, slow - fast, fast, slow + 2 * fast], 1)
+        >>> weight, mean = batch_sfa_fields(x, torch.tensor([[0, 1], [2, 3]]), 1, 2)
+        >>> y = apply_fields(x, weight, mean, torch.tensor([[0, 1], [2, 3]]))
+        >>> y.shape, round(abs(torch.corrcoef(torch.stack([y[:, 1], slow]))[0, 1].item()), 3)
+        (torch.Size([2000, 2]), 1.0)
+    """
+    _check_samples("batch_sfa_fields", x, is_init)
+    weights, means = [], []
+    for pixels in index:
+        weight, field_mean = batch_sfa(x[:, pixels], out_features, whitening_dim, is_init)
+        weights.append(weight)
+        means.append(field_mean)
+    return torch.stack(weights), torch.stack(means)
+
+
+def apply_fields(x: Tensor, weight: Tensor, mean: Tensor, index: Tensor) -> Tensor:
+    """The features of every field, concatenated field-major (the order of
+    :class:`~torch_incsfa.ReceptiveFields`): ``(..., I)`` to ``(..., F J)``."""
+    fields = x[..., index] - mean  # (..., F, P)
+    return torch.einsum("...fp,fjp->...fj", fields, weight).flatten(-2)
 
 
 def laplacian_eigenmap(adjacency: Tensor, k: int) -> tuple[Tensor, Tensor]:
