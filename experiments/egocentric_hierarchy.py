@@ -1,0 +1,234 @@
+"""Batch references on egocentric views: flat linear SFA, and hierarchical SFA trained
+layer by layer, every stage exact batch SFA of the stage below's outputs.
+
+The views are a function of the (cell, heading) state, and so is every stage's output,
+so every stage's statistics are exact moment sums over the states, weighted by the
+walk's visit and transition counts (:func:`~experiments.laplacian_methods.
+table_moments`): the covariance of the stream is the visit-weighted covariance of the
+state table, the derivative covariance comes from the transition counts. All in
+float64.
+
+An :class:`Architecture` is receptive fields over the view image (``field_px`` square,
+``stride`` apart, :func:`torch_incsfa.field_index`), exact batch SFA of each field to
+``field_features`` outputs (:func:`torch_incsfa.reference.fields_sfa_from_moments`, every
+field whitened with all its directions), then for each entry ``(out, whitening)`` of
+``stages``: a :class:`~torch_incsfa.QuadraticExpansion` (the first one field by field,
+later ones of the whole vector) and exact batch SFA to ``out`` features with
+``whitening`` principal components (``None``: all of them). The last stage's first 3
+features are measured, by their canonical correlations (over the states, equal weights)
+with the first 3 position PVFs and with the (cell, heading) chain's slowest functions
+(:func:`~experiments.envs.egocentric.state_pvfs`).
+
+    python -m experiments.egocentric_hierarchy --layouts GridRoom-4,GridMaze-26 --seeds 0 1 2
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import torch
+from torch import Tensor
+
+from torch_incsfa import QuadraticExpansion, field_index
+from torch_incsfa.reference import apply_fields, fields_sfa_from_moments, subspace_similarity
+
+from .egocentric_views import N_TARGETS, slow_features, view_rank
+from .envs.egocentric import EgoWorld, ego_random_walk, position_pvfs, state_pvfs
+from .envs.gridworld import LAYOUT_NAMES
+from .laplacian_methods import table_moments
+
+__all__ = [
+    "ARCHITECTURES",
+    "Architecture",
+    "first_stage",
+    "hierarchy_features",
+    "main",
+    "references",
+]
+
+
+@dataclass(frozen=True)
+class Architecture:
+    """A layerwise hierarchy (see the module docstring)."""
+
+    name: str
+    field_px: int = 8
+    """Side of a square receptive field in pixels."""
+    stride: int = 4
+    """Pixels between the corners of neighbouring fields."""
+    field_features: int = 8
+    """Slow features of each field."""
+    stages: tuple[tuple[int, int | None], ...] = ((60, None), (N_TARGETS, 400))
+    """``(out_features, whitening_dim)`` of each (quadratic expansion, SFA) stage above
+    the fields; ``None``: whiten with every direction."""
+
+    def describe(self) -> str:
+        """A one-line description: ``fields 8/4 x 8 -> q -> SFA 60 -> q -> SFA 3 (K 400)``."""
+        parts = [f"fields {self.field_px}/{self.stride} x {self.field_features}"]
+        for out, whitening in self.stages:
+            parts.append(f"q -> SFA {out}" + ("" if whitening is None else f" (K {whitening})"))
+        return " -> ".join(parts)
+
+
+ARCHITECTURES: dict[str, Architecture] = {
+    a.name: a
+    for a in (
+        Architecture("issue"),  # the issue's: fields 8/4, 8 each, SFA 60, quadratic, K 400
+        Architecture("mid-K400", stages=((60, 400), (N_TARGETS, 400))),
+        Architecture("mid-K200", stages=((60, 200), (N_TARGETS, 400))),
+        Architecture(
+            "cell-fields-K400", field_px=4, stride=4, stages=((60, 400), (N_TARGETS, 400))
+        ),
+        Architecture("narrow-fields", field_features=4),  # 36 x 14 = 504 < states - 1
+        Architecture("three-quadratic-K200", stages=((60, 200), (60, 200), (N_TARGETS, 400))),
+        # No stage can be tabular (input rank 504, then whitening 400 < states - 1):
+        Architecture(
+            "narrow-three-quadratic-K400",
+            field_features=4,
+            stages=((60, None), (60, 400), (N_TARGETS, 400)),
+        ),
+    )
+}
+"""The architectures tried (``--archs``)."""
+
+
+def _index(world: EgoWorld, arch: Architecture) -> Tensor:
+    side = world.k * world.tile_px
+    return field_index((side, side), (arch.field_px,) * 2, (arch.stride,) * 2)
+
+
+def first_stage(world: EgoWorld, states: Tensor, is_init: Tensor,
+                arch: Architecture) -> tuple[Tensor, Tensor, Tensor]:  # fmt: skip
+    """The fields' exact batch SFA from the walk ``states``: ``(weight (F, J, P), mean
+    (F, P), index (F, P))`` (:func:`torch_incsfa.reference.fields_sfa_from_moments` of the
+    view table's moments)."""
+    index = _index(world, arch)
+    views = world.views.reshape(world.n_states, -1)
+    weight, mean = fields_sfa_from_moments(*table_moments(views, states, is_init), index,
+                                           arch.field_features, index.shape[1])  # fmt: skip
+    return weight, mean, index
+
+
+def hierarchy_features(world: EgoWorld, states: Tensor, is_init: Tensor,
+                       arch: Architecture) -> tuple[Tensor, list[dict]]:  # fmt: skip
+    """The top stage's features on every state, ``(n_states, out)`` float64, and per
+    stage its input size and the seconds it took to train."""
+    start = time.perf_counter()
+    weight, mean, index = first_stage(world, states, is_init, arch)
+    y = apply_fields(world.views.reshape(world.n_states, -1).double(), weight, mean, index)
+    cost = [{"stage": "fields", "fields": index.shape[0], "inputs": index.shape[1],
+             "seconds": round(time.perf_counter() - start, 2)}]  # fmt: skip
+    expand = QuadraticExpansion()
+    for i, (out, whitening) in enumerate(arch.stages):
+        start = time.perf_counter()
+        per_field = y.reshape(world.n_states, index.shape[0], -1) if i == 0 else y
+        expanded = expand(per_field).reshape(world.n_states, -1)
+        dim = expanded.shape[1] if whitening is None else whitening
+        y = slow_features(expanded, states, is_init, dim, out)
+        seconds = round(time.perf_counter() - start, 2)
+        # Whether the stage could be tabular: the rank of its input over the states
+        # against n_states - 1 (not part of the training cost).
+        rank = int(torch.linalg.matrix_rank(expanded - expanded.mean(0)))
+        cost.append({"stage": f"quadratic + SFA {i + 1}", "inputs": expanded.shape[1],
+                     "rank": rank, "whitening": dim, "seconds": seconds})  # fmt: skip
+    return y, cost
+
+
+def references(layout: str, seed: int, archs: list[Architecture], *, n_steps: int = 200_000,
+               k: int = 7, tile_px: int = 4, texture_seed: int = 0) -> list[dict]:  # fmt: skip
+    """One walk of ``layout`` seeded ``seed``: the flat linear SFA (whitening dimension
+    the rank of the centred views: every direction the pixels have) and every
+    architecture's hierarchy, as JSON-able rows."""
+    world = EgoWorld(layout, k=k, tile_px=tile_px, texture_seed=texture_seed)
+    states, is_init = ego_random_walk(world, n_steps, generator=torch.Generator().manual_seed(seed))
+    pvfs = position_pvfs(world, N_TARGETS + 1)[:, 1:]
+    chain = state_pvfs(world, N_TARGETS + 1)[:, 1:]
+
+    def row(method: str, description: str, y: Tensor, cost: list[dict]) -> dict:
+        first = y[:, :N_TARGETS]
+        return {"layout": layout, "seed": seed, "steps": n_steps, "method": method,
+                "architecture": description,
+                "pvf": [round(float(v), 3) for v in subspace_similarity(first, pvfs)],
+                "chain": [round(float(v), 3) for v in subspace_similarity(first, chain)],
+                "cost": cost}  # fmt: skip
+
+    start = time.perf_counter()
+    rank = view_rank(world.views)
+    flat = slow_features(world.views.reshape(world.n_states, -1), states, is_init, rank)
+    rows = [row("flat", f"linear SFA, K {rank}", flat,
+                [{"stage": "linear SFA", "inputs": world.views[0].numel(), "whitening": rank,
+                  "seconds": round(time.perf_counter() - start, 2)}])]  # fmt: skip
+    for arch in archs:
+        y, cost = hierarchy_features(world, states, is_init, arch)
+        rows.append(row(arch.name, arch.describe(), y, cost))
+    return rows
+
+
+def markdown(rows: list[dict]) -> str:
+    """The references table: one line per (layout, method), the per-seed canonical
+    correlations, their mean, and the mean seconds to train."""
+    head = ["layout", "method", "architecture", "vs position PVFs, per seed",
+            "mean", "vs (cell, heading) chain, mean", "rank of each stage's input",
+            "seconds (train, all stages)"]  # fmt: skip
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    groups: dict[tuple[str, str], list[dict]] = {}
+    for r in rows:
+        groups.setdefault((r["layout"], r["method"]), []).append(r)
+    for (layout, method), group in groups.items():
+
+        def mean(key: str, g: list[dict] = group) -> str:
+            values = torch.tensor([r[key] for r in g]).mean(0)
+            return " / ".join(f"{v:.3f}" for v in values.tolist())
+
+        per_seed = "; ".join(" / ".join(f"{v:.2f}" for v in r["pvf"]) for r in group)
+        seconds = sum(sum(c["seconds"] for c in r["cost"]) for r in group) / len(group)
+        ranks = ", ".join(f"{c['rank']:,}" for c in group[0]["cost"] if "rank" in c) or "-"
+        lines.append(f"| {layout} | {method} | {group[0]['architecture']} | {per_seed} | "
+                     f"{mean('pvf')} | {mean('chain')} | {ranks} | {seconds:.1f} |")  # fmt: skip
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m experiments.egocentric_hierarchy",
+                                     description=__doc__.split("\n\n")[0])  # fmt: skip
+    parser.add_argument("--layouts", default="GridRoom-4,GridMaze-26",
+                        help="comma-separated layout names")  # fmt: skip
+    parser.add_argument("--archs", default=",".join(ARCHITECTURES),
+                        help=f"comma-separated, of {', '.join(ARCHITECTURES)}")  # fmt: skip
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    parser.add_argument("--steps", type=int, default=200_000, help="walk length")
+    parser.add_argument("--k", type=int, default=7, help="view side in cells (odd)")
+    parser.add_argument("--tile-px", type=int, default=4, help="pixels per cell side")
+    parser.add_argument("--texture-seed", type=int, default=0)
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--out", type=Path, help="write the rows as JSON here")
+    args = parser.parse_args(sys.argv[1:] if argv is None else argv)
+    names = args.layouts.split(",")
+    if any(n not in LAYOUT_NAMES for n in names):
+        parser.error(f"unknown layout in {names}; known: {', '.join(LAYOUT_NAMES)}")
+    if any(a not in ARCHITECTURES for a in args.archs.split(",")):
+        parser.error(f"unknown architecture in {args.archs}; known: {', '.join(ARCHITECTURES)}")
+    archs = [ARCHITECTURES[a] for a in args.archs.split(",")]
+    torch.set_num_threads(args.threads)
+    rows: list[dict] = []
+    for name in names:
+        for seed in args.seeds:
+            found = references(name, seed, archs, n_steps=args.steps, k=args.k,
+                               tile_px=args.tile_px, texture_seed=args.texture_seed)  # fmt: skip
+            for r in found:
+                print(json.dumps(r), file=sys.stderr, flush=True)
+            rows += found
+    if args.out is not None:
+        args.out.write_text(json.dumps({"architectures": [asdict(a) for a in archs],
+                                        "rows": rows}, indent=1) + "\n")  # fmt: skip
+    print(markdown(rows))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

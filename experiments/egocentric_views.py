@@ -1,0 +1,195 @@
+"""How much the egocentric views of a layout alias its states, and the best that
+functions of the view or of the state can do.
+
+For every layout, with the views of :class:`~experiments.envs.egocentric.EgoWorld`:
+
+* ``states``: (cell, heading) states; ``distinct``: distinct views among them (exact
+  equality of the pixels);
+* ``rank``: the float64 rank (``torch.linalg.matrix_rank``, its default tolerance) of
+  the *centred* view table, the dimension of the affine span of the views: a linear map
+  of the pixels can be tabular (any function of the state) only if it is ``states - 1``;
+* ``ceiling``: the canonical correlations of :math:`E[\\text{PVF} \\mid \\text{view}]`
+  with the first 3 non-constant position PVFs (:func:`~experiments.envs.egocentric.
+  position_pvfs`), over the states with equal weight: the span of all functions of the
+  view is that of the indicators of the distinct views, so this is the best any
+  function of the view can do; for textured and for uniform walls;
+* ``onehot``: batch SFA on the one-hot (cell, heading) code of the random walk (exact
+  moments, :func:`~experiments.laplacian_methods.table_moments`) against the same
+  PVFs, at ``n_steps`` and at the walk's infinite-data limit (``limit``:
+  :func:`~experiments.envs.egocentric.state_pvfs`, exact), so that the gap between them
+  is what the walk's coverage costs.
+
+Every canonical correlation here is over the states with equal weight (the grid
+suite's is over the cells with equal weight).
+
+    python -m experiments.egocentric_views --layouts GridRoom-4,GridMaze-26 --k 7 --tile-px 4
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import torch
+from torch import Tensor
+
+from torch_incsfa.reference import sfa_from_moments, subspace_similarity
+
+from .envs.egocentric import EgoWorld, ego_random_walk, position_pvfs, state_pvfs
+from .envs.gridworld import LAYOUT_NAMES
+from .laplacian_methods import table_moments
+
+__all__ = [
+    "N_TARGETS",
+    "aliasing_report",
+    "main",
+    "onehot_sfa",
+    "slow_features",
+    "view_ceiling",
+    "view_classes",
+    "view_rank",
+]
+
+N_TARGETS = 3
+"""Non-constant PVFs every measure compares with (the issue's first 3)."""
+
+
+def view_classes(views: Tensor) -> Tensor:
+    """``(n_states,)`` long: the class of every state's view, equal views one class,
+    numbered ``0..distinct - 1``."""
+    return torch.unique(views.reshape(views.shape[0], -1), dim=0, return_inverse=True)[1]
+
+
+def view_rank(views: Tensor) -> int:
+    """float64 rank of the centred view table (mean over the distinct views), the
+    dimension of the views' affine span (at most ``distinct - 1``)."""
+    flat = views.reshape(views.shape[0], -1).double()
+    distinct = torch.unique(flat, dim=0)
+    return int(torch.linalg.matrix_rank(distinct - distinct.mean(0)))
+
+
+def view_ceiling(classes: Tensor, targets: Tensor) -> Tensor:
+    """The canonical correlations of the span of ``targets`` (``(n_states, d)``, centred)
+    with the space of all functions of the view, equal weights: ``(d,)``, largest first.
+
+    With ``Q`` an orthonormal basis of the centred targets, they are the singular values
+    of :math:`E[Q \\mid \\text{view}]` (the orthogonal projection of ``Q`` on the
+    functions of the view, which is the mean over each view class); taken that way, a
+    target whose conditional mean vanishes scores 0 (an orthonormal basis of the
+    conditional means themselves, e.g. by QR, would be undefined there)."""
+    centred = targets.double() - targets.double().mean(0)
+    q = torch.linalg.qr(centred)[0]  # (n, d)
+    n = int(classes.max()) + 1
+    sums = torch.zeros(n, q.shape[1], dtype=torch.float64).index_add_(0, classes, q)
+    counts = torch.bincount(classes, minlength=n).double()
+    return torch.linalg.svdvals((sums / counts[:, None])[classes]).clamp(0, 1)
+
+
+def slow_features(table: Tensor, states: Tensor, is_init: Tensor, whitening_dim: int,
+                  out_features: int = N_TARGETS) -> Tensor:  # fmt: skip
+    """``(n_states, out_features)`` float64: exact batch SFA of the stream ``table[states]``
+    (moments from the visit and transition counts), evaluated on every state."""
+    weight, mean = sfa_from_moments(*table_moments(table, states, is_init), out_features,
+                                    whitening_dim)  # fmt: skip
+    return (table.double() - mean) @ weight.T
+
+
+def onehot_sfa(world: EgoWorld, states: Tensor, is_init: Tensor) -> Tensor:
+    """Batch SFA on the one-hot (cell, heading) code: ``(n_states, 3)`` on every state."""
+    eye = torch.eye(world.n_states, dtype=torch.float64)
+    return slow_features(eye, states, is_init, world.n_states - 1)
+
+
+def aliasing_report(layout: str, *, k: int = 7, tile_px: int = 4, texture_seed: int = 0,
+                    n_steps: tuple[int, ...] = (200_000,), seed: int = 0) -> dict:  # fmt: skip
+    """The aliasing numbers of one layout (see the module docstring) as a JSON-able dict;
+    the one-hot SFA for every walk length of ``n_steps`` (walks seeded ``seed``)."""
+    start = time.perf_counter()
+    world = EgoWorld(layout, k=k, tile_px=tile_px, texture_seed=texture_seed)
+    uniform = EgoWorld(layout, k=k, tile_px=tile_px, uniform_walls=True)
+    targets = position_pvfs(world, N_TARGETS + 1)[:, 1:]
+    row: dict = {"layout": layout, "states": world.n_states}
+    for name, w in (("textured", world), ("uniform", uniform)):
+        classes = view_classes(w.views)
+        row[name] = {
+            "distinct": int(classes.max()) + 1,
+            "rank": view_rank(w.views),
+            "ceiling": _round(view_ceiling(classes, targets)),
+        }
+    row["limit"] = _round(subspace_similarity(state_pvfs(world, N_TARGETS + 1)[:, 1:], targets))
+    row["onehot"] = {}
+    for steps in n_steps:
+        states, is_init = ego_random_walk(
+            world, steps, generator=torch.Generator().manual_seed(seed)
+        )
+        row["onehot"][str(steps)] = _round(subspace_similarity(onehot_sfa(world, states, is_init),
+                                                               targets))  # fmt: skip
+    row["seconds"] = round(time.perf_counter() - start, 1)
+    return row
+
+
+def _round(values: Tensor) -> list[float]:
+    return [round(float(v), 3) for v in values]
+
+
+def _cc(values: list[float]) -> str:
+    return " / ".join(f"{v:.3f}" for v in values)
+
+
+def markdown(rows: list[dict]) -> str:
+    """The aliasing table of :func:`aliasing_report` rows."""
+    steps = list(rows[0]["onehot"])
+    head = ["layout", "states", "distinct views", "rank (centred)", "ceiling E[PVF | view]",
+            "uniform walls: distinct", "rank", "ceiling", "one-hot limit",
+            *[f"one-hot SFA, {int(s):,} steps" for s in steps]]  # fmt: skip
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in rows:
+        t, u = r["textured"], r["uniform"]
+        cells = [r["layout"], f"{r['states']:,}", f"{t['distinct']:,}", f"{t['rank']:,}",
+                 _cc(t["ceiling"]), f"{u['distinct']:,}", f"{u['rank']:,}", _cc(u["ceiling"]),
+                 _cc(r["limit"]), *[_cc(r["onehot"][s]) for s in steps]]  # fmt: skip
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m experiments.egocentric_views",
+                                     description=__doc__.split("\n\n")[0])  # fmt: skip
+    parser.add_argument("--layouts", default="GridRoom-4,GridMaze-7,GridMaze-19,GridMaze-26",
+                        help="comma-separated layout names or 'all'")  # fmt: skip
+    parser.add_argument("--k", type=int, default=7, help="view side in cells (odd)")
+    parser.add_argument("--tile-px", type=int, default=4, help="pixels per cell side")
+    parser.add_argument("--texture-seed", type=int, default=0)
+    parser.add_argument("--steps", default="200000,2000000",
+                        help="comma-separated walk lengths of the one-hot SFA")  # fmt: skip
+    parser.add_argument("--seed", type=int, default=0, help="seed of the walks")
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--out", type=Path, help="write the rows as JSON here")
+    args = parser.parse_args(sys.argv[1:] if argv is None else argv)
+    names = list(LAYOUT_NAMES) if args.layouts == "all" else args.layouts.split(",")
+    unknown = [n for n in names if n not in LAYOUT_NAMES]
+    if unknown:
+        parser.error(f"unknown layouts {unknown}; known: {', '.join(LAYOUT_NAMES)}")
+    try:
+        steps = tuple(int(s) for s in args.steps.split(","))
+        EgoWorld(names[0], k=args.k, tile_px=args.tile_px)
+    except ValueError as exc:
+        parser.error(str(exc))
+    torch.set_num_threads(args.threads)
+    rows = []
+    for name in names:
+        rows.append(aliasing_report(name, k=args.k, tile_px=args.tile_px,
+                                    texture_seed=args.texture_seed, n_steps=steps,
+                                    seed=args.seed))  # fmt: skip
+        print(json.dumps(rows[-1]), file=sys.stderr, flush=True)
+    if args.out is not None:
+        args.out.write_text(json.dumps(rows, indent=1) + "\n")
+    print(markdown(rows))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
