@@ -24,12 +24,10 @@ with the first 3 position PVFs and with the (cell, heading) chain's slowest func
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 import time
 from dataclasses import asdict, dataclass
-from pathlib import Path
 
 import torch
 from torch import Tensor
@@ -37,9 +35,8 @@ from torch import Tensor
 from torch_incsfa import QuadraticExpansion, field_index
 from torch_incsfa.reference import apply_fields, fields_sfa_from_moments, subspace_similarity
 
-from .egocentric_views import N_TARGETS, slow_features, view_rank
+from .egocentric_views import N_TARGETS, parse_view_args, slow_features, view_parser, view_rank
 from .envs.egocentric import EgoWorld, ego_random_walk, position_pvfs, state_pvfs
-from .envs.gridworld import LAYOUT_NAMES
 from .laplacian_methods import table_moments
 
 __all__ = [
@@ -194,27 +191,16 @@ def markdown(rows: list[dict]) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m experiments.egocentric_hierarchy",
-                                     description=__doc__.split("\n\n")[0])  # fmt: skip
-    parser.add_argument("--layouts", default="GridRoom-4,GridMaze-26",
-                        help="comma-separated layout names")  # fmt: skip
+    parser = view_parser("python -m experiments.egocentric_hierarchy", __doc__,
+                         "GridRoom-4,GridMaze-26")  # fmt: skip
     parser.add_argument("--archs", default=",".join(ARCHITECTURES),
                         help=f"comma-separated, of {', '.join(ARCHITECTURES)}")  # fmt: skip
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     parser.add_argument("--steps", type=int, default=200_000, help="walk length")
-    parser.add_argument("--k", type=int, default=7, help="view side in cells (odd)")
-    parser.add_argument("--tile-px", type=int, default=4, help="pixels per cell side")
-    parser.add_argument("--texture-seed", type=int, default=0)
-    parser.add_argument("--threads", type=int, default=1)
-    parser.add_argument("--out", type=Path, help="write the rows as JSON here")
-    args = parser.parse_args(sys.argv[1:] if argv is None else argv)
-    names = args.layouts.split(",")
-    if any(n not in LAYOUT_NAMES for n in names):
-        parser.error(f"unknown layout in {names}; known: {', '.join(LAYOUT_NAMES)}")
+    args, names = parse_view_args(parser, argv)
     if any(a not in ARCHITECTURES for a in args.archs.split(",")):
         parser.error(f"unknown architecture in {args.archs}; known: {', '.join(ARCHITECTURES)}")
     archs = [ARCHITECTURES[a] for a in args.archs.split(",")]
-    torch.set_num_threads(args.threads)
     rows: list[dict] = []
     for name in names:
         for seed in args.seeds:

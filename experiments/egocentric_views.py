@@ -47,9 +47,11 @@ __all__ = [
     "aliasing_report",
     "main",
     "onehot_sfa",
+    "parse_view_args",
     "slow_features",
     "view_ceiling",
     "view_classes",
+    "view_parser",
     "view_rank",
 ]
 
@@ -155,30 +157,47 @@ def markdown(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m experiments.egocentric_views",
-                                     description=__doc__.split("\n\n")[0])  # fmt: skip
-    parser.add_argument("--layouts", default="GridRoom-4,GridMaze-7,GridMaze-19,GridMaze-26",
-                        help="comma-separated layout names or 'all'")  # fmt: skip
+def view_parser(prog: str, doc: str, layouts: str) -> argparse.ArgumentParser:
+    """The flags every egocentric command shares: layouts, the view, threads, ``--out``."""
+    parser = argparse.ArgumentParser(prog=prog, description=doc.split("\n\n")[0])
+    parser.add_argument("--layouts", default=layouts, help="comma-separated names or 'all'")
     parser.add_argument("--k", type=int, default=7, help="view side in cells (odd)")
     parser.add_argument("--tile-px", type=int, default=4, help="pixels per cell side")
-    parser.add_argument("--texture-seed", type=int, default=0)
-    parser.add_argument("--steps", default="200000,2000000",
-                        help="comma-separated walk lengths of the one-hot SFA")  # fmt: skip
-    parser.add_argument("--seed", type=int, default=0, help="seed of the walks")
-    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--texture-seed", type=int, default=0, help="seed of the wall textures")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads")
     parser.add_argument("--out", type=Path, help="write the rows as JSON here")
+    return parser
+
+
+def parse_view_args(
+    parser: argparse.ArgumentParser, argv: list[str] | None
+) -> tuple[argparse.Namespace, list[str]]:
+    """Parse and check the flags of :func:`view_parser` (an argparse error on a bad one);
+    sets the torch threads. Returns the arguments and the layout names."""
     args = parser.parse_args(sys.argv[1:] if argv is None else argv)
     names = list(LAYOUT_NAMES) if args.layouts == "all" else args.layouts.split(",")
     unknown = [n for n in names if n not in LAYOUT_NAMES]
     if unknown:
         parser.error(f"unknown layouts {unknown}; known: {', '.join(LAYOUT_NAMES)}")
     try:
-        steps = tuple(int(s) for s in args.steps.split(","))
         EgoWorld(names[0], k=args.k, tile_px=args.tile_px)
     except ValueError as exc:
         parser.error(str(exc))
     torch.set_num_threads(args.threads)
+    return args, names
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = view_parser("python -m experiments.egocentric_views", __doc__,
+                         "GridRoom-4,GridMaze-7,GridMaze-19,GridMaze-26")  # fmt: skip
+    parser.add_argument("--steps", default="200000,2000000",
+                        help="comma-separated walk lengths of the one-hot SFA")  # fmt: skip
+    parser.add_argument("--seed", type=int, default=0, help="seed of the walks")
+    args, names = parse_view_args(parser, argv)
+    try:
+        steps = tuple(int(s) for s in args.steps.split(","))
+    except ValueError as exc:
+        parser.error(f"--steps: {exc}")
     rows = []
     for name in names:
         rows.append(aliasing_report(name, k=args.k, tile_px=args.tile_px,

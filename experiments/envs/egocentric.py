@@ -49,7 +49,7 @@ from torch import Tensor
 from torchrl.data import Categorical, Composite, OneHot, Unbounded
 from torchrl.envs import EnvBase
 
-from .gridworld import WALL_VALUE, Layout, load_layout
+from .gridworld import WALL_VALUE, Layout, done_spec, load_layout, step_tensordict
 from .visual_room import _action_to_int
 
 __all__ = [
@@ -307,12 +307,7 @@ class EgoGridWorld(EnvBase):
         )
         self.action_spec = OneHot(len(ACTIONS))
         self.reward_spec = Unbounded(shape=(1,), dtype=dtype)
-        self.done_spec = Composite(
-            done=Categorical(2, shape=(1,), dtype=torch.bool),
-            terminated=Categorical(2, shape=(1,), dtype=torch.bool),
-            truncated=Categorical(2, shape=(1,), dtype=torch.bool),
-            shape=(),
-        )
+        self.done_spec = done_spec()
 
     @property
     def state_index(self) -> int:
@@ -349,19 +344,9 @@ class EgoGridWorld(EnvBase):
     # --- torchrl API ----------------------------------------------------------------
     def _td(self, is_init: bool, truncated: bool, reward: bool) -> TensorDict:
         cell, heading = divmod(self._state, 4)
-        data = {
-            "observation": self._views[self._state].clone(),
-            "state": torch.tensor(self._state),
-            "cell": torch.tensor(cell),
-            "heading": torch.tensor(heading),
-            "is_init": torch.tensor([is_init]),
-            "done": torch.tensor([truncated]),
-            "terminated": torch.tensor([False]),
-            "truncated": torch.tensor([truncated]),
-        }
-        if reward:
-            data["reward"] = torch.zeros(1, dtype=self.dtype)
-        return TensorDict(data, batch_size=torch.Size([]))
+        data = {"observation": self._views[self._state].clone(), "state": torch.tensor(self._state),
+                "cell": torch.tensor(cell), "heading": torch.tensor(heading)}  # fmt: skip
+        return step_tensordict(data, is_init, truncated, self.dtype if reward else None)
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs: object) -> TensorDict:
         self._state, self._steps = self._draw_start(), 0

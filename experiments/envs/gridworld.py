@@ -395,6 +395,34 @@ def observe(
     return images
 
 
+def done_spec() -> Composite:
+    """The ``done`` / ``terminated`` / ``truncated`` spec of the grid environments (an
+    episode is only ever truncated)."""
+    return Composite(
+        done=Categorical(2, shape=(1,), dtype=torch.bool),
+        terminated=Categorical(2, shape=(1,), dtype=torch.bool),
+        truncated=Categorical(2, shape=(1,), dtype=torch.bool),
+        shape=(),
+    )
+
+
+def step_tensordict(
+    data: dict[str, Tensor], is_init: bool, truncated: bool, reward: torch.dtype | None
+) -> TensorDict:
+    """A grid environment's tensordict: the observation entries ``data`` with
+    ``is_init`` and the done flags, and a zero ``reward`` of dtype ``reward`` unless
+    ``None`` (a reset has none)."""
+    data = data | {
+        "is_init": torch.tensor([is_init]),
+        "done": torch.tensor([truncated]),
+        "terminated": torch.tensor([False]),
+        "truncated": torch.tensor([truncated]),
+    }
+    if reward is not None:
+        data["reward"] = torch.zeros(1, dtype=reward)
+    return TensorDict(data, batch_size=torch.Size([]))
+
+
 class GridWorld(EnvBase):
     """A benchmark layout as a torchrl environment, with a fast model API beside it.
 
@@ -457,12 +485,7 @@ class GridWorld(EnvBase):
         )
         self.action_spec = OneHot(N_ACTIONS)
         self.reward_spec = Unbounded(shape=(1,), dtype=dtype)
-        self.done_spec = Composite(
-            done=Categorical(2, shape=(1,), dtype=torch.bool),
-            terminated=Categorical(2, shape=(1,), dtype=torch.bool),
-            truncated=Categorical(2, shape=(1,), dtype=torch.bool),
-            shape=(),
-        )
+        self.done_spec = done_spec()
 
     @property
     def generator(self) -> torch.Generator:
@@ -502,17 +525,8 @@ class GridWorld(EnvBase):
 
     # --- torchrl API ----------------------------------------------------------------
     def _td(self, is_init: bool, truncated: bool, reward: bool) -> TensorDict:
-        data = {
-            "observation": self._observe(self._agent),
-            "cell": torch.tensor(self._agent),
-            "is_init": torch.tensor([is_init]),
-            "done": torch.tensor([truncated]),
-            "terminated": torch.tensor([False]),
-            "truncated": torch.tensor([truncated]),
-        }
-        if reward:
-            data["reward"] = torch.zeros(1, dtype=self.dtype)
-        return TensorDict(data, batch_size=torch.Size([]))
+        data = {"observation": self._observe(self._agent), "cell": torch.tensor(self._agent)}
+        return step_tensordict(data, is_init, truncated, self.dtype if reward else None)
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs: object) -> TensorDict:
         self._agent, self._steps = self._draw_start(), 0
