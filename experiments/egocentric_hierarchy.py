@@ -35,7 +35,14 @@ from torch import Tensor
 from torch_incsfa import QuadraticExpansion, field_index
 from torch_incsfa.reference import apply_fields, fields_sfa_from_moments, subspace_similarity
 
-from .egocentric_views import N_TARGETS, parse_view_args, slow_features, view_parser, view_rank
+from .egocentric_views import (
+    N_TARGETS,
+    onehot_sfa,
+    parse_view_args,
+    slow_features,
+    view_parser,
+    view_rank,
+)
 from .envs.egocentric import EgoWorld, ego_random_walk, position_pvfs, state_pvfs
 from .laplacian_methods import table_moments
 
@@ -139,8 +146,9 @@ def hierarchy_features(world: EgoWorld, states: Tensor, is_init: Tensor,
 def references(layout: str, seed: int, archs: list[Architecture], *, n_steps: int = 200_000,
                k: int = 7, tile_px: int = 4, texture_seed: int = 0) -> list[dict]:  # fmt: skip
     """One walk of ``layout`` seeded ``seed``: the flat linear SFA (whitening dimension
-    the rank of the centred views: every direction the pixels have) and every
-    architecture's hierarchy, as JSON-able rows."""
+    the rank of the centred views: every direction the pixels have), batch SFA on the
+    one-hot state code of the same walk (the ceiling of any function of the state) and
+    every architecture's hierarchy, as JSON-able rows."""
     world = EgoWorld(layout, k=k, tile_px=tile_px, texture_seed=texture_seed)
     states, is_init = ego_random_walk(world, n_steps, generator=torch.Generator().manual_seed(seed))
     pvfs = position_pvfs(world, N_TARGETS + 1)[:, 1:]
@@ -160,6 +168,11 @@ def references(layout: str, seed: int, archs: list[Architecture], *, n_steps: in
     rows = [row("flat", f"linear SFA, K {rank}", flat,
                 [{"stage": "linear SFA", "inputs": world.views[0].numel(), "whitening": rank,
                   "seconds": round(time.perf_counter() - start, 2)}])]  # fmt: skip
+    start = time.perf_counter()
+    onehot = onehot_sfa(world, states, is_init)  # the ceiling at this walk
+    rows.append(row("onehot", f"one-hot (cell, heading), K {world.n_states - 1}", onehot,
+                    [{"stage": "linear SFA", "inputs": world.n_states,
+                      "seconds": round(time.perf_counter() - start, 2)}]))  # fmt: skip
     for arch in archs:
         y, cost = hierarchy_features(world, states, is_init, arch)
         rows.append(row(arch.name, arch.describe(), y, cost))
