@@ -144,7 +144,7 @@ def _cc(values: list[float]) -> str:
 def markdown(rows: list[dict]) -> str:
     """The aliasing table of :func:`aliasing_report` rows."""
     steps = list(rows[0]["onehot"])
-    head = ["layout", "states", "distinct views", "rank (centred)", "ceiling E[PVF | view]",
+    head = ["layout", "states", "distinct views", "rank (centred)", "ceiling E[PVF \\| view]",
             "uniform walls: distinct", "rank", "ceiling", "one-hot limit",
             *[f"one-hot SFA, {int(s):,} steps" for s in steps]]  # fmt: skip
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
