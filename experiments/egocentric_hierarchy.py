@@ -48,6 +48,7 @@ from .laplacian_methods import table_moments
 
 __all__ = [
     "ARCHITECTURES",
+    "SWEEP",
     "Architecture",
     "first_stage",
     "hierarchy_features",
@@ -98,7 +99,14 @@ ARCHITECTURES: dict[str, Architecture] = {
         ),
     )
 }
-"""The architectures tried (``--archs``)."""
+"""The architectures tried (``--archs``, all of them by default)."""
+
+SWEEP: dict[str, Architecture] = {
+    f"mid-K{k}": Architecture(f"mid-K{k}", stages=((60, k), (N_TARGETS, 400)))
+    for k in (800, 1200, 1400, 1500)
+}
+"""The issue's architecture with its second stage whitened with ``K`` directions, ``K``
+towards the 1,551 that make it tabular on GridMaze-26 (``--archs mid-K800,...``)."""
 
 
 def _index(world: EgoWorld, arch: Architecture) -> Tensor:
@@ -207,13 +215,14 @@ def main(argv: list[str] | None = None) -> int:
     parser = view_parser("python -m experiments.egocentric_hierarchy", __doc__,
                          "GridRoom-4,GridMaze-26")  # fmt: skip
     parser.add_argument("--archs", default=",".join(ARCHITECTURES),
-                        help=f"comma-separated, of {', '.join(ARCHITECTURES)}")  # fmt: skip
+                        help=f"comma-separated, of {', '.join(ARCHITECTURES | SWEEP)}")  # fmt: skip
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     parser.add_argument("--steps", type=int, default=200_000, help="walk length")
     args, names = parse_view_args(parser, argv)
-    if any(a not in ARCHITECTURES for a in args.archs.split(",")):
-        parser.error(f"unknown architecture in {args.archs}; known: {', '.join(ARCHITECTURES)}")
-    archs = [ARCHITECTURES[a] for a in args.archs.split(",")]
+    known = ARCHITECTURES | SWEEP
+    if any(a not in known for a in args.archs.split(",")):
+        parser.error(f"unknown architecture in {args.archs}; known: {', '.join(known)}")
+    archs = [known[a] for a in args.archs.split(",")]
     rows: list[dict] = []
     for name in names:
         for seed in args.seeds:
