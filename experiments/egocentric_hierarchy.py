@@ -24,6 +24,7 @@ with the first 3 position PVFs and with the (cell, heading) chain's slowest func
 
 from __future__ import annotations
 
+import argparse
 import json
 import sys
 import time
@@ -33,7 +34,12 @@ import torch
 from torch import Tensor
 
 from torch_incsfa import QuadraticExpansion, field_index
-from torch_incsfa.reference import apply_fields, fields_sfa_from_moments, subspace_similarity
+from torch_incsfa.reference import (
+    apply_fields,
+    fields_sfa_from_moments,
+    principal_components,
+    subspace_similarity,
+)
 
 from .egocentric_views import (
     N_TARGETS,
@@ -54,6 +60,7 @@ __all__ = [
     "hierarchy_features",
     "main",
     "references",
+    "whitening_ceiling",
 ]
 
 
@@ -151,6 +158,23 @@ def hierarchy_features(world: EgoWorld, states: Tensor, is_init: Tensor,
     return y, cost
 
 
+def whitening_ceiling(world: EgoWorld, states: Tensor, is_init: Tensor, arch: Architecture,
+                      dims: list[int], targets: Tensor) -> dict[int, list[float]]:  # fmt: skip
+    """What the first quadratic stage's whitening keeps: for every ``K`` of ``dims``, the
+    canonical correlations of ``targets`` (``(n_states, d)``) with the stage's top ``K``
+    principal components (of the walk's visit-weighted covariance, as its SFA whitens),
+    over the states: the best any linear read-out of that whitened space can do."""
+    weight, mean, index = first_stage(world, states, is_init, arch)
+    y = apply_fields(world.views.reshape(world.n_states, -1).double(), weight, mean, index)
+    expanded = QuadraticExpansion()(y.reshape(world.n_states, index.shape[0], -1))
+    expanded = expanded.reshape(world.n_states, -1)
+    x_mean, covariance, _ = table_moments(expanded, states, is_init)
+    components, _ = principal_components(covariance, max(dims))
+    projected = (expanded - x_mean) @ components.T  # (n, K_max), largest variance first
+    return {d: [round(float(v), 3) for v in subspace_similarity(targets, projected[:, :d])]
+            for d in dims}  # fmt: skip
+
+
 def references(layout: str, seed: int, archs: list[Architecture], *, n_steps: int = 200_000,
                k: int = 7, tile_px: int = 4, texture_seed: int = 0) -> list[dict]:  # fmt: skip
     """One walk of ``layout`` seeded ``seed``: the flat linear SFA (whitening dimension
@@ -218,11 +242,16 @@ def main(argv: list[str] | None = None) -> int:
                         help=f"comma-separated, of {', '.join(ARCHITECTURES | SWEEP)}")  # fmt: skip
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     parser.add_argument("--steps", type=int, default=200_000, help="walk length")
+    parser.add_argument("--whitening-ceilings", type=lambda t: [int(v) for v in t.split(",")],
+                        help="instead of the references: whitening_ceiling of each "
+                        "architecture's first quadratic stage at these K")  # fmt: skip
     args, names = parse_view_args(parser, argv)
     known = ARCHITECTURES | SWEEP
     if any(a not in known for a in args.archs.split(",")):
         parser.error(f"unknown architecture in {args.archs}; known: {', '.join(known)}")
     archs = [known[a] for a in args.archs.split(",")]
+    if args.whitening_ceilings:
+        return _ceilings(names, args, archs)
     rows: list[dict] = []
     for name in names:
         for seed in args.seeds:
@@ -235,6 +264,29 @@ def main(argv: list[str] | None = None) -> int:
         args.out.write_text(json.dumps({"architectures": [asdict(a) for a in archs],
                                         "rows": rows}, indent=1) + "\n")  # fmt: skip
     print(markdown(rows))
+    return 0
+
+
+def _ceilings(names: list[str], args: argparse.Namespace, archs: list[Architecture]) -> int:
+    dims = args.whitening_ceilings
+    lines = ["| layout | architecture | seed | " + " | ".join(f"K {d}" for d in dims) + " |",
+             "|" + "---|" * (3 + len(dims))]  # fmt: skip
+    rows = []
+    for name in names:
+        world = EgoWorld(name, k=args.k, tile_px=args.tile_px, texture_seed=args.texture_seed)
+        targets = position_pvfs(world, N_TARGETS + 1)[:, 1:]
+        for seed in args.seeds:
+            walk = ego_random_walk(world, args.steps, generator=torch.Generator().manual_seed(seed))
+            for arch in archs:
+                found = whitening_ceiling(world, *walk, arch, dims, targets)
+                rows.append({"layout": name, "seed": seed, "architecture": arch.name,
+                             "steps": args.steps, "ceilings": found})  # fmt: skip
+                print(json.dumps(rows[-1]), file=sys.stderr, flush=True)
+                cells = [" / ".join(f"{v:.2f}" for v in found[d]) for d in dims]
+                lines.append(f"| {name} | {arch.name} | {seed} | " + " | ".join(cells) + " |")
+    if args.out is not None:
+        args.out.write_text(json.dumps(rows, indent=1) + "\n")
+    print("\n".join(lines))
     return 0
 
 

@@ -8,7 +8,12 @@ import pytest
 import torch
 from torchrl.envs.utils import check_env_specs
 
-from experiments.egocentric_hierarchy import Architecture, first_stage, hierarchy_features
+from experiments.egocentric_hierarchy import (
+    Architecture,
+    first_stage,
+    hierarchy_features,
+    whitening_ceiling,
+)
 from experiments.egocentric_views import view_ceiling, view_classes, view_rank
 from experiments.envs.egocentric import (
     EgoGridWorld,
@@ -19,7 +24,8 @@ from experiments.envs.egocentric import (
     state_pvfs,
 )
 from experiments.envs.gridworld import WALL_VALUE, Layout
-from torch_incsfa.reference import apply_fields, batch_sfa_fields, subspace_similarity
+from torch_incsfa import QuadraticExpansion
+from torch_incsfa.reference import apply_fields, batch_sfa_fields, pca, subspace_similarity
 
 UP, RIGHT, DOWN, LEFT = range(4)
 TURN_LEFT, TURN_RIGHT, FORWARD = range(3)
@@ -217,3 +223,22 @@ def test_torchrl_environment_follows_the_model() -> None:
     assert env.state_index == int(world.next_state[before, TURN_RIGHT]) and not truncated
     with pytest.raises(ValueError, match="action"):
         env.step_model(3)
+
+
+def test_whitening_ceiling_is_the_canonical_correlation_with_the_top_components() -> None:
+    world = EgoWorld("GridMaze-7", k=3, tile_px=2, texture_seed=2)
+    states, is_init = ego_random_walk(world, 20_000, generator=torch.Generator().manual_seed(4))
+    arch = Architecture("test", field_px=4, stride=2, field_features=2, stages=((3, None),))
+    targets = position_pvfs(world, 4)[:, 1:]
+    found = whitening_ceiling(world, states, is_init, arch, [1, 6, 12], targets)
+    # The same from the PCA of the stream's samples of the expanded field features.
+    weight, mean, index = first_stage(world, states, is_init, arch)
+    y = apply_fields(world.views.reshape(world.n_states, -1).double(), weight, mean, index)
+    table = QuadraticExpansion()(y.reshape(world.n_states, 4, 2)).reshape(world.n_states, 20)
+    for dim in (6, 12):
+        components, _, sample_mean = pca(table[states], dim)
+        expected = subspace_similarity(targets, (table - sample_mean) @ components.T)
+        found_dim = torch.tensor(found[dim], dtype=torch.float64)
+        assert torch.allclose(found_dim, expected, atol=2e-3)  # found is rounded to 3 decimals
+    # One direction: one canonical correlation.
+    assert len(found[1]) == 1 and 0 < found[1][0] < 1
