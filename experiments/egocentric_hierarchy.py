@@ -163,14 +163,18 @@ def whitening_ceiling(world: EgoWorld, states: Tensor, is_init: Tensor, arch: Ar
     """What the first quadratic stage's whitening keeps: for every ``K`` of ``dims``, the
     canonical correlations of ``targets`` (``(n_states, d)``) with the stage's top ``K``
     principal components (of the walk's visit-weighted covariance, as its SFA whitens),
-    over the states: the best any linear read-out of that whitened space can do."""
+    over the states: the best any linear read-out of that whitened space can do. A ``K``
+    beyond the stage's rank takes every direction it has."""
     weight, mean, index = first_stage(world, states, is_init, arch)
     y = apply_fields(world.views.reshape(world.n_states, -1).double(), weight, mean, index)
     expanded = QuadraticExpansion()(y.reshape(world.n_states, index.shape[0], -1))
     expanded = expanded.reshape(world.n_states, -1)
     x_mean, covariance, _ = table_moments(expanded, states, is_init)
-    components, _ = principal_components(covariance, max(dims))
-    projected = (expanded - x_mean) @ components.T  # (n, K_max), largest variance first
+    components, eigenvalues = principal_components(covariance, max(dims))
+    # Only the directions the stage has (a zero column would make the canonical
+    # correlations' QR basis up a direction): K beyond the rank means all of them.
+    components = components[eigenvalues > 0]
+    projected = (expanded - x_mean) @ components.T  # (n, <= K_max), largest variance first
     return {d: [round(float(v), 3) for v in subspace_similarity(targets, projected[:, :d])]
             for d in dims}  # fmt: skip
 

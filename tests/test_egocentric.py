@@ -242,3 +242,14 @@ def test_whitening_ceiling_is_the_canonical_correlation_with_the_top_components(
         assert torch.allclose(found_dim, expected, atol=2e-3)  # found is rounded to 3 decimals
     # One direction: one canonical correlation.
     assert len(found[1]) == 1 and 0 < found[1][0] < 1
+
+
+def test_whitening_ceiling_beyond_the_rank_takes_every_direction() -> None:
+    # The expanded fields (4 fields x 5 = 20) have at most 20 of the 43 directions of the
+    # 44 states: K = 40 is every direction they have, and no more (no made-up ones).
+    world = EgoWorld("GridMaze-7", k=3, tile_px=2, texture_seed=2)
+    states, is_init = ego_random_walk(world, 20_000, generator=torch.Generator().manual_seed(4))
+    arch = Architecture("test", field_px=4, stride=2, field_features=2, stages=((3, None),))
+    targets = position_pvfs(world, 4)[:, 1:]
+    found = whitening_ceiling(world, states, is_init, arch, [20, 40], targets)
+    assert found[40] == found[20] and min(found[20]) < 0.99
