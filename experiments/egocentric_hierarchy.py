@@ -41,7 +41,7 @@ from torch_incsfa.reference import (
     subspace_similarity,
 )
 
-from .egocentric_views import (
+from .egocentric_measures import (
     N_TARGETS,
     onehot_sfa,
     parse_view_args,

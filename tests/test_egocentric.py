@@ -14,7 +14,7 @@ from experiments.egocentric_hierarchy import (
     hierarchy_features,
     whitening_ceiling,
 )
-from experiments.egocentric_views import view_ceiling, view_classes, view_rank
+from experiments.egocentric_measures import view_ceiling, view_classes, view_rank
 from experiments.envs.egocentric import (
     EgoGridWorld,
     EgoWorld,

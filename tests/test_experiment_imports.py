@@ -20,6 +20,7 @@ LIBRARY_LIKE = {
     "experiments.agents",
     "experiments.analysis",
     "experiments.cli",
+    "experiments.egocentric_measures",
     "experiments.envs",
     "experiments.feature_sources",
     "experiments.figures",

@@ -49,6 +49,7 @@ from torch import Tensor
 from torchrl.data import Categorical, Composite, OneHot, Unbounded
 from torchrl.envs import EnvBase
 
+from ..laplacian_metrics import ground_truth
 from .gridworld import WALL_VALUE, Layout, done_spec, load_layout, step_tensordict
 from .visual_room import _action_to_int
 
@@ -225,8 +226,6 @@ def position_pvfs(world: EgoWorld, d: int) -> Tensor:
     """``(n_states, d)`` float64: the first ``d`` eigenvectors of the layout's cell
     random walk (:func:`~experiments.laplacian_metrics.ground_truth`, the constant first),
     every state taking its cell's value whatever its heading."""
-    from ..laplacian_metrics import ground_truth  # the metrics import the grid envs
-
     return ground_truth(world.layout, d).eigenvectors[world.state_cell]
 
 
