@@ -51,6 +51,24 @@ def test_quadratic_expansion_matches_an_explicit_loop(n) -> None:
     assert torch.equal(QuadraticExpansion(n)(x[0, 0]), expected[0, 0])  # 1-d input
 
 
+@pytest.mark.parametrize("groups", [2, 3])
+def test_grouped_quadratic_expansion_expands_each_group_apart(groups) -> None:
+    g = torch.Generator().manual_seed(groups)
+    x = torch.randn(5, 2, groups * 4, generator=g, dtype=torch.float64)
+    y = QuadraticExpansion(groups * 4, groups=groups)(x)
+    expected = torch.cat([QuadraticExpansion()(part) for part in x.split(4, dim=-1)], dim=-1)
+    assert torch.equal(y, expected)
+    assert y.shape[-1] == QuadraticExpansion(groups * 4, groups=groups).out_features == groups * 14
+    assert QuadraticExpansion.out_features_for(groups * 4, groups) == groups * 14
+    with pytest.raises(ValueError, match="not a multiple of groups=2"):
+        QuadraticExpansion(5, groups=2)
+    with pytest.raises(ValueError, match="trailing size 5 is not a multiple of groups=2"):
+        QuadraticExpansion(groups=2)(torch.randn(3, 5))
+    for bad in (0, 1.5, True):
+        with pytest.raises(ValueError, match="groups must be an int >= 1"):
+            QuadraticExpansion(groups=bad)
+
+
 def test_quadratic_expansion_gradient_and_errors() -> None:
     x = torch.randn(6, 3, dtype=torch.float64, requires_grad=True)
     assert torch.autograd.gradcheck(QuadraticExpansion(), (x,))

@@ -1,6 +1,6 @@
 """torch-incsfa: incremental slow feature analysis as stateful, no-grad PyTorch layers."""
 
-from . import backends, distributed, functional, reference
+from . import backends, distributed, functional, lineage, reference
 from .amnesic import NO_AMNESIA, Amnesia
 from .ccipca import CCIPCA, ccipca_batch_update, ccipca_update, orthonormalize
 from .cimca import cimca_batch_update, cimca_update
@@ -32,6 +32,7 @@ __all__ = [
     "distributed",
     "field_index",
     "functional",
+    "lineage",
     "orthonormalize",
     "quadratic_features",
     "reference",
