@@ -8,6 +8,7 @@ from .directions import FewerDirectionsWarning
 from .expansion import QuadraticExpansion, quadratic_features
 from .hyper import CIMCA, CCIPCAHyper, IncSFAHyper
 from .incsfa import IncSFA
+from .rbf import RadialBasisGrid
 from .receptive_fields import ReceptiveFields, field_index
 from .state import CCIPCAState, IncSFAState
 
@@ -23,6 +24,7 @@ __all__ = [
     "IncSFAHyper",
     "IncSFAState",
     "QuadraticExpansion",
+    "RadialBasisGrid",
     "ReceptiveFields",
     "backends",
     "ccipca_batch_update",
