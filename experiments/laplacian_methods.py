@@ -33,9 +33,9 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import torch
-from torch import Tensor
+from torch import Tensor, nn
 
-from torch_incsfa import IncSFA
+from torch_incsfa import IncSFA, RadialBasisGrid
 from torch_incsfa.reference import sfa_from_moments
 
 from .cli import checked
@@ -52,6 +52,7 @@ __all__ = [
     "method",
     "run_allo",
     "stream_data",
+    "xy_expansion",
 ]
 
 N_SLOW = D - 1
@@ -170,8 +171,8 @@ class Method:
 
 def whitening_dim(layout: Layout, obs: str) -> int:
     """The whitening dimension SFA needs on ``layout``: ``n - 1`` (the centred one-hot
-    code spans ``n - 1`` directions, and so does the agent's part of a pixel image; the
-    rest of a pixel image is noise)."""
+    code spans ``n - 1`` directions, and so do the agent's part of a pixel image and
+    :func:`xy_expansion` of the coordinates; the rest of a pixel image is noise)."""
     return layout.n_cells - 1
 
 
@@ -179,31 +180,55 @@ def _cell_slow_features(weight: Tensor, mean: Tensor, cells: Tensor) -> Tensor:
     return (cells.double() - mean.double()) @ weight.double().T  # (n, I) @ (I, J) -> (n, J)
 
 
-_LINEAR_XY = (
-    "linear SFA on the 2 coordinates has at most 2 features, linear in (row, col): it "
-    "cannot represent the Laplacian eigenvectors"
-)
+XY_WIDTH = 0.5
+"""Width of :func:`xy_expansion`'s Gaussians in cells: the widest at which the code of
+the cells is well conditioned for float32 statistics (condition number of its covariance
+about 9; at one cell about 2e7: :class:`~torch_incsfa.RadialBasisGrid`). Chosen from
+that bound, not from the benchmark's numbers."""
+
+
+def xy_expansion(layout: Layout, dtype: torch.dtype = torch.float32) -> RadialBasisGrid:
+    r"""What SFA learns ``xy`` through: a :class:`~torch_incsfa.RadialBasisGrid` with one
+    Gaussian centred on every cell of the layout's bounding box, walls too (``height x
+    width`` centres, at the coordinates ``xy`` gives the cells), :math:`\sigma` =
+    :data:`XY_WIDTH` of a cell on each axis. Linear SFA on the 2 coordinates would have
+    at most 2 features, linear in (row, col), which cannot represent the Laplacian's
+    eigenvectors; this code has full rank on the free cells, so linear SFA on it can
+    represent any function of the cell."""
+    h, w = layout.height, layout.width
+    high = ((h - 1) / h - 0.5, (w - 1) / w - 0.5)
+    return RadialBasisGrid((-0.5, -0.5), high, (h, w), width=XY_WIDTH, dtype=dtype)
+
+
+def sfa_expansion(layout: Layout, obs: str, dtype: torch.dtype = torch.float32) -> nn.Module:
+    """The map from an observation to SFA's input: :func:`xy_expansion` for ``xy``, the
+    identity (the observation itself, the same tensor) for ``onehot`` and ``pixels``."""
+    return xy_expansion(layout, dtype) if obs == "xy" else nn.Identity()
 
 
 def run_incsfa(
     layout: Layout, data: StreamData, obs: str, seed: int, budget: Budget, **layer: Any
 ) -> MethodResult:
     """IncSFA (the eigen rule, library defaults) in one pass over the stream, in its
-    chunks; ``layer`` overrides keyword arguments (``whitening_dim`` defaults to
-    :func:`whitening_dim`). The slow features' initialisation is drawn from the global
-    RNG seeded with ``seed`` (as the library documents)."""
-    dim = data.cell_observations(obs).shape[1]
+    chunks, on :func:`sfa_expansion` of the observations; ``layer`` overrides keyword
+    arguments (``whitening_dim`` defaults to :func:`whitening_dim`). The slow features'
+    initialisation is drawn from the global RNG seeded with ``seed`` (as the library
+    documents). ``learn_seconds`` includes the expansion."""
+    expand = sfa_expansion(layout, obs)
+    cells = expand(data.cell_observations(obs))
+    dim = cells.shape[1]
     kwargs = {"whitening_dim": whitening_dim(layout, obs)} | layer
     torch.manual_seed(seed)
     sfa = IncSFA(dim, N_SLOW, **kwargs)
     start = time.perf_counter()
     for x, is_init in data.chunks(obs):
-        sfa.update(x, is_init)
+        sfa.update(expand(x), is_init)
     seconds = time.perf_counter() - start
-    slow = _cell_slow_features(sfa.weight, sfa.mean, data.cell_observations(obs))
+    slow = _cell_slow_features(sfa.weight, sfa.mean, cells)
     updates = data.cells.numel()
     info = {
         "input_dim": dim,
+        **({"expansion": repr(expand)} if obs == "xy" else {}),
         "whitening_dim": kwargs["whitening_dim"],
         "learn_seconds": round(seconds, 3),
         "us_per_update": round(1e6 * seconds / updates, 2),
@@ -231,7 +256,9 @@ def frame_diagnostics(sfa: IncSFA, data: StreamData, obs: str) -> dict[str, floa
     return out
 
 
-def stream_moments(data: StreamData, obs: str) -> tuple[Tensor, Tensor, Tensor]:
+def stream_moments(
+    data: StreamData, obs: str, expand: nn.Module | None = None
+) -> tuple[Tensor, Tensor, Tensor]:
     """The sufficient statistics of batch SFA, accumulated chunk by chunk in float64:
     ``(mean (I,), covariance (I, I), derivative_covariance (I, I))``, the population
     covariance (``1/T``) of the observations and the mean outer product of their
@@ -240,9 +267,13 @@ def stream_moments(data: StreamData, obs: str) -> tuple[Tensor, Tensor, Tensor]:
 
     When every observation is a function of its cell (no pixel noise), the same sums are
     taken over the cells instead of the samples (:func:`cell_moments`): ``O(n I^2)``
-    instead of ``O(T I^2)``, which makes exact batch SFA on rendered frames affordable."""
+    instead of ``O(T I^2)``, which makes exact batch SFA on rendered frames affordable.
+    ``expand`` (float64), if given, maps each observation to SFA's input first; noisy
+    pixels take none."""
     if obs != "pixels" or data.budget.noise == 0:
-        return cell_moments(data, obs)
+        return cell_moments(data, obs, expand)
+    if expand is not None:
+        raise ValueError("stream_moments: noisy pixels are summed as they are, without expand")
     total = torch.zeros((), dtype=torch.float64)
     sums = second = derivative = None
     n_diffs, previous = 0, None
@@ -265,7 +296,9 @@ def stream_moments(data: StreamData, obs: str) -> tuple[Tensor, Tensor, Tensor]:
     return mean, second / total - torch.outer(mean, mean), derivative / n_diffs
 
 
-def cell_moments(data: StreamData, obs: str) -> tuple[Tensor, Tensor, Tensor]:
+def cell_moments(
+    data: StreamData, obs: str, expand: nn.Module | None = None
+) -> tuple[Tensor, Tensor, Tensor]:
     r""":func:`stream_moments` of a stream whose observation is a function of the cell,
     :math:`x_t = X_{c_t}` (no pixel noise), from the visits and the transitions instead of
     the samples: with :math:`k` the visit counts and :math:`N` the transition counts
@@ -273,8 +306,11 @@ def cell_moments(data: StreamData, obs: str) -> tuple[Tensor, Tensor, Tensor]:
     :math:`X^\top \mathrm{diag}(k) X / T - m m^\top`, and the derivative covariance
     :math:`\sum_{ij} N_{ij} (X_j - X_i)(X_j - X_i)^\top / \sum N =
     X^\top (\mathrm{diag}(N 1 + N^\top 1) - N - N^\top) X / \sum N`. Exact in
-    float64; equal to the sample sums to rounding."""
+    float64; equal to the sample sums to rounding. ``expand``: as in
+    :func:`stream_moments`."""
     x = data.cell_observations(obs, torch.float64)  # (n, I)
+    if expand is not None:
+        x = expand(x)
     visits = torch.bincount(data.cells, minlength=data.layout.n_cells).double()
     both_ways = transition_counts(data.layout, data)  # S = N + N^T
     total = visits.sum()
@@ -289,14 +325,17 @@ def run_batch_sfa(
     layout: Layout, data: StreamData, obs: str, seed: int, budget: Budget
 ) -> MethodResult:
     """Exact batch SFA on the whole stream (float64, whitening dimension
-    :func:`whitening_dim`): :func:`torch_incsfa.reference.sfa_from_moments` of
-    :func:`stream_moments`, :func:`torch_incsfa.reference.batch_sfa` (tested equal)
-    without the ``(T, I)`` stream in memory."""
+    :func:`whitening_dim`) on :func:`sfa_expansion` of the observations (in float64):
+    :func:`torch_incsfa.reference.sfa_from_moments` of :func:`stream_moments`,
+    :func:`torch_incsfa.reference.batch_sfa` (tested equal) without the ``(T, I)``
+    stream in memory."""
     dim = whitening_dim(layout, obs)
+    expand = sfa_expansion(layout, obs, torch.float64) if obs == "xy" else None
     start = time.perf_counter()
-    weight, mean = sfa_from_moments(*stream_moments(data, obs), N_SLOW, dim)
+    weight, mean = sfa_from_moments(*stream_moments(data, obs, expand), N_SLOW, dim)
     seconds = time.perf_counter() - start
-    slow = _cell_slow_features(weight, mean, data.cell_observations(obs))
+    cells = data.cell_observations(obs)
+    slow = _cell_slow_features(weight, mean, cells if expand is None else expand(cells.double()))
     return MethodResult(
         with_constant(slow), {"whitening_dim": dim, "learn_seconds": round(seconds, 3)}
     )
@@ -422,8 +461,8 @@ def run_allo(
 
 
 METHODS: dict[str, Method] = {
-    "incsfa": Method("incsfa", run_incsfa, {"xy": _LINEAR_XY}),
-    "batch-sfa": Method("batch-sfa", run_batch_sfa, {"xy": _LINEAR_XY}),
+    "incsfa": Method("incsfa", run_incsfa),
+    "batch-sfa": Method("batch-sfa", run_batch_sfa),
     "empirical": Method(
         "empirical",
         run_empirical,

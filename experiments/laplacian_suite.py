@@ -280,28 +280,39 @@ def diagnose_coverage(layout_name: str, seed: int, budget: Budget, every: int = 
     return out
 
 
-def diagnose_cost(layout_name: str, budget: Budget, rounds: int = 3, allo_steps: int = 200) -> dict:
-    """The wall time of IncSFA's whole run (one-hot, seed 0) against ALLO's at its budget,
-    side by side in one process and alternating, ``rounds`` times: ALLO's time per
-    gradient step is measured on ``allo_steps`` steps (on ``xy``, its cost does not depend
-    on the layout) and scaled to its budget of :class:`~experiments.laplacian_allo.AlloConfig`
-    steps. Medians over the rounds; one thread (``--threads``)."""
+def diagnose_cost(
+    layout_name: str,
+    budget: Budget,
+    rounds: int = 3,
+    allo_steps: int = 200,
+    *,
+    obs: str = "onehot",
+    seed: int = 0,
+) -> dict:
+    """The wall time of IncSFA's whole run (on ``obs``, seed ``seed``, as the table runs
+    it: on ``xy`` with the expansion) against ALLO's on ``xy`` at its budget, side by side
+    in one process and alternating, ``rounds`` times: ALLO's time per gradient step is
+    measured on ``allo_steps`` steps (on ``xy``, its cost does not depend on the layout)
+    and scaled to its budget of :class:`~experiments.laplacian_allo.AlloConfig` steps.
+    Medians over the rounds; one thread (``--threads``)."""
 
     layout = load_layout(layout_name)
-    data = stream_data(layout, 0, budget)
+    data = stream_data(layout, seed, budget)
     full = AlloConfig()
     short = dataclasses.replace(full, train_steps=allo_steps, log_every=allo_steps)
     incsfa, per_step = [], []
     for _ in range(rounds):
         start = time.perf_counter()
-        run_incsfa(layout, data, "onehot", 0, budget)
+        run_incsfa(layout, data, obs, seed, budget)
         incsfa.append(time.perf_counter() - start)
-        result = run_allo(layout, data, "xy", 0, budget, config=short)
+        result = run_allo(layout, data, "xy", seed, budget, config=short)
         per_step.append(result.info["learn_seconds"] / allo_steps)
     incsfa_seconds = statistics.median(incsfa)
     allo_seconds = statistics.median(per_step) * full.train_steps
     return {
         "layout": layout_name,
+        "obs": obs,
+        "seed": seed,
         "threads": torch.get_num_threads(),
         "incsfa_seconds": round(incsfa_seconds, 2),
         "allo_seconds_per_step": round(statistics.median(per_step), 5),
@@ -586,8 +597,11 @@ def report(
         f"{budget['noise']} (the visual room's 5 x 5 tiles and noise 0.05, block-averaged). "
         "IncSFA: `IncSFA(I, 10, whitening_dim=cells - 1)`, every other argument at the "
         "library's default, one pass. Batch SFA: the exact solution on the same data "
-        "(float64). *empirical*: eigenvectors of the sample's transition matrix (its "
-        "one-step counts, each counted both ways, normalised by row), the tabular estimate "
+        "(float64). On `xy` both learn through `laplacian_methods.xy_expansion`, a "
+        "`RadialBasisGrid` with a Gaussian on every cell of the layout's bounding box "
+        "(sigma half a cell; I = height x width). *empirical*: eigenvectors of the "
+        "sample's transition matrix (its one-step counts, each counted both ways, "
+        "normalised by row), the tabular estimate "
         "from the sufficient statistics of the sample (a learner with a prior, such as "
         "ALLO's network on coordinates, can do better). Wall time: the method's call "
         f"(one thread: `--threads {config['threads']}`), mean over the seeds.",
