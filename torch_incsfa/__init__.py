@@ -6,6 +6,7 @@ from .ccipca import CCIPCA, ccipca_batch_update, ccipca_update, orthonormalize
 from .cimca import cimca_batch_update, cimca_update
 from .directions import FewerDirectionsWarning
 from .expansion import QuadraticExpansion, quadratic_features
+from .fourier import RandomFourierFeatures
 from .hyper import CIMCA, CCIPCAHyper, IncSFAHyper
 from .incsfa import IncSFA
 from .rbf import RadialBasisGrid
@@ -25,6 +26,7 @@ __all__ = [
     "IncSFAState",
     "QuadraticExpansion",
     "RadialBasisGrid",
+    "RandomFourierFeatures",
     "ReceptiveFields",
     "backends",
     "ccipca_batch_update",
