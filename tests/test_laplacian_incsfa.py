@@ -17,7 +17,14 @@ import pytest
 import torch
 
 from experiments.envs.gridworld import load_layout, observe, random_walk
-from experiments.laplacian_methods import Budget, run_batch_sfa, run_incsfa, stream_data
+from experiments.laplacian_methods import (
+    Budget,
+    run_batch_sfa,
+    run_incsfa,
+    sfa_expansion,
+    stream_data,
+    xy_expansion,
+)
 from experiments.laplacian_metrics import allo_cosine_similarity, ground_truth
 from torch_incsfa import CCIPCA, _native, backends
 
@@ -82,3 +89,30 @@ def test_incsfa_onehot_on_the_smallest_layouts(name: str, steps: int, bar: float
     batch = _cosine(name, steps, 1, run_batch_sfa)
     assert incsfa > bar
     assert incsfa > batch - 0.01  # what the data allow, on the same transitions
+
+
+def test_xy_through_the_expansion_gives_the_one_hot_solution() -> None:
+    """The expansion has full rank on the free cells, and SFA is invariant to invertible
+    linear maps of its input: batch SFA on the expanded coordinates is batch SFA on the
+    one-hot code (measured: equal to 3e-14), and IncSFA on them gets there (seed 1,
+    20,000 observations: 0.99763, batch SFA 0.99763)."""
+    layout = load_layout("GridMaze-7")
+    code = xy_expansion(layout, torch.float64)(layout.xy.double())  # (11, 63)
+    assert code.shape == (11, 63) and int(torch.linalg.matrix_rank(code)) == layout.n_cells
+    data = stream_data(layout, 1, Budget(n_steps=20_000))
+    onehot = run_batch_sfa(layout, data, "onehot", 1, data.budget).features
+    xy = run_batch_sfa(layout, data, "xy", 1, data.budget).features
+    signs = torch.sign((onehot * xy).sum(0))  # a slow feature's sign is arbitrary
+    torch.testing.assert_close(xy * signs, onehot, rtol=0, atol=1e-9)
+    truth = ground_truth(layout)
+    batch = allo_cosine_similarity(xy, truth)[0]
+    incsfa = run_incsfa(layout, data, "xy", 1, data.budget)
+    assert incsfa.info["input_dim"] == 63
+    cosine = allo_cosine_similarity(incsfa.features, truth)[0]
+    assert cosine > 0.99 and cosine > batch - 0.002
+
+
+def test_onehot_and_pixels_are_not_expanded() -> None:
+    layout = load_layout("GridMaze-7")
+    x = observe(layout, torch.arange(layout.n_cells), "onehot")
+    assert sfa_expansion(layout, "onehot")(x) is x and sfa_expansion(layout, "pixels")(x) is x

@@ -28,19 +28,20 @@ def test_a_folder_grows_by_resumed_commands_and_reports_every_cell(tmp_path: Pat
 
     results = json.loads((out / "results.json").read_text())
     rows = {(r["method"], r["obs"]): r for r in results["rows"]}
-    assert set(rows) == {("incsfa", "onehot"), ("empirical", "onehot"), ("batch-sfa", "onehot")}
-    # 3,000 observations of an 11-cell maze: every method finds the eigenvectors (measured
-    # 0.981 to 0.99 on seed 0; the sample, not the methods, limits them at this length).
+    assert set(rows) == {("incsfa", "onehot"), ("empirical", "onehot"), ("batch-sfa", "onehot"),
+                         ("incsfa", "xy"), ("batch-sfa", "xy")}  # fmt: skip
+    # 3,000 observations of an 11-cell maze: every method finds the eigenvectors, on xy
+    # through the expansion too (measured 0.981 to 0.99 on seed 0, IncSFA on xy 0.9834;
+    # the sample, not the methods, limits them at this length).
     assert min(r["cosine_min"] for r in rows.values()) > 0.97
-    assert {(s["method"], s["obs"]) for s in results["skipped"]} == {
-        ("incsfa", "xy"),
-        ("batch-sfa", "xy"),
-    }
+    xy = json.loads((out / "cells" / "GridMaze-7__incsfa__xy__0.json").read_text())
+    assert xy["cosine"] > 0.98 and xy["info"]["input_dim"] == 7 * 9  # a centre a cell
+    assert results["skipped"] == []
     text = doc.read_text()
     commands = [line.strip() for line in text.splitlines() if "laplacian_suite --" in line]
     assert len(commands) == 2
     assert commands[0].endswith(f"--n-steps 3000 --out {out}")
     assert "--methods batch-sfa,incsfa" in commands[1] and commands[1].endswith(f"--resume {out}")
     table = [line for line in text.splitlines() if line.startswith("| GridMaze-7 | 11 |")]
-    assert len(table) == 3 and all("| 1 |" in line for line in table)  # one seed each
-    assert "cannot represent" in text  # why SFA skips xy
+    assert len(table) == 5 and all("| 1 |" in line for line in table)  # one seed each
+    assert "RadialBasisGrid" in text  # what SFA learns xy through
