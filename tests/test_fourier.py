@@ -1,9 +1,9 @@
 """RandomFourierFeatures against the closed-form Gaussian kernel it approximates, its
-definition written out, seeding, the module contract of a stateless layer, bad inputs."""
+definition written out, seeding, its constructor's checks (the contract of a stateless
+expansion: test_expansions.py)."""
 
 from __future__ import annotations
 
-import io
 import math
 
 import pytest
@@ -69,53 +69,6 @@ def test_seeding_is_reproducible() -> None:
     torch.manual_seed(5)
     d = RandomFourierFeatures(2, 16)  # the global generator
     assert torch.equal(d.frequencies, a.frequencies)
-    # One float64 draw, cast: every dtype holds the same features, rounded once.
-    wide = RandomFourierFeatures(2, 16, seed=5, dtype=torch.float64)
-    assert torch.equal(wide.frequencies.float(), a.frequencies)
-    assert torch.equal(wide.phases.float(), a.phases)
-
-
-def test_buffers_state_dict_dtype_and_device() -> None:
-    rff = RandomFourierFeatures(2, 8, seed=0)
-    assert list(rff.parameters()) == [] and set(rff.state_dict()) == {"frequencies", "phases"}
-    other = RandomFourierFeatures(2, 8, seed=1)
-    buffer = io.BytesIO()
-    torch.save(rff.state_dict(), buffer)
-    buffer.seek(0)
-    other.load_state_dict(torch.load(buffer))
-    x = torch.rand(3, 2)
-    assert torch.equal(other(x), rff(x))
-    wide = rff.double()
-    assert wide.frequencies.dtype == wide.phases.dtype == torch.float64
-    assert wide(x.double()).dtype == torch.float64
-    meta = RandomFourierFeatures(2, 4, seed=0, device="meta")
-    assert meta.frequencies.device.type == "meta"
-    with pytest.raises(ValueError, match="input on cpu, the frequencies on meta"):
-        meta(torch.zeros(2))
-
-
-def test_gradient_flows_and_train_eval_agree() -> None:
-    rff = RandomFourierFeatures(3, 6, bandwidth=0.5, seed=2, dtype=torch.float64)
-    x = torch.randn(4, 3, dtype=torch.float64, requires_grad=True)
-    assert torch.autograd.gradcheck(rff, (x,))
-    before = rff(x.detach())
-    rff.eval()
-    assert torch.equal(rff(x.detach()), before)
-
-
-def test_bad_inputs_are_refused() -> None:
-    rff = RandomFourierFeatures(2, 4, seed=0)
-    with pytest.raises(ValueError, match=r"in_features=2, got input of shape \(3, 5\)"):
-        rff(torch.zeros(3, 5))
-    with pytest.raises(ValueError, match=r"got input of shape \(\)"):
-        rff(torch.tensor(1.0))
-    for bad in (float("nan"), -float("inf")):
-        with pytest.raises(ValueError, match="NaN or infinite"):
-            rff(torch.tensor([0.0, bad]))
-    with pytest.raises(TypeError, match=r"floating-point input, got torch\.int64"):
-        rff(torch.zeros(2, dtype=torch.long))
-    with pytest.raises(TypeError, match="expected a tensor, got tuple"):
-        rff((0.0, 0.0))
 
 
 @pytest.mark.parametrize(
@@ -123,13 +76,13 @@ def test_bad_inputs_are_refused() -> None:
     [((0, 4), {}, ValueError, "in_features must be an int >= 1, got 0"),
      ((2, 0), {}, ValueError, "out_features must be an int >= 1, got 0"),
      ((2.0, 4), {}, ValueError, "in_features must be an int >= 1, got 2.0"),
-     ((2, 4), {"bandwidth": 0.0}, ValueError, "bandwidth must be finite and > 0, got 0.0"),
-     ((2, 4), {"bandwidth": float("inf")}, ValueError, "bandwidth must be finite and > 0"),
-     ((2, 4), {"bandwidth": "1"}, TypeError, "bandwidth must be a number, got str"),
+     ((2, 4), {"bandwidth": 0.0}, ValueError, "bandwidth must be a finite number > 0, got 0.0"),
+     ((2, 4), {"bandwidth": float("inf")}, ValueError, "bandwidth must be a finite number > 0"),
+     ((2, 4), {"bandwidth": "1"}, ValueError, "bandwidth must be a finite number > 0, got '1'"),
      ((2, 4), {"seed": 1, "generator": torch.Generator()}, ValueError, "not both"),
      ((2, 4), {"seed": -1}, ValueError, "seed must be an int >= 0, got -1"),
      ((2, 4), {"generator": 3}, TypeError, "generator must be a CPU torch.Generator"),
-     ((2, 4), {"dtype": torch.int64}, TypeError, "floating point, got torch.int64")],
+     ((2, 4), {"seed": 1.5}, ValueError, "seed must be an int >= 0, got 1.5")],
 )  # fmt: skip
 def test_bad_constructor_arguments_are_refused(args, kwargs, error, match) -> None:
     with pytest.raises(error, match=match):

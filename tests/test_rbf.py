@@ -1,9 +1,9 @@
 """RadialBasisGrid against the formula written out per centre, its conditioning against
-the numbers its docstring states, the module contract of a stateless layer, bad inputs."""
+the numbers its docstring states, its constructor's checks (the contract of a stateless
+expansion: test_expansions.py)."""
 
 from __future__ import annotations
 
-import io
 import itertools
 import math
 
@@ -70,58 +70,17 @@ def test_conditioning_is_what_the_docstring_says(width, low, high) -> None:
     assert low < float(singular[0] / singular[-1]) < high
 
 
-def test_buffers_state_dict_dtype_and_device() -> None:
-    rbf = RadialBasisGrid((0.0, -1.0), (1.0, 1.0), (3, 5))
-    assert rbf.centres.dtype == torch.float32 and list(rbf.parameters()) == []
-    assert set(rbf.state_dict()) == {"centres", "sigma"}
-    twin = RadialBasisGrid((0.0, -1.0), (1.0, 1.0), (3, 5), width=0.5)
-    buffer = io.BytesIO()
-    torch.save(rbf.state_dict(), buffer)
-    buffer.seek(0)
-    twin.load_state_dict(torch.load(buffer))
-    x = torch.rand(6, 2)
-    assert torch.equal(twin(x), rbf(x))
-    wide = rbf.double()
-    assert wide.centres.dtype == wide.sigma.dtype == torch.float64
-    assert wide(x.double()).dtype == torch.float64
-    # The grid is built once in float64: every dtype holds it rounded once.
-    native = RadialBasisGrid((0.0, -1.0), (1.0, 1.0), (3, 5), dtype=torch.float64)
-    assert torch.equal(
-        native.centres.float(), RadialBasisGrid((0.0, -1.0), (1.0, 1.0), (3, 5)).centres
-    )
-    meta = RadialBasisGrid((0.0,), (1.0,), (2,), device="meta")
-    assert meta.centres.device.type == "meta"
-    with pytest.raises(ValueError, match="input on cpu, the centres on meta"):
-        meta(torch.zeros(1))
-
-
-def test_gradient_flows_and_train_eval_agree() -> None:
-    rbf = RadialBasisGrid((0.0, 0.0), (1.0, 2.0), (3, 4), width=0.8, dtype=torch.float64)
-    x = torch.rand(5, 2, dtype=torch.float64, requires_grad=True)
-    assert torch.autograd.gradcheck(rbf, (x,))
-    before = rbf(x.detach())
-    rbf.eval()
-    assert torch.equal(rbf(x.detach()), before)
+def test_centres_and_widths_are_the_grid_asked_for() -> None:
+    native = RadialBasisGrid((0.0, -1.0), (0.3, 1.0), (3, 7), dtype=torch.float64)
+    expected = torch.tensor([[i * 0.15, -1.0 + j / 3] for i in range(3) for j in range(7)],
+                            dtype=torch.float64)  # fmt: skip
+    torch.testing.assert_close(native.centres, expected, rtol=0, atol=1e-15)
+    torch.testing.assert_close(native.sigma, torch.tensor([0.075, 1 / 6], dtype=torch.float64))
 
 
 def test_repr() -> None:
     text = repr(RadialBasisGrid((0.0, 0.0), (1.0, 1.0), (7, 9), width=0.5))
     assert text == "RadialBasisGrid(in_features=2, counts=(7, 9), width=0.5)"
-
-
-def test_bad_inputs_are_refused() -> None:
-    rbf = RadialBasisGrid((0.0, 0.0), (1.0, 1.0), (2, 3))
-    with pytest.raises(ValueError, match=r"in_features=2, got input of shape \(4, 3\)"):
-        rbf(torch.zeros(4, 3))
-    with pytest.raises(ValueError, match=r"in_features=2, got input of shape \(\)"):
-        rbf(torch.tensor(0.0))
-    for bad in (float("nan"), float("inf")):
-        with pytest.raises(ValueError, match="NaN or infinite"):
-            rbf(torch.tensor([[0.0, 0.0], [bad, 0.5]]))
-    with pytest.raises(TypeError, match=r"floating-point input, got torch\.int64"):
-        rbf(torch.zeros(2, 2, dtype=torch.long))
-    with pytest.raises(TypeError, match="expected a tensor, got list"):
-        rbf([0.0, 0.0])
 
 
 @pytest.mark.parametrize(
@@ -135,10 +94,10 @@ def test_bad_inputs_are_refused() -> None:
      (((0.0,), (float("inf"),), (2,)), {}, ValueError, "high must hold finite numbers"),
      ((0.0, (1.0,), (2,)), {}, TypeError, "low must be a sequence of numbers, got float"),
      (((0.0,), (1.0,), 2), {}, TypeError, "counts must be a sequence of ints, got int"),
-     (((0.0,), (1.0,), (2,)), {"width": 0.0}, ValueError, "width must be a positive number"),
-     (((0.0,), (1.0,), (2,)), {"width": float("nan")}, ValueError, "positive number"),
-     (((0.0,), (1.0,), (2,)), {"width": float("inf")}, ValueError, "width must be finite"),
-     (((0.0,), (1.0,), (2,)), {"dtype": torch.int32}, TypeError, "got torch.int32")],
+     (((0.0,), (1.0,), (2,)), {"width": 0.0}, ValueError, r"width must be .* > 0, got 0\.0"),
+     (((0.0,), (1.0,), (2,)), {"width": float("nan")}, ValueError, "width must be a finite number"),
+     (((0.0,), (1.0,), (2,)), {"width": float("inf")}, ValueError, "width must be a finite number"),
+     (((0.0,), (1.0,), (2,)), {"width": True}, ValueError, "width must be a finite number")],
 )  # fmt: skip
 def test_bad_constructor_arguments_are_refused(args, kwargs, error, match) -> None:
     with pytest.raises(error, match=match):

@@ -218,3 +218,21 @@ def check_is_init(
 
 def is_reduced_precision(dtype: torch.dtype) -> bool:
     return dtype in _REDUCED_PRECISION
+
+
+def check_expansion_input(layer: str, x: object, in_features: int, device: torch.device) -> None:
+    """The input of a stateless expansion: a finite floating-point tensor ``(*, in_features)``
+    on ``device`` (that of the expansion's buffers)."""
+    if not isinstance(x, Tensor):
+        raise TypeError(f"{layer}: expected a tensor, got {type(x).__name__}")
+    if not x.is_floating_point():
+        raise TypeError(f"{layer}: expected a floating-point input, got {x.dtype}")
+    if x.dim() == 0 or x.shape[-1] != in_features:
+        raise ValueError(
+            f"{layer}: expected trailing size in_features={in_features}, "
+            f"got input of shape {tuple(x.shape)}"
+        )
+    if x.device != device:
+        raise ValueError(f"{layer}: input on {x.device}, the buffers on {device}")
+    if not bool(torch.isfinite(x).all()):
+        raise ValueError(f"{layer}: the input holds NaN or infinite values")

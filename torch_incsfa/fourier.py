@@ -8,6 +8,8 @@ import math
 import torch
 from torch import Tensor, nn
 
+from ._validation import check_expansion_input, check_number
+
 
 class RandomFourierFeatures(nn.Module):
     r"""Random Fourier features of the Gaussian kernel (Rahimi & Recht 2007).
@@ -67,24 +69,14 @@ class RandomFourierFeatures(nn.Module):
         dtype: torch.dtype | None = None,
     ) -> None:
         super().__init__()
-        for name, value in (("in_features", in_features), ("out_features", out_features)):
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ValueError(
-                    f"RandomFourierFeatures: {name} must be an int >= 1, got {value!r}"
-                )
-        if isinstance(bandwidth, bool) or not isinstance(bandwidth, (int, float)):
-            raise TypeError(
-                f"RandomFourierFeatures: bandwidth must be a number, got {type(bandwidth).__name__}"
-            )
-        if not (math.isfinite(bandwidth) and bandwidth > 0):
-            raise ValueError(
-                f"RandomFourierFeatures: bandwidth must be finite and > 0, got {bandwidth!r}"
-            )
+        layer = "RandomFourierFeatures"
+        check_number(layer, "in_features", in_features, at_least=1, integer=True)
+        check_number(layer, "out_features", out_features, at_least=1, integer=True)
+        check_number(layer, "bandwidth", bandwidth, above=0)
         if seed is not None and generator is not None:
             raise ValueError("RandomFourierFeatures: give seed or generator, not both")
         if seed is not None:
-            if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
-                raise ValueError(f"RandomFourierFeatures: seed must be an int >= 0, got {seed!r}")
+            check_number(layer, "seed", seed, at_least=0, integer=True)
             generator = torch.Generator().manual_seed(seed)
         if generator is not None and (
             not isinstance(generator, torch.Generator) or generator.device.type != "cpu"
@@ -108,24 +100,7 @@ class RandomFourierFeatures(nn.Module):
         self.phases: Tensor
 
     def forward(self, x: Tensor) -> Tensor:
-        if not isinstance(x, Tensor):
-            raise TypeError(f"RandomFourierFeatures: expected a tensor, got {type(x).__name__}")
-        if not x.is_floating_point():
-            raise TypeError(
-                f"RandomFourierFeatures: expected a floating-point input, got {x.dtype}"
-            )
-        if x.dim() == 0 or x.shape[-1] != self.in_features:
-            raise ValueError(
-                f"RandomFourierFeatures: expected trailing size in_features={self.in_features}, "
-                f"got input of shape {tuple(x.shape)}"
-            )
-        if x.device != self.frequencies.device:
-            raise ValueError(
-                f"RandomFourierFeatures: input on {x.device}, the frequencies on "
-                f"{self.frequencies.device}"
-            )
-        if not bool(torch.isfinite(x).all()):
-            raise ValueError("RandomFourierFeatures: the input holds NaN or infinite values")
+        check_expansion_input("RandomFourierFeatures", x, self.in_features, self.phases.device)
         w, b = self.frequencies.to(x.dtype), self.phases.to(x.dtype)
         projected = x @ w.T + b  # (*, I) @ (I, D) -> (*, D)
         return math.sqrt(2 / self.out_features) * torch.cos(projected)

@@ -9,6 +9,8 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor, nn
 
+from ._validation import check_expansion_input, check_number
+
 
 def _floats(name: str, values: Sequence[float]) -> tuple[float, ...]:
     if isinstance(values, (str, bytes)) or not isinstance(values, Sequence):
@@ -102,10 +104,7 @@ class RadialBasisGrid(nn.Module):
                 f"RadialBasisGrid: high must be above low on every axis, got low={lows}, "
                 f"high={highs}"
             )
-        if isinstance(width, bool) or not isinstance(width, (int, float)) or not width > 0:
-            raise ValueError(f"RadialBasisGrid: width must be a positive number, got {width!r}")
-        if not math.isfinite(width):
-            raise ValueError(f"RadialBasisGrid: width must be finite, got {width!r}")
+        check_number("RadialBasisGrid", "width", width, above=0)
         dtype = torch.get_default_dtype() if dtype is None else dtype
         if not dtype.is_floating_point:
             raise TypeError(f"RadialBasisGrid: dtype must be floating point, got {dtype}")
@@ -133,21 +132,7 @@ class RadialBasisGrid(nn.Module):
         return math.prod(self.counts)
 
     def forward(self, x: Tensor) -> Tensor:
-        if not isinstance(x, Tensor):
-            raise TypeError(f"RadialBasisGrid: expected a tensor, got {type(x).__name__}")
-        if not x.is_floating_point():
-            raise TypeError(f"RadialBasisGrid: expected a floating-point input, got {x.dtype}")
-        if x.dim() == 0 or x.shape[-1] != self.in_features:
-            raise ValueError(
-                f"RadialBasisGrid: expected trailing size in_features={self.in_features}, "
-                f"got input of shape {tuple(x.shape)}"
-            )
-        if x.device != self.centres.device:
-            raise ValueError(
-                f"RadialBasisGrid: input on {x.device}, the centres on {self.centres.device}"
-            )
-        if not bool(torch.isfinite(x).all()):
-            raise ValueError("RadialBasisGrid: the input holds NaN or infinite values")
+        check_expansion_input("RadialBasisGrid", x, self.in_features, self.centres.device)
         # The differences, not |x|^2 - 2 x.c + |c|^2: no cancellation near a centre.
         z = (x.unsqueeze(-2) - self.centres.to(x.dtype)) / self.sigma.to(x.dtype)  # (*, M, d)
         return torch.exp(-0.5 * z.square().sum(-1))  # (*, M)
