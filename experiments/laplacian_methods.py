@@ -21,7 +21,9 @@ Laplacian (the constant first), plus an ``info`` dict of what the method wants r
 :data:`METHODS` maps a name to a :class:`Method` (the function and the observations it
 runs on, with the reason for those it skips). ``incsfa``, ``batch-sfa`` and
 ``empirical`` are defined here, and ``allo``: :func:`run_allo` adapts ALLO (defined
-without the benchmark in :mod:`experiments.laplacian_allo`) to this protocol.
+without the benchmark in :mod:`experiments.laplacian_allo`) to this protocol. The SFA
+methods learn ``xy`` through :func:`xy_expansion`; ALLO learns the coordinates as they
+are.
 """
 
 from __future__ import annotations
@@ -51,6 +53,7 @@ __all__ = [
     "StreamData",
     "method",
     "run_allo",
+    "sfa_expansion",
     "stream_data",
     "xy_expansion",
 ]
@@ -181,10 +184,12 @@ def _cell_slow_features(weight: Tensor, mean: Tensor, cells: Tensor) -> Tensor:
 
 
 XY_WIDTH = 0.5
-"""Width of :func:`xy_expansion`'s Gaussians in cells: the widest at which the code of
-the cells is well conditioned for float32 statistics (condition number of its covariance
-about 9; at one cell about 2e7: :class:`~torch_incsfa.RadialBasisGrid`). Chosen from
-that bound, not from the benchmark's numbers."""
+"""Width of :func:`xy_expansion`'s Gaussians in cells. At half a cell the code of the
+cells is well conditioned for float32 statistics (condition number of its covariance
+about 9 on an infinite grid); at one cell it is about 2e7, beyond them
+(:class:`~torch_incsfa.RadialBasisGrid`). Chosen from that bound, not from the
+benchmark's numbers; with a centre per cell any width gives exact batch SFA the same
+solution."""
 
 
 def xy_expansion(layout: Layout, dtype: torch.dtype = torch.float32) -> RadialBasisGrid:
