@@ -51,7 +51,8 @@ class RadialBasisGrid(nn.Module):
     differentiable and works the same in training and eval mode.
 
     Output order: the grid's points in row-major order (the last axis fastest, the order
-    of ``itertools.product``).
+    of ``itertools.product``). A call holds the differences to every centre, a
+    ``(*, M, in_features)`` tensor for ``M`` centres: expand a long stream in chunks.
 
     Args:
         low: the first centre on each axis (``in_features`` numbers).
