@@ -11,7 +11,7 @@ their canonical correlations with the first 3 position PVFs, next to the batch
 hierarchy of the same architecture on the same walk
 (:func:`~experiments.egocentric_hierarchy.hierarchy_features`).
 
-    python -m experiments.egocentric_online --layouts GridRoom-4 --steps 60000 --archs narrow-fields --seeds 0
+    python -m experiments.egocentric_online --layouts GridRoom-4 --steps 60000 --seeds 0
 """
 
 from __future__ import annotations

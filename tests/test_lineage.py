@@ -40,8 +40,9 @@ def test_drift_is_zero_for_any_invertible_change_inside_the_span():
     factor = torch.randn(5, 5, generator=g, dtype=torch.float64)
     covariance = factor @ factor.T + 0.1 * torch.eye(5, dtype=torch.float64)
     weight = mixing @ reference
-    assert lineage.subspace_drift(weight, reference, basis, covariance) == pytest.approx(0, abs=1e-10)
-    assert lineage.subspace_drift(-weight, reference, basis, covariance) == pytest.approx(0, abs=1e-10)
+    for changed in (weight, -weight):
+        drift = lineage.subspace_drift(changed, reference, basis, covariance)
+        assert drift == pytest.approx(0, abs=1e-10)
 
 
 @pytest.mark.parametrize("angle", [0.1, 0.7, math.pi / 2])
@@ -126,7 +127,7 @@ def test_a_rejected_call_restarts_nothing():
     before = {k: v.clone() for k, v in layer.state_dict().items()}
     bad = x[1_000:1_100].clone()
     bad[50, 2] = float("nan")
-    with pytest.raises(ValueError, match="NaN|finite"):
+    with pytest.raises(ValueError, match=r"NaN|finite"):
         layer(_tagged(bad, 1))
     for key, value in layer.state_dict().items():
         assert torch.equal(value, before[key]), key  # nothing was computed: bit-identical
@@ -142,7 +143,8 @@ def _images(steps: int, seed: int) -> torch.Tensor:
     angle = position.float() * (2 * math.pi / 16)
     rows, cols = torch.meshgrid(torch.arange(8.0), torch.arange(8.0), indexing="ij")
     centre_r, centre_c = 3.5 + 2.5 * torch.sin(angle), 3.5 + 2.5 * torch.cos(angle)
-    blob = torch.exp(-((rows - centre_r[:, None, None]) ** 2 + (cols - centre_c[:, None, None]) ** 2) / 2)
+    squared = (rows - centre_r[:, None, None]) ** 2 + (cols - centre_c[:, None, None]) ** 2
+    blob = torch.exp(-squared / 2)
     return (blob + 0.05 * torch.randn(steps, 8, 8, generator=g)).reshape(steps, 64)
 
 
@@ -150,8 +152,8 @@ def _stack() -> nn.Sequential:
     fields = ReceptiveFields(IncSFA, image_size=8, field_size=4, stride=4, out_features=2,
                              whitening_dim=4)  # fmt: skip
     n = fields.out_features
-    return nn.Sequential(fields, QuadraticExpansion(n),
-                         IncSFA(QuadraticExpansion.out_features_for(n), 3, whitening_dim=10))  # fmt: skip
+    top = IncSFA(QuadraticExpansion.out_features_for(n), 3, whitening_dim=10)
+    return nn.Sequential(fields, QuadraticExpansion(n), top)
 
 
 def _version(module: nn.Module, x: torch.Tensor):

@@ -6,8 +6,10 @@ from .ccipca import CCIPCA, ccipca_batch_update, ccipca_update, orthonormalize
 from .cimca import cimca_batch_update, cimca_update
 from .directions import FewerDirectionsWarning
 from .expansion import QuadraticExpansion, quadratic_features
+from .fourier import RandomFourierFeatures
 from .hyper import CIMCA, CCIPCAHyper, IncSFAHyper
 from .incsfa import IncSFA
+from .rbf import RadialBasisGrid
 from .receptive_fields import ReceptiveFields, field_index
 from .state import CCIPCAState, IncSFAState
 
@@ -23,6 +25,8 @@ __all__ = [
     "IncSFAHyper",
     "IncSFAState",
     "QuadraticExpansion",
+    "RadialBasisGrid",
+    "RandomFourierFeatures",
     "ReceptiveFields",
     "backends",
     "ccipca_batch_update",

@@ -42,7 +42,7 @@ class QuadraticExpansion(nn.Module):
 
     Shape:
         - Input: :math:`(*, n)`, any leading dimensions.
-        - Output: :math:`(*, n + n (n + 1) / 2)`; with groups, :math:`(*, G\,q(n / G))`,
+        - Output: :math:`(*, n + n (n + 1) / 2)`; with groups, :math:`(*, G\\,q(n / G))`,
           :math:`q(m) = m + m (m + 1) / 2`.
 
     Examples::
