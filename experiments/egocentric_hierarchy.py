@@ -20,6 +20,14 @@ with the first 3 position PVFs and with the (cell, heading) chain's slowest func
 (:func:`~experiments.envs.egocentric.state_pvfs`).
 
     python -m experiments.egocentric_hierarchy --layouts GridRoom-4,GridMaze-26 --seeds 0 1 2
+
+With ``--online``, each architecture is also built from the library's layers (every
+layer at its defaults but for its sizes: :class:`~torch_incsfa.ReceptiveFields` of
+IncSFA, a per-field :class:`~torch_incsfa.QuadraticExpansion` with ``groups`` = the
+fields, then an IncSFA per stage with quadratic expansions between them) and trained all
+at once in one pass over the same walk (a layer restarts when the map of its input
+moves, :mod:`torch_incsfa.lineage`); its eval-mode features are measured next to the
+batch hierarchy's.
 """
 
 from __future__ import annotations
@@ -31,9 +39,9 @@ import time
 from dataclasses import asdict, dataclass
 
 import torch
-from torch import Tensor
+from torch import Tensor, nn
 
-from torch_incsfa import QuadraticExpansion, field_index
+from torch_incsfa import IncSFA, QuadraticExpansion, ReceptiveFields, field_index
 from torch_incsfa.reference import (
     apply_fields,
     fields_sfa_from_moments,
@@ -56,9 +64,12 @@ __all__ = [
     "ARCHITECTURES",
     "SWEEP",
     "Architecture",
+    "build_stack",
     "first_stage",
     "hierarchy_features",
     "main",
+    "online_against_batch",
+    "online_features",
     "references",
     "whitening_ceiling",
 ]
@@ -215,6 +226,67 @@ def references(layout: str, seed: int, archs: list[Architecture], *, n_steps: in
     return rows
 
 
+def build_stack(world: EgoWorld, arch: Architecture) -> nn.Sequential:
+    """The architecture as layers: every field whitened with all its pixels, every
+    stage's IncSFA with ``whitening_dim`` the stage's (all of its input for ``None``)."""
+    side = world.k * world.tile_px
+    pixels = arch.field_px**2
+    fields = ReceptiveFields(IncSFA, image_size=side, field_size=arch.field_px,
+                             stride=arch.stride, out_features=arch.field_features,
+                             whitening_dim=pixels)  # fmt: skip
+    layers: list[nn.Module] = [fields]
+    size = fields.out_features
+    for i, (out, whitening) in enumerate(arch.stages):
+        groups = fields.n_fields if i == 0 else 1  # the first expansion field by field
+        expand = QuadraticExpansion(size, groups=groups)
+        size = expand.out_features
+        layers += [expand, IncSFA(size, out, whitening_dim=whitening or size)]
+        size = out
+    return nn.Sequential(*layers)
+
+
+def _forward(stack: nn.Sequential, x: Tensor, is_init: Tensor) -> Tensor:
+    for module in stack:  # nn.Sequential has no is_init: the temporal layers get it
+        x = module(x, is_init=is_init) if hasattr(module, "reset_stream") else module(x)
+    return x
+
+
+@torch.no_grad()
+def online_features(world: EgoWorld, states: Tensor, is_init: Tensor, arch: Architecture,
+                    chunk: int = 500) -> tuple[Tensor, float]:  # fmt: skip
+    """One pass of the walk through the online stack; the eval-mode features of every
+    state ``(n_states, out)`` float64 and the seconds the pass took."""
+    stack = build_stack(world, arch)
+    views = world.views.reshape(world.n_states, -1)
+    start = time.perf_counter()
+    for begin in range(0, len(states), chunk):
+        part = slice(begin, begin + chunk)
+        _forward(stack, views[states[part]], is_init[part])
+    seconds = time.perf_counter() - start
+    stack.eval()
+    return stack(views).double(), seconds
+
+
+def online_against_batch(layout: str, seed: int, arch: Architecture, n_steps: int, *,
+                         k: int = 7, tile_px: int = 4, texture_seed: int = 0) -> dict:  # fmt: skip
+    """Online against batch on one walk, as a JSON-able row."""
+    world = EgoWorld(layout, k=k, tile_px=tile_px, texture_seed=texture_seed)
+    states, is_init = ego_random_walk(world, n_steps, generator=torch.Generator().manual_seed(seed))
+    pvfs = position_pvfs(world, N_TARGETS + 1)[:, 1:]
+    online, seconds = online_features(world, states, is_init, arch)
+    start = time.perf_counter()
+    batch, _ = hierarchy_features(world, states, is_init, arch)
+    batch_seconds = time.perf_counter() - start
+
+    def similarity(y: Tensor) -> list[float]:
+        return [round(float(v), 3) for v in subspace_similarity(y[:, :N_TARGETS], pvfs)]
+
+    return {"layout": layout, "seed": seed, "steps": n_steps, "architecture": arch.name,
+            "online": similarity(online), "batch": similarity(batch),
+            "online_seconds": round(seconds, 1), "batch_seconds": round(batch_seconds, 1),
+            "us_per_step": round(1e6 * seconds / n_steps, 1)}  # fmt: skip
+
+
 def markdown(rows: list[dict]) -> str:
     """The references table: one line per (layout, method), the per-seed canonical
     correlations, their mean, and the mean seconds to train."""
@@ -249,6 +321,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--whitening-ceilings", type=lambda t: [int(v) for v in t.split(",")],
                         help="instead of the references: whitening_ceiling of each "
                         "architecture's first quadratic stage at these K")  # fmt: skip
+    parser.add_argument("--online", action="store_true",
+                        help="instead of the references: each architecture as an online "
+                        "stack of the library's layers against its batch hierarchy")  # fmt: skip
     args, names = parse_view_args(parser, argv)
     known = ARCHITECTURES | SWEEP
     if any(a not in known for a in args.archs.split(",")):
@@ -256,6 +331,15 @@ def main(argv: list[str] | None = None) -> int:
     archs = [known[a] for a in args.archs.split(",")]
     if args.whitening_ceilings:
         return _ceilings(names, args, archs)
+    if args.online:
+        found = [online_against_batch(name, seed, arch, args.steps, k=args.k,
+                                      tile_px=args.tile_px, texture_seed=args.texture_seed)
+                 for name in names for arch in archs for seed in args.seeds]  # fmt: skip
+        for r in found:
+            print(json.dumps(r), flush=True)
+        if args.out is not None:
+            args.out.write_text(json.dumps(found, indent=1) + "\n")
+        return 0
     rows: list[dict] = []
     for name in names:
         for seed in args.seeds:

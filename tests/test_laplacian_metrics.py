@@ -224,5 +224,5 @@ def test_the_registry_names_its_methods_and_their_limits() -> None:
     assert "at most 200 cells" in allo.skip_reason(load_layout("GridRoom-32"), "pixels")
     with pytest.raises(ValueError, match="unknown method"):
         method("lem")
-    reason = method("incsfa").skip_reason(load_layout("GridMaze-7"), "xy")
-    assert reason is not None and "cannot represent" in reason
+    # Coordinates go through an expansion (laplacian_methods.xy_expansion): IncSFA learns them.
+    assert method("incsfa").skip_reason(load_layout("GridMaze-7"), "xy") is None
