@@ -59,11 +59,13 @@ class StatefulLayer(nn.Module):
 
     def _guarded(self, magnitude: float, steps: int, learn_call: Any) -> Any:
         def learn() -> Any:  # a restart for a moved input is part of the call, and undone with it
-            versions = {key: self.__dict__.get(key) for key in _VERSION_KEYS}
+            versions = {key: self.__dict__[key] for key in _VERSION_KEYS if key in self.__dict__}
             try:
                 self._follow_input()
                 return learn_call()
             except BaseException:
+                for key in _VERSION_KEYS:
+                    self.__dict__.pop(key, None)
                 self.__dict__.update(versions)
                 raise
 
