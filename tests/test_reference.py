@@ -225,3 +225,21 @@ def test_batch_sfa_on_full_rank_data_is_unchanged_by_the_rank_rule(sinusoid_mixt
     slow = torch.linalg.eigh(dz.T @ dz / len(dz))[1][:, :3].T @ whitening
     signs = torch.sign((weight * slow).sum(1, keepdim=True))
     torch.testing.assert_close(weight * signs, slow, rtol=1e-8, atol=1e-10)
+
+
+def test_subspace_similarity_counts_no_direction_for_constant_features() -> None:
+    # A QR of columns without variance invents unit directions and scores them as shared
+    # (random 5 columns: 0.55 / 0.22 / 0.14; with 30 zero columns added: 0.997 / 0.95 /
+    # 0.52). Such columns add nothing and their correlations are 0.
+    g = torch.Generator().manual_seed(0)
+    a = torch.randn(60, 5, generator=g, dtype=torch.float64)
+    b = torch.randn(60, 3, generator=g, dtype=torch.float64)
+    plain = reference.subspace_similarity(a, b)
+    padded = reference.subspace_similarity(torch.cat([a, torch.zeros(60, 30, dtype=a.dtype)], 1), b)
+    torch.testing.assert_close(padded, plain, rtol=0, atol=1e-12)
+    constant = torch.cat([b[:, :2], torch.full((60, 1), 3.0, dtype=b.dtype)], 1)
+    cc = reference.subspace_similarity(a, constant)
+    assert cc.shape == (3,) and float(cc[2]) == 0.0
+    torch.testing.assert_close(
+        cc[:2], reference.subspace_similarity(a, b[:, :2]), rtol=0, atol=1e-12
+    )

@@ -302,7 +302,20 @@ def subspace_similarity(a: Tensor, b: Tensor) -> Tensor:
             "subspace_similarity: expected (n, p) and (n, q), got "
             f"{tuple(a.shape)} and {tuple(b.shape)}"
         )
-    dtype = torch.float64
-    qa = torch.linalg.qr(a.to(dtype) - a.to(dtype).mean(0))[0]  # (n, p) orthonormal span
-    qb = torch.linalg.qr(b.to(dtype) - b.to(dtype).mean(0))[0]
-    return torch.linalg.svdvals(qa.T @ qb).clamp(0, 1).to(a.dtype)
+    # The spans from the SVD, directions of no variance left out: a QR would give a
+    # constant (or all-zero) feature an arbitrary unit direction and count it as shared.
+    found = torch.linalg.svdvals(_span(a).T @ _span(b)).clamp(0, 1)
+    out = found.new_zeros(min(a.shape[1], b.shape[1]))
+    out[: len(found)] = found
+    return out.to(a.dtype)
+
+
+def _span(x: Tensor) -> Tensor:
+    """``(n, r)`` orthonormal basis of the span of ``x``'s centred columns, ``r`` its
+    numerical rank."""
+    centred = x.to(torch.float64) - x.to(torch.float64).mean(0)
+    u, s, _ = torch.linalg.svd(centred, full_matrices=False)
+    if not len(s) or float(s[0]) == 0.0:
+        return u[:, :0]
+    keep = s > s[0] * max(centred.shape) * torch.finfo(torch.float64).eps
+    return u[:, keep]
