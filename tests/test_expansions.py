@@ -72,9 +72,10 @@ def test_any_leading_dims_gradients_and_modes(expansion) -> None:
     x = torch.rand(3, 4, 2, dtype=torch.float64)
     y = layer(x)
     assert y.shape == (3, 4, layer.out_features)
-    assert torch.equal(layer(x[1, 2]), y[1, 2]) and torch.equal(
-        layer(x.reshape(12, 2)), y.reshape(12, -1)
-    )
+    # One row or many go through different BLAS kernels (gemv, gemm), which may round
+    # differently on another CPU: equal to rounding, not bit for bit.
+    torch.testing.assert_close(layer(x[1, 2]), y[1, 2], rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(layer(x.reshape(12, 2)), y.reshape(12, -1), rtol=1e-12, atol=1e-12)
     leaf = x[0].clone().requires_grad_(True)
     assert torch.autograd.gradcheck(layer, (leaf,))
     layer.eval()

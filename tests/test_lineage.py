@@ -41,7 +41,7 @@ def test_drift_is_zero_for_any_invertible_change_inside_the_span():
     covariance = factor @ factor.T + 0.1 * torch.eye(5, dtype=torch.float64)
     weight = mixing @ reference
     for changed in (weight, -weight):
-        drift = lineage.subspace_drift(changed, reference, basis, covariance)
+        drift = float(lineage.subspace_drift(changed, reference, basis, covariance))
         assert drift == pytest.approx(0, abs=1e-10)
 
 
@@ -52,14 +52,28 @@ def test_drift_of_one_output_turned_out_of_the_span(angle):
     eye = torch.eye(4, dtype=torch.float64)
     reference = eye[:2]
     weight = torch.stack([eye[0], math.cos(angle) * eye[1] + math.sin(angle) * eye[2]])
-    drift = lineage.subspace_drift(weight, reference, eye, eye)
+    drift = float(lineage.subspace_drift(weight, reference, eye, eye))
     assert drift == pytest.approx(math.sin(angle) ** 2 / 2, abs=1e-12)
 
 
 def test_a_map_that_has_learned_nothing_is_as_far_as_can_be():
     eye = torch.eye(4, dtype=torch.float64)
-    assert lineage.subspace_drift(torch.zeros(2, 4), eye[:2], eye, eye) == pytest.approx(1.0)
-    assert lineage.subspace_drift(eye[:2], torch.zeros(2, 4), eye, eye) == pytest.approx(1.0)
+    assert float(lineage.subspace_drift(torch.zeros(2, 4), eye[:2], eye, eye)) == pytest.approx(1.0)
+    assert float(lineage.subspace_drift(eye[:2], torch.zeros(2, 4), eye, eye)) == pytest.approx(1.0)
+
+
+def test_drift_of_a_batch_is_the_drift_of_each():
+    g = torch.Generator().manual_seed(1)
+    weight, reference = (torch.randn(5, 3, 8, generator=g, dtype=torch.float64) for _ in "ab")
+    basis = torch.linalg.qr(torch.randn(5, 8, 6, generator=g, dtype=torch.float64))[0]
+    basis = basis.transpose(-1, -2)  # (5, 6, 8) orthonormal rows
+    factor = torch.randn(5, 6, 6, generator=g, dtype=torch.float64)
+    covariance = factor @ factor.transpose(-1, -2)
+    batched = lineage.subspace_drift(weight, reference, basis, covariance)
+    one_by_one = torch.stack([lineage.subspace_drift(*parts) for parts in
+                              zip(weight, reference, basis, covariance, strict=True)])  # fmt: skip
+    torch.testing.assert_close(batched, one_by_one, rtol=0, atol=1e-12)
+    assert bool((batched > 0).all() and (batched < 1).all())
 
 
 # --- publishing -----------------------------------------------------------------------

@@ -68,10 +68,10 @@ def tag(y: Tensor, version: Any) -> Tensor:
     return y
 
 
-def subspace_drift(weight: Tensor, reference: Tensor, basis: Tensor, covariance: Tensor) -> float:
+def subspace_drift(weight: Tensor, reference: Tensor, basis: Tensor, covariance: Tensor) -> Tensor:
     """How far the outputs of ``y = weight x`` have left the span of ``reference x``.
 
-    ``1 - (1/J) sum_i rho_i^2``, where :math:`\\rho_i` are the canonical correlations
+    ``1 - (1/J) sum_i rho_i^2``, where :math:`\rho_i` are the canonical correlations
     between the ``J`` outputs of the two maps when ``x`` has the covariance
     ``basis.T @ covariance @ basis`` (a ``(K, I)`` orthonormal basis and the ``(K, K)``
     covariance of the input in it): 0 when ``weight = A reference`` for an invertible
@@ -79,20 +79,28 @@ def subspace_drift(weight: Tensor, reference: Tensor, basis: Tensor, covariance:
     outputs (all zero before a layer has learned) is 1 away from everything.
 
     Args:
-        weight: ``(J, I)`` the map now.
-        reference: ``(J, I)`` the map it is compared with.
-        basis: ``(K, I)`` rows spanning the input's principal subspace.
-        covariance: ``(K, K)`` the input's covariance in ``basis`` coordinates.
+        weight: ``(*, J, I)`` the map now.
+        reference: ``(*, J, I)`` the map it is compared with.
+        basis: ``(*, K, I)`` rows spanning the input's principal subspace.
+        covariance: ``(*, K, K)`` the input's covariance in ``basis`` coordinates.
+
+    Returns:
+        ``(*)`` the drift, in the covariance's dtype (one batched computation for the
+        fields of a :class:`~torch_incsfa.ReceptiveFields`).
     """
     precise = covariance.dtype
-    now = weight.to(precise) @ basis.to(precise).T  # (J, K)
-    then = reference.to(precise) @ basis.to(precise).T
-    gram_now = now @ covariance @ now.T
-    gram_then = then @ covariance @ then.T
-    cross = now @ covariance @ then.T
+    frame = basis.to(precise).transpose(-1, -2)
+    now = weight.to(precise) @ frame  # (*, J, K)
+    then = reference.to(precise) @ frame
+    spread = now @ covariance
+    gram_now = spread @ now.transpose(-1, -2)
+    gram_then = then @ covariance @ then.transpose(-1, -2)
+    cross = spread @ then.transpose(-1, -2)
     # Canonical correlations through pseudo-inverses: a zero or rank-deficient map has
     # fewer than J non-zero ones, and counts as moved by what it lacks.
     inverse_now = torch.linalg.pinv(gram_now, hermitian=True, rtol=1e-10)
     inverse_then = torch.linalg.pinv(gram_then, hermitian=True, rtol=1e-10)
-    shared = torch.trace(inverse_now @ cross @ inverse_then @ cross.T)
-    return float(1.0 - shared.clamp(0.0, weight.shape[0]) / weight.shape[0])
+    product = inverse_now @ cross @ inverse_then @ cross.transpose(-1, -2)
+    shared = product.diagonal(dim1=-2, dim2=-1).sum(-1)
+    j = weight.shape[-2]
+    return 1.0 - shared.clamp(0.0, j) / j

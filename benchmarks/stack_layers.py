@@ -1,0 +1,101 @@
+"""The cost of a stack, layer by layer, and of its versions (torch_incsfa.lineage).
+
+The room's hierarchy (``experiments.hierarchical_room``: 25 fields of 40 x 40 pixels of a
+120 x 120 image, IncSFA with 4 features and whitening 6 each, the quadratic expansion
+to 5,150 values, a top IncSFA with 12 features and whitening 40) on a synthetic image
+stream, trained online in chunks of 100 images after a warm-up of 2,000 (past the early
+re-orthonormalisations). Each layer's call is timed apart, in microseconds per image,
+and the whole stack is timed with the versions on (the default) and off
+(``map_tolerance = None`` on every layer), interleaved, best of 3. Run ``python -m
+benchmarks.stack_layers``; timings are never asserted in the tests.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import sys
+import time
+
+import torch
+from torch import nn
+
+from torch_incsfa import IncSFA, QuadraticExpansion, ReceptiveFields
+from torch_incsfa._layer import StatefulLayer
+
+from .common import machine, time_alternately
+from .streams import SyntheticStream
+
+CHUNK = 100
+
+
+def room_stack() -> nn.Sequential:
+    fields = ReceptiveFields(IncSFA, image_size=120, field_size=40, stride=20, out_features=4,
+                             whitening_dim=6)  # fmt: skip
+    n = fields.out_features
+    top = IncSFA(QuadraticExpansion.out_features_for(n), 12, whitening_dim=40)
+    return nn.Sequential(fields, QuadraticExpansion(n), top)
+
+
+def per_layer(stack: nn.Sequential, stream: SyntheticStream, start: int, images: int) -> dict:
+    """Microseconds per image spent in each layer's call over ``images`` images."""
+    spent = [0.0] * len(stack)
+    for t in range(start, start + images, CHUNK):
+        x = stream.chunk(t, CHUNK)
+        for i, module in enumerate(stack):
+            began = time.perf_counter()
+            x = module(x)
+            spent[i] += time.perf_counter() - began
+    names = [type(m).__name__ for m in stack]
+    return {f"{i} {name}": round(1e6 * s / images, 1) for i, (name, s) in
+            enumerate(zip(names, spent, strict=True))}  # fmt: skip
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m benchmarks.stack_layers",
+                                     description=__doc__.split("\n\n")[0])  # fmt: skip
+    parser.add_argument("--images", type=int, default=2_000, help="images timed")
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--json", help="also write the results here")
+    args = parser.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    stream = SyntheticStream(120 * 120, seed=0)
+    torch.manual_seed(0)
+    warm = room_stack()
+    for t in range(0, 2_000, CHUNK):
+        warm(stream.chunk(t, CHUNK))
+    layers = per_layer(copy.deepcopy(warm), stream, 2_000, args.images)
+    versions_off = copy.deepcopy(warm)
+    for module in versions_off.modules():
+        if isinstance(module, StatefulLayer):
+            module.map_tolerance = None
+    stacks = {"versions on": copy.deepcopy(warm), "versions off": versions_off}
+
+    def run(stack: nn.Sequential) -> None:
+        for t in range(2_000, 2_000 + args.images, CHUNK):
+            stack(stream.chunk(t, CHUNK))
+
+    # Every round learns the same images from the warm state (each case its own copy).
+    snapshots = {name: copy.deepcopy(s) for name, s in stacks.items()}
+
+    def setup() -> None:
+        for name in stacks:
+            stacks[name] = copy.deepcopy(snapshots[name])
+
+    timings = time_alternately({name: (lambda n=name: run(stacks[n])) for name in stacks},
+                               setup=setup)  # fmt: skip
+    whole = {name: round(1e6 * t.wall / args.images, 1) for name, t in timings.items()}
+    ratio = round(whole["versions on"] / whole["versions off"], 3)
+    result = {"machine": machine(), "images": args.images, "chunk": CHUNK,
+              "us_per_image_per_layer": layers, "us_per_image_stack": whole,
+              "versions_on_over_off": ratio}  # fmt: skip
+    print(json.dumps(result, indent=1))
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(result, f, indent=1)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
