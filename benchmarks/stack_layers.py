@@ -5,8 +5,10 @@ The room's hierarchy (``experiments.hierarchical_room``: 25 fields of 40 x 40 pi
 to 5,150 values, a top IncSFA with 12 features and whitening 40) on a synthetic image
 stream, trained online in chunks of 100 images after a warm-up of 2,000 (past the early
 re-orthonormalisations). Each layer's call is timed apart, in microseconds per image,
-and the whole stack is timed with the versions on (the default) and off
-(``map_tolerance = None`` on every layer), interleaved, best of 3. Run ``python -m
+and the whole stack is timed with the versions on (the default), with the drift
+measured but never restarting a layer (``map_tolerance = inf``: the cost of the
+measure alone) and off (``map_tolerance = None`` on every layer), interleaved, best of
+3. Run ``python -m
 benchmarks.stack_layers``; timings are never asserted in the tests.
 """
 
@@ -15,6 +17,7 @@ from __future__ import annotations
 import argparse
 import copy
 import json
+import math
 import sys
 import time
 
@@ -66,11 +69,19 @@ def main(argv: list[str] | None = None) -> int:
     for t in range(0, 2_000, CHUNK):
         warm(stream.chunk(t, CHUNK))
     layers = per_layer(copy.deepcopy(warm), stream, 2_000, args.images)
-    versions_off = copy.deepcopy(warm)
-    for module in versions_off.modules():
-        if isinstance(module, StatefulLayer):
-            module.map_tolerance = None
-    stacks = {"versions on": copy.deepcopy(warm), "versions off": versions_off}
+
+    def with_tolerance(tolerance: float | None) -> nn.Sequential:
+        stack = copy.deepcopy(warm)
+        for module in stack.modules():
+            if isinstance(module, StatefulLayer):
+                module.map_tolerance = tolerance
+        return stack
+
+    # "measured only": the drift measured as always, never large enough to restart a
+    # layer: the cost of the versions themselves (with restarts, a layer also does the
+    # work of starting again).
+    stacks = {"versions on": copy.deepcopy(warm), "measured only": with_tolerance(math.inf),
+              "versions off": with_tolerance(None)}  # fmt: skip
 
     def run(stack: nn.Sequential) -> None:
         for t in range(2_000, 2_000 + args.images, CHUNK):
@@ -86,10 +97,10 @@ def main(argv: list[str] | None = None) -> int:
     timings = time_alternately({name: (lambda n=name: run(stacks[n])) for name in stacks},
                                setup=setup)  # fmt: skip
     whole = {name: round(1e6 * t.wall / args.images, 1) for name, t in timings.items()}
-    ratio = round(whole["versions on"] / whole["versions off"], 3)
+    ratios = {name: round(whole[name] / whole["versions off"], 3) for name in whole}
     result = {"machine": machine(), "images": args.images, "chunk": CHUNK,
               "us_per_image_per_layer": layers, "us_per_image_stack": whole,
-              "versions_on_over_off": ratio}  # fmt: skip
+              "over_versions_off": ratios}  # fmt: skip
     print(json.dumps(result, indent=1))
     if args.json:
         with open(args.json, "w") as f:
