@@ -71,7 +71,7 @@ def tag(y: Tensor, version: Any) -> Tensor:
 def subspace_drift(weight: Tensor, reference: Tensor, basis: Tensor, covariance: Tensor) -> Tensor:
     """How far the outputs of ``y = weight x`` have left the span of ``reference x``.
 
-    ``1 - (1/J) sum_i rho_i^2``, where :math:`\rho_i` are the canonical correlations
+    ``1 - (1/J) sum_i rho_i^2``, where :math:`\\rho_i` are the canonical correlations
     between the ``J`` outputs of the two maps when ``x`` has the covariance
     ``basis.T @ covariance @ basis`` (a ``(K, I)`` orthonormal basis and the ``(K, K)``
     covariance of the input in it): 0 when ``weight = A reference`` for an invertible
