@@ -172,16 +172,11 @@ class StatefulLayer(nn.Module):
         if reference is None or [r.shape for r in reference] != [w.shape for w in weights]:
             self.__dict__["_map_reference"] = weights
             return
-        # One batched computation for all the maps (the fields of a ReceptiveFields).
-        parts = list(zip(*maps, strict=True))  # weights, bases, covariances
-        if any(len({t.shape for t in part}) > 1 for part in parts):  # unequal: one by one
-            drifts = [lineage.subspace_drift(w, r.to(w.device), b, c)
-                      for (w, b, c), r in zip(maps, reference, strict=True)]  # fmt: skip
-            drift = float(torch.stack(drifts).mean())
-        else:
-            stacked = [torch.stack(part) for part in parts]
-            old = torch.stack(reference).to(stacked[0].device)
-            drift = float(lineage.subspace_drift(stacked[0], old, *stacked[1:]).mean())
+        # One batched computation for all the maps: one layer, or the fields of a
+        # ReceptiveFields, all built alike (the same shapes).
+        weight, basis, covariance = (torch.stack(part) for part in zip(*maps, strict=True))
+        old = torch.stack(reference).to(weight.device)
+        drift = float(lineage.subspace_drift(weight, old, basis, covariance).mean())
         if drift > tolerance:
             self.__dict__["_map_version"] = self.__dict__.get("_map_version", 0) + 1
             self.__dict__["_map_reference"] = weights
