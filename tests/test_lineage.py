@@ -15,7 +15,7 @@ import pytest
 import torch
 from torch import nn
 
-from torch_incsfa import CCIPCA, IncSFA, QuadraticExpansion, ReceptiveFields, lineage
+from torch_incsfa import CCIPCA, NO_AMNESIA, IncSFA, QuadraticExpansion, ReceptiveFields, lineage
 
 
 def _mixed_stream(steps: int, seed: int, dim: int = 6, mixing: torch.Tensor | None = None):
@@ -120,7 +120,7 @@ def test_a_new_input_version_restarts_the_layer(make):
     layer(_tagged(second, 1))
     torch.manual_seed(7)  # the restart draws what a new layer draws
     fresh = make()
-    fresh(second)
+    fresh(_tagged(second, 0))  # learning from a layer too (IncSFA's amnesia follows that)
     for key, value in fresh.state_dict().items():
         torch.testing.assert_close(layer.state_dict()[key], value, rtol=0, atol=0, msg=key)
 
@@ -147,6 +147,54 @@ def test_a_rejected_call_restarts_nothing():
         assert torch.equal(value, before[key]), key  # nothing was computed: bit-identical
     layer(_tagged(x[1_000:1_100], 1))  # the version it refused is still new
     assert int(layer.whitening.n_samples) == 100
+
+
+# --- forgetting -------------------------------------------------------------------------
+def test_amnesia_none_forgets_only_a_learning_layers_outputs():
+    x = _mixed_stream(2_000, seed=6)
+    torch.manual_seed(0)
+    stacked = IncSFA(6, 3, whitening_dim=5)
+    raw = IncSFA(6, 3, whitening_dim=5)
+    assert stacked.amnesia == raw.amnesia == NO_AMNESIA
+    raw(x)
+    assert raw.amnesia == NO_AMNESIA
+    stacked(_tagged(x, 0))
+    assert stacked.amnesia == lineage.STACKED_AMNESIA
+    # It learned exactly as a layer told to forget so.
+    torch.manual_seed(0)  # the draws the stacked layer was built with
+    chosen = IncSFA(6, 3, whitening_dim=5, amnesia=lineage.STACKED_AMNESIA)
+    chosen(x)
+    for key, value in chosen.state_dict().items():
+        torch.testing.assert_close(stacked.state_dict()[key], value, rtol=0, atol=0, msg=key)
+    assert not torch.equal(raw.weight, stacked.weight)
+    # An explicit choice holds in a stack; None gives the choice back.
+    plain = IncSFA(6, 3, whitening_dim=5, amnesia=NO_AMNESIA)
+    plain(_tagged(x, 0))
+    assert plain.amnesia == NO_AMNESIA
+    plain.amnesia = None
+    assert plain.amnesia == lineage.STACKED_AMNESIA  # its last input came from a layer
+
+
+def test_fields_in_a_stack_forget_too():
+    fields = ReceptiveFields(IncSFA, image_size=8, field_size=4, stride=4, out_features=2,
+                             whitening_dim=4)  # fmt: skip
+    fields(_tagged(_images(300, seed=1), 0))
+    assert {layer.amnesia for layer in fields.layers} == {lineage.STACKED_AMNESIA}
+    fields(_images(300, seed=2))
+    assert {layer.amnesia for layer in fields.layers} == {NO_AMNESIA}
+
+
+def test_a_call_refused_inside_the_guard_keeps_the_amnesia(monkeypatch):
+    layer = IncSFA(6, 3, whitening_dim=5)
+    layer(_mixed_stream(500, seed=7))
+
+    def refuse(*args, **kwargs):
+        raise RuntimeError("refused")
+
+    monkeypatch.setattr(layer, "_learn_checked", refuse)
+    with pytest.raises(RuntimeError, match="refused"):
+        layer(_tagged(_mixed_stream(100, seed=8), 0))
+    assert layer.amnesia == NO_AMNESIA
 
 
 # --- stacks -----------------------------------------------------------------------------

@@ -27,7 +27,7 @@ def _all_finite(tensors: list[Tensor]) -> bool:
     return bool(torch.stack(torch._foreach_norm(zeros)).eq(0).all())
 
 
-_VERSION_KEYS = ("_input_version", "_map_version", "_map_reference")
+_VERSION_KEYS = ("_input_version", "_map_version", "_map_reference", "_stacked")
 """A layer's lineage (:mod:`torch_incsfa.lineage`): process state, outside the buffers."""
 
 
@@ -67,6 +67,7 @@ class StatefulLayer(nn.Module):
                 for key in _VERSION_KEYS:
                     self.__dict__.pop(key, None)
                 self.__dict__.update(versions)
+                self._learn_as_stacked(self.__dict__.get("_stacked", False))
                 raise
 
         # Against the least any nested layer has seen: a container (ReceptiveFields)
@@ -142,8 +143,14 @@ class StatefulLayer(nn.Module):
         """Remember the version ``x`` carries until the learning call follows it."""
         self.__dict__["_pending_input"] = lineage.version_of(x)
 
+    def _learn_as_stacked(self, stacked: bool) -> None:
+        """Hook: the coming learning call's input is a learning layer's output
+        (``stacked``: it carries a version) or raw data (IncSFA's automatic amnesia)."""
+
     def _follow_input(self) -> None:
         version = self.__dict__.pop("_pending_input", None)
+        self.__dict__["_stacked"] = version is not None
+        self._learn_as_stacked(version is not None)
         if version is None:
             return
         seen = self.__dict__.get("_input_version")

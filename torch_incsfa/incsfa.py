@@ -8,7 +8,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from . import _native, distributed, functional, ops
+from . import _native, distributed, functional, lineage, ops
 from ._deprecation import EXECUTION_POLICY, deprecated_arguments
 from ._layer import StatefulLayer
 from ._validation import (
@@ -20,7 +20,7 @@ from ._validation import (
     check_streams,
     checked_samples,
 )
-from .amnesic import Amnesia, as_amnesia
+from .amnesic import NO_AMNESIA, Amnesia, as_amnesia
 from .ccipca import CCIPCA
 from .hyper import CIMCA, CIMCA_KNOBS, RULES, IncSFAHyper, rule_record
 from .state import IncSFAState
@@ -117,10 +117,14 @@ class IncSFA(StatefulLayer):
             features start learning (a warm-up: no CIMCA step, or no solve, before).
         amnesia: amnesic averaging parameters of every running statistic (the mean,
             the whitening, the subspace statistics, the :math:`\\gamma` estimator and
-            the slowness estimate); ``None`` (default) for plain running averages: the
-            features are then those of everything seen, and a change of the input's
-            statistics late in a stream (an agent exploiting instead of exploring)
-            moves them only by its share of the data.
+            the slowness estimate); ``None`` (default) for plain running averages of
+            raw data: the features are then those of everything seen, and a change of
+            the input's statistics late in a stream (an agent exploiting instead of
+            exploring) moves them only by its share of the data. Learning from the
+            outputs of a layer that learns too (a stack trained all at once), ``None``
+            forgets as :data:`torch_incsfa.lineage.STACKED_AMNESIA` does: the young
+            layers' early outputs must not stay in the statistics for good.
+            :data:`~torch_incsfa.NO_AMNESIA` averages plainly in every case.
         orthonormalize_every: re-orthonormalise the whitening basis (and move the
             frame of the subspace statistics, and solve under ``eigen``) every this
             many samples; ``"auto"``: every ``16 whitening_dim`` samples under
@@ -270,6 +274,7 @@ class IncSFA(StatefulLayer):
             **factory_kwargs,
         )
         self.derivative_pca.backend = self.backend
+        self._automatic_amnesia = amnesia is None
         self.register_buffer(
             "mca_weights", torch.empty(out_features, whitening_dim, **factory_kwargs)
         )
@@ -398,7 +403,19 @@ class IncSFA(StatefulLayer):
 
     @amnesia.setter
     def amnesia(self, value: Amnesia | tuple[float, float, float, float] | None) -> None:
-        self.whitening.amnesia = self.derivative_pca.amnesia = as_amnesia(value)
+        self._automatic_amnesia = value is None
+        if value is None:
+            self._learn_as_stacked(self.__dict__.get("_stacked", False))
+        else:
+            self.whitening.amnesia = self.derivative_pca.amnesia = as_amnesia(value)
+
+    def _learn_as_stacked(self, stacked: bool) -> None:
+        # amnesia=None: plain averages of raw data, forgetting of a learning layer's
+        # outputs (torch_incsfa.lineage.STACKED_AMNESIA says why).
+        if self._automatic_amnesia:
+            wanted = lineage.STACKED_AMNESIA if stacked else NO_AMNESIA
+            if self.whitening.amnesia != wanted:
+                self.whitening.amnesia = self.derivative_pca.amnesia = wanted
 
     # --- the named state and hyperparameters -------------------------------------------
     @property

@@ -31,6 +31,19 @@ now is.
   finiteness guard (a rejected call restarts nothing). The first version seen, and
   inputs with none, restart nothing.
 
+* **Forgetting.** Restarts handle the large moves; the lower layers keep moving below the
+  tolerance, and while they are young they also send *transients*: a field that meets
+  an input it has not seen (the agent entering it for the first time) answers through
+  directions whose variance it has barely estimated, tens of times its usual output, for
+  a few hundred samples. A plain average keeps such samples for good (their weight falls
+  as ``1/n``): on the room, one such event at 2,000 samples still doubles the top
+  layer's largest eigenvalue at 8,000 and takes its third feature from 0.997 to 0.16.
+  So an :class:`~torch_incsfa.IncSFA` left at ``amnesia=None`` averages plainly only
+  raw data; learning from a learning layer's outputs (an input carrying a version) it
+  forgets as :data:`STACKED_AMNESIA` does, where a sample's weight falls as
+  :math:`(n_0/n)^3`. Pass an explicit ``amnesia`` (``NO_AMNESIA`` for plain averages)
+  to choose for yourself.
+
 Versions are process state, not checkpoint state (the ``state_dict`` is unchanged): a
 loaded layer takes its loaded map as the reference and its next input's version afresh,
 so loading never restarts a layer.
@@ -45,13 +58,22 @@ from typing import Any
 import torch
 from torch import Tensor
 
-__all__ = ["DEFAULT_TOLERANCE", "subspace_drift", "tag", "version_of"]
+from .amnesic import Amnesia
+
+__all__ = ["DEFAULT_TOLERANCE", "STACKED_AMNESIA", "subspace_drift", "tag", "version_of"]
 
 DEFAULT_TOLERANCE = 0.1
 """A layer's version moves once its outputs' span has drifted this far
 (:func:`subspace_drift`). On the room's stack (``docs/hierarchy.md``) the fields cross
 it a few times in their first few thousand samples and then not again; at 0.02 they
 still do late in the stream, and every late restart of the top costs it all it learned."""
+
+STACKED_AMNESIA = Amnesia()
+"""How an :class:`~torch_incsfa.IncSFA` with ``amnesia=None`` averages the outputs of a
+layer that learns too (CCIPCA's default, ``l(n) = 2`` and growing after 500 samples).
+Measured in ``docs/hierarchy.md``: on the room's online stack, 20 seeds, the smallest
+of the first three canonical correlations went from 0.21 at worst to 0.986 at worst
+when the top layer forgets."""
 
 _ATTRIBUTE = "_incsfa_version"
 

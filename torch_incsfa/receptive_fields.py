@@ -443,6 +443,10 @@ class ReceptiveFields(StatefulLayer):
         return self._publish(y.reshape(*lead, self.out_features).to(x.dtype), x)
 
     # --- versions of the output map (torch_incsfa.lineage) --------------------------
+    def _learn_as_stacked(self, stacked: bool) -> None:
+        for layer in self.layers:  # they learn through this container, never on their own
+            layer._learn_as_stacked(stacked)
+
     def _map_layers(self) -> list[StatefulLayer]:
         # One field of F turning moves 1/F of the input above: the drift is averaged.
         layers = list(self.layers)
