@@ -101,8 +101,9 @@ def test_no_tolerance_no_new_version():
 
 
 # --- following ------------------------------------------------------------------------
-def _tagged(x: torch.Tensor, version) -> torch.Tensor:
-    return lineage.tag(x.clone(), version)
+def _tagged(x: torch.Tensor, version, learning: bool = True) -> torch.Tensor:
+    """``x`` as a layer's output (one that learned while making it, by default)."""
+    return lineage.tag(x.clone(), version, learning)
 
 
 @pytest.mark.parametrize("make", [
@@ -173,6 +174,23 @@ def test_amnesia_none_forgets_only_a_learning_layers_outputs():
     assert plain.amnesia == NO_AMNESIA
     plain.amnesia = None
     assert plain.amnesia == lineage.STACKED_AMNESIA  # its last input came from a layer
+    # A frozen layer's outputs are averaged plainly: what was learned stays.
+    stacked(_tagged(x[:10], 0, learning=False))
+    assert stacked.amnesia == NO_AMNESIA
+
+
+def test_a_stack_tells_whether_its_layers_learned():
+    stack = _stack()
+    y = stack[1](stack[0](_images(200, seed=3)))
+    assert lineage.learning_of(y) and stack[2].amnesia == NO_AMNESIA
+    stack[2](y)
+    assert stack[2].amnesia == lineage.STACKED_AMNESIA
+    stack[0].eval()  # the fields frozen: the top goes back to plain averages
+    y = stack[1](stack[0](_images(200, seed=4)))
+    assert not lineage.learning_of(y)
+    stack[2](y)
+    assert stack[2].amnesia == NO_AMNESIA
+    assert not lineage.learning_of(_images(5, seed=5))
 
 
 def test_fields_in_a_stack_forget_too():

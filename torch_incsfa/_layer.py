@@ -142,15 +142,18 @@ class StatefulLayer(nn.Module):
     def _note_input(self, x: object) -> None:
         """Remember the version ``x`` carries until the learning call follows it."""
         self.__dict__["_pending_input"] = lineage.version_of(x)
+        self.__dict__["_pending_learning"] = lineage.learning_of(x)
 
     def _learn_as_stacked(self, stacked: bool) -> None:
-        """Hook: the coming learning call's input is a learning layer's output
-        (``stacked``: it carries a version) or raw data (IncSFA's automatic amnesia)."""
+        """Hook: the coming learning call's input was made by layers that learned while
+        making it (``stacked``), or is raw data or a frozen layer's output (IncSFA's
+        automatic amnesia)."""
 
     def _follow_input(self) -> None:
         version = self.__dict__.pop("_pending_input", None)
-        self.__dict__["_stacked"] = version is not None
-        self._learn_as_stacked(version is not None)
+        stacked = bool(self.__dict__.pop("_pending_learning", False))
+        self.__dict__["_stacked"] = stacked
+        self._learn_as_stacked(stacked)
         if version is None:
             return
         seen = self.__dict__.get("_input_version")
@@ -190,7 +193,8 @@ class StatefulLayer(nn.Module):
 
     def _publish(self, y: Tensor, x: object) -> Tensor:
         """``y`` carrying the version of the map that made it from ``x``."""
-        return lineage.tag(y, (self.__dict__.get("_map_version", 0), lineage.version_of(x)))
+        version = (self.__dict__.get("_map_version", 0), lineage.version_of(x))
+        return lineage.tag(y, version, learning=self.training or lineage.learning_of(x))
 
     def __prepare_scriptable__(self) -> StatefulLayer:
         # torch.jit.script calls this first: say so plainly instead of a TorchScript

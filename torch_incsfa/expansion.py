@@ -119,7 +119,7 @@ class QuadraticExpansion(nn.Module):
         expanded = torch.cat([grouped, products], dim=-1).reshape(*x.shape[:-1], -1)
         # The expansion is fixed: its output stands for the same version of the layers
         # below as its input (torch_incsfa.lineage).
-        return lineage.tag(expanded, lineage.version_of(x))
+        return lineage.carry(expanded, x)
 
     def extra_repr(self) -> str:
         return f"in_features={self.in_features}" + (

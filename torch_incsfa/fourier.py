@@ -105,7 +105,7 @@ class RandomFourierFeatures(nn.Module):
         w, b = self.frequencies.to(x.dtype), self.phases.to(x.dtype)
         projected = x @ w.T + b  # (*, I) @ (I, D) -> (*, D)
         features = math.sqrt(2 / self.out_features) * torch.cos(projected)
-        return lineage.tag(features, lineage.version_of(x))  # fixed: its input's version
+        return lineage.carry(features, x)  # fixed: its input's version
 
     def extra_repr(self) -> str:
         return (

@@ -38,11 +38,13 @@ now is.
   a few hundred samples. A plain average keeps such samples for good (their weight falls
   as ``1/n``): on the room, one such event at 2,000 samples still doubles the top
   layer's largest eigenvalue at 8,000 and takes its third feature from 0.997 to 0.16.
-  So an :class:`~torch_incsfa.IncSFA` left at ``amnesia=None`` averages plainly only
-  raw data; learning from a learning layer's outputs (an input carrying a version) it
-  forgets as :data:`STACKED_AMNESIA` does, where a sample's weight falls as
-  :math:`(n_0/n)^3`. Pass an explicit ``amnesia`` (``NO_AMNESIA`` for plain averages)
-  to choose for yourself.
+  So an :class:`~torch_incsfa.IncSFA` left at ``amnesia=None`` averages plainly raw
+  data and the outputs of frozen layers; learning from the outputs of layers that learn
+  while making them (:func:`learning_of`) it forgets as :data:`STACKED_AMNESIA` does,
+  where a sample's weight falls as :math:`(n_0/n)^3`. Once the layers below are frozen
+  (``.eval()``), it is back to plain averages and keeps what it learned: an agent's own
+  visits later in a stream move it only by their share. Pass an explicit ``amnesia``
+  (``NO_AMNESIA`` for plain averages) to choose for yourself.
 
 Versions are process state, not checkpoint state (the ``state_dict`` is unchanged): a
 loaded layer takes its loaded map as the reference and its next input's version afresh,
@@ -60,7 +62,15 @@ from torch import Tensor
 
 from .amnesic import Amnesia
 
-__all__ = ["DEFAULT_TOLERANCE", "STACKED_AMNESIA", "subspace_drift", "tag", "version_of"]
+__all__ = [
+    "DEFAULT_TOLERANCE",
+    "STACKED_AMNESIA",
+    "carry",
+    "learning_of",
+    "subspace_drift",
+    "tag",
+    "version_of",
+]
 
 DEFAULT_TOLERANCE = 0.1
 """A layer's version moves once its outputs' span has drifted this far
@@ -76,6 +86,7 @@ of the first three canonical correlations went from 0.21 at worst to 0.986 at wo
 when the top layer forgets."""
 
 _ATTRIBUTE = "_incsfa_version"
+_LEARNING = "_incsfa_learning"
 
 
 def version_of(x: object) -> Any:
@@ -83,11 +94,23 @@ def version_of(x: object) -> Any:
     return getattr(x, _ATTRIBUTE, None)
 
 
-def tag(y: Tensor, version: Any) -> Tensor:
-    """``y`` carrying ``version`` (``None``: nothing to carry); returns ``y`` itself."""
+def learning_of(x: object) -> bool:
+    """Whether a layer that made ``x`` learned while making it (``False`` for raw data)."""
+    return getattr(x, _LEARNING, False)
+
+
+def tag(y: Tensor, version: Any, learning: bool = False) -> Tensor:
+    """``y`` carrying ``version`` (``None``: nothing to carry) and whether a layer learned
+    in making it; returns ``y`` itself."""
     if version is not None:
         setattr(y, _ATTRIBUTE, version)
+        setattr(y, _LEARNING, learning)
     return y
+
+
+def carry(y: Tensor, x: object) -> Tensor:
+    """``y`` carrying what ``x`` carries: a fixed map's output stands for its input."""
+    return tag(y, version_of(x), learning_of(x))
 
 
 def subspace_drift(weight: Tensor, reference: Tensor, basis: Tensor, covariance: Tensor) -> Tensor:

@@ -138,7 +138,7 @@ class RadialBasisGrid(nn.Module):
         # The differences, not |x|^2 - 2 x.c + |c|^2: no cancellation near a centre.
         z = (x.unsqueeze(-2) - self.centres.to(x.dtype)) / self.sigma.to(x.dtype)  # (*, M, d)
         # Fixed, like QuadraticExpansion: the output stands for its input's version.
-        return lineage.tag(torch.exp(-0.5 * z.square().sum(-1)), lineage.version_of(x))  # (*, M)
+        return lineage.carry(torch.exp(-0.5 * z.square().sum(-1)), x)  # (*, M)
 
     def extra_repr(self) -> str:
         return f"in_features={self.in_features}, counts={self.counts}, width={self.width}"
