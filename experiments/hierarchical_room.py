@@ -47,15 +47,18 @@ from pathlib import Path
 import torch
 from torch import Tensor, nn
 
-from torch_incsfa import IncSFA, QuadraticExpansion, ReceptiveFields
+from torch_incsfa import IncSFA, QuadraticExpansion, ReceptiveFields, lineage, reference
 
 from .agents.incsfa_td import Config, IncSFATD
+from .analysis import pvf_similarity
 from .cli import add_config_flags, build_config, checked, flag_type, given_values
 from .envs import VisualRoom
 from .envs.visual_room import IMAGE_SIZE
 from .feature_sources import CellTableFeatures, IncSFAFeatures
+from .hierarchy_figures import field_maps_image, plot_layer_curves, plot_layers
 from .protocol import LAYER_OVERRIDES, PLACES, incsfa_arguments
 from .run_folder import RunFiles, RunFolderError, add_out_flags, out_folder
+from .tensorboard_log import write_image
 
 MODELS = ("hierarchy", "flat")
 PROG = "python -m experiments.hierarchical_room"
@@ -136,6 +139,21 @@ def state_bytes(module: nn.Module) -> int:
     return sum(t.numel() * t.element_size() for t in module.state_dict().values())
 
 
+def _map_drift(now: Tensor, then: Tensor) -> float:
+    """One minus the mean squared canonical correlation of two ``(n_cells, J)`` sets of
+    a layer's features (:func:`torch_incsfa.reference.subspace_similarity`), over the
+    directions both have: a field sees few cells, and its features over the room's
+    cells span no more directions than it sees (0 if either has none)."""
+    rank = min(_rank(now), _rank(then))
+    if rank == 0:
+        return 0.0
+    return 1.0 - float(reference.subspace_similarity(now, then)[:rank].square().mean())
+
+
+def _rank(features: Tensor) -> int:
+    return int(torch.linalg.matrix_rank(features.double() - features.double().mean(0)))
+
+
 class HierarchyFeatures(CellTableFeatures):
     """An ``nn.Sequential`` stack behind :class:`experiments.feature_sources.FeatureSource`
     (one noisy image in, the top features out)."""
@@ -155,6 +173,8 @@ class HierarchyFeatures(CellTableFeatures):
             else config.explore_steps
         )
         self.steps = 0
+        self.fields_version = 0  # what the fields' outputs carry (torch_incsfa.lineage)
+        self.top_restarts = 0
         self._codes: Tensor | None = None  # frozen fields' outputs of the clean images
         self._apply_schedule()
 
@@ -170,11 +190,17 @@ class HierarchyFeatures(CellTableFeatures):
 
     def _forward(self, x: Tensor, is_init: Tensor) -> Tensor:
         # nn.Sequential has no is_init: hand it to the layers with a temporal state.
+        top = self.stack[-1]
+        seen = int(top.whitening.n_samples)
         for module in self.stack:
             if isinstance(module, IncSFA | ReceptiveFields):
                 x = module(x, is_init=is_init)
             else:
                 x = module(x)
+            if module is self.stack[0]:
+                self.fields_version = (lineage.version_of(x) or (0,))[0]
+        if top.training and int(top.whitening.n_samples) < seen + len(x):
+            self.top_restarts += 1  # it started again on a new version of the fields
         return x
 
     @torch.no_grad()
@@ -203,24 +229,64 @@ class HierarchyFeatures(CellTableFeatures):
         self._apply_schedule()
         return y[0]
 
+    @property
+    def slowness(self) -> Tensor:
+        """``(J,)`` the top layer's slowness estimates."""
+        return self.stack[-1].slowness
+
     @torch.no_grad()
     def cell_features(self, env: VisualRoom) -> Tensor:
         """``(n_cells, J)`` eval-mode features of the noise-free image of every cell."""
+        return self.layer_features(env)[1]
+
+    @torch.no_grad()
+    def layer_features(self, env: VisualRoom) -> tuple[Tensor, Tensor]:
+        """Eval-mode features of the noise-free image of every cell, per layer: the
+        fields' ``(n_cells, F, J_f)`` and the top's ``(n_cells, J)``."""
+        fields = self.stack[0]
         flags = [m.training for m in self.stack.modules()]
-        frozen = not self.stack[0].training
+        frozen = not fields.training
         self.stack.eval()
         try:
             images = env.clean_images.reshape(env.n_cells, -1)
-            if not frozen:
-                return self.stack(images).double()
             # Frozen fields map the (fixed) clean images to fixed codes: compute them
             # once, not at every look-ahead of the reward phases.
-            if self._codes is None:
-                self._codes = self.stack[0](images)
-            return self.stack[1:](self._codes).double()
+            codes = self._codes if frozen and self._codes is not None else fields(images)
+            if frozen:
+                self._codes = codes
+            top = self.stack[1:](codes).double()
+            return codes.reshape(env.n_cells, fields.n_fields, -1).double(), top
         finally:
             for module, flag in zip(self.stack.modules(), flags, strict=True):
                 module.training = flag
+
+    def layer_record(self, env: VisualRoom, previous: Tensor | None) -> tuple[dict, Tensor]:
+        """One row of the per-layer training curves (:mod:`experiments.hierarchy_figures`)
+        and the fields' features it was made from (the next call's ``previous``).
+
+        ``fields_drift``: one minus the mean squared canonical correlation of each
+        field's features over the cells with its features at the previous record (mean
+        and largest over the fields; ``None`` at the first); the versions of the fields'
+        map and how often the top restarted for it; the slowness of every layer (the
+        fields' averaged over the fields)."""
+        fields, top = self.layer_features(env)
+        drift = None
+        if previous is not None:
+            per_field = [_map_drift(fields[:, f], previous[:, f]) for f in range(fields.shape[1])]
+            drift = (sum(per_field) / len(per_field), max(per_field))
+        layers = self.stack[0].layers
+        slowness = torch.stack([layer.slowness for layer in layers]).double().mean(0)
+        row = {
+            "step": self.steps,
+            "top_pvf_first3": pvf_similarity(top, env)["first3"],
+            "fields_drift": None if drift is None else drift[0],
+            "fields_drift_max": None if drift is None else drift[1],
+            "fields_version": self.fields_version,
+            "top_restarts": self.top_restarts,
+            "fields_slowness": slowness.tolist(),
+            "top_slowness": self.stack[-1].slowness.double().tolist(),
+        }
+        return row, fields
 
     def reset_stream(self) -> None:
         for module in self.stack:
@@ -243,6 +309,8 @@ class HierarchicalRoomTD(IncSFATD):
 
     def __init__(self, config: HierConfig, out: Path, model: str) -> None:
         self.model = model
+        self.layer_curves: list[dict] = []  # one row per log of the stack's layers
+        self._last_fields: Tensor | None = None
         super().__init__(config, out)
 
     def _make_features(self) -> HierarchyFeatures | IncSFAFeatures:
@@ -267,22 +335,66 @@ class HierarchicalRoomTD(IncSFATD):
                 starts.append(teleported)
             x, is_init = torch.stack(frames), torch.tensor(starts)  # (n, I), (n,)
             self.sfa.learn(x, is_init)
+            logs = self.total_steps // cfg.log_every
             for _ in range(n):
                 self._tick()
+            if self.total_steps // cfg.log_every > logs:  # a log interval ended in the chunk
+                self._log_features("explore", self.total_steps)
         self.explore_seconds = time.perf_counter() - started
         self._finish_exploration()
+
+    def _log_features(self, tag: str, step: int) -> None:
+        super()._log_features(tag, step)  # the top's features (TensorBoard only)
+        if self.model != "hierarchy":
+            return
+        row, self._last_fields = self.sfa.layer_record(self.env, self._last_fields)
+        row["phase"] = tag
+        self.layer_curves.append(row)
+        if self.writer is None:
+            return
+        fields = self._last_fields
+        columns = self.sfa.stack[0].grid_shape[1]
+        for j in range(fields.shape[2]):
+            image = field_maps_image(fields, self.env, columns, j)
+            write_image(self.writer, f"{tag}/layers/fields_feature{j + 1}_maps", image, step)
+        scalars = {
+            "top_pvf_first3_min": min(row["top_pvf_first3"]),
+            "fields_version": row["fields_version"],
+            "top_restarts": row["top_restarts"],
+            "fields_drift_mean": row["fields_drift"],
+            "fields_drift_max": row["fields_drift_max"],
+        }
+        scalars |= {f"fields_slowness_{j + 1}": v for j, v in enumerate(row["fields_slowness"])}
+        for name, value in scalars.items():
+            if value is not None:
+                self.writer.add_scalar(f"{tag}/layers/{name}", value, step)
+
+    def _finish_exploration(self) -> None:
+        super()._finish_exploration()
+        if self.model != "hierarchy":
+            return
+        fields, top = self.sfa.layer_features(self.env)
+        columns = self.sfa.stack[0].grid_shape[1]
+        plot_layers(fields, top, self.env, columns, self.out / "layers.png")
+        explored = [r for r in self.layer_curves if r["phase"] == "explore"]
+        (self.out / "layer_curves.json").write_text(json.dumps(explored, indent=1))
+        if explored:
+            plot_layer_curves(explored, self.out / "layer_curves.png")
 
     def learner_state_bytes(self) -> int:
         module = self.sfa.stack if self.model == "hierarchy" else self.sfa.layer
         return state_bytes(module)
 
 
-def run_model(config: HierConfig, model: str, out: Path, progress: bool) -> dict:
-    """One model through the whole protocol; its IncSFA-TD outputs go to ``out/model``."""
+def run_model(
+    config: HierConfig, model: str, out: Path, progress: bool, tensorboard: bool = False
+) -> dict:
+    """One model through the whole protocol; its IncSFA-TD outputs go to ``out/model``
+    (with ``tensorboard``, its TensorBoard log in ``out/model/tensorboard``)."""
     # The results' configuration names the model's feature source.
     cfg = dataclasses.replace(config, features="incsfa" if model == "flat" else "hierarchy")
     agent = HierarchicalRoomTD(cfg, out / model, model)
-    summary = agent.run(progress=progress, tensorboard=False)
+    summary = agent.run(progress=progress, tensorboard=tensorboard)
     explore_rate = cfg.explore_steps / agent.explore_seconds
     return {
         "pvf_similarity": summary["lem_similarity"],
@@ -301,6 +413,8 @@ def run_model(config: HierConfig, model: str, out: Path, progress: bool) -> dict
         "explore_seconds": agent.explore_seconds,
         "explore_updates_per_second": explore_rate,
         "state_bytes": agent.learner_state_bytes(),
+        # Every log of the stack's layers (exploration and reward phases); none for flat.
+        "layer_curves": agent.layer_curves,
     }
 
 
@@ -343,6 +457,12 @@ def parse_args(argv: list[str] | None = None) -> tuple[HierConfig, argparse.Name
     add_out_flags(parser, RUN_FILES, Path("runs/hierarchical"))
     parser.add_argument("--threads", type=flag_type(int, ge=1), default=1, help="torch CPU threads")
     parser.add_argument("--no-progress", action="store_true")
+    parser.add_argument(
+        "--no-tensorboard",
+        action="store_true",
+        help="no TensorBoard log (each model's in MODEL/tensorboard: the top's features and "
+        "curves, the fields' feature maps, every layer's drift, versions and slowness)",
+    )
     flags = (
         "seed",
         "noise",
@@ -367,6 +487,7 @@ def parse_args(argv: list[str] | None = None) -> tuple[HierConfig, argparse.Name
         "training",
         "greedy_fraction",
         "explore_chunk",
+        "log_every",
     )
     add_config_flags(parser, HierConfig, only=flags)
     args = parser.parse_args(argv)
@@ -392,7 +513,8 @@ def main(argv: list[str] | None = None) -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     results = {}
     for model in args.models:
-        results[model] = run_model(config, model, args.out, progress=not args.no_progress)
+        results[model] = run_model(config, model, args.out, progress=not args.no_progress,
+                                   tensorboard=not args.no_tensorboard)  # fmt: skip
     summary = {
         "command": "python -m experiments.hierarchical_room "
         + " ".join(sys.argv[1:] or argv or []),

@@ -418,6 +418,7 @@ def test_hierarchical_room_cli_smoke(tmp_path) -> None:
         sys.executable, "-m", "experiments.hierarchical_room", *ROOM_1X, "--whitening-dim", "12",
         "--explore-steps", "300", "--value-steps", "60", "--exploit-steps", "60",
         "--burn-in", "10", "--reward", "inner-room", "--no-progress", "--out", str(out),
+        "--log-every", "100",
     ]  # fmt: skip
     done = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr[-2000:]
@@ -430,6 +431,28 @@ def test_hierarchical_room_cli_smoke(tmp_path) -> None:
         assert set(r["places"]) == {"inner-room"}
     assert (out / "comparison.png").stat().st_size > 0
     assert "hierarchy" in done.stdout and "flat" in done.stdout
+    # The per-layer record: a row per log of the exploration, and its figures.
+    curves = json.loads((out / "hierarchy" / "layer_curves.json").read_text())
+    assert [row["step"] for row in curves] == [100, 200, 300]
+    assert curves[0]["fields_drift"] is None
+    for row in curves[1:]:
+        assert 0 <= row["fields_drift"] <= row["fields_drift_max"] <= 1 + 1e-9
+    assert all(len(row["fields_slowness"]) == 4 and len(row["top_pvf_first3"]) == 3
+               for row in curves)  # fmt: skip
+    assert results["results"]["hierarchy"]["layer_curves"][:3] == curves
+    assert results["results"]["flat"]["layer_curves"] == []
+    for name in ("layers.png", "layer_curves.png"):
+        assert (out / "hierarchy" / name).stat().st_size > 0
+    # TensorBoard: the fields' maps and every layer's curves, at every log.
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    events = EventAccumulator(str(out / "hierarchy" / "tensorboard")).Reload()
+    images, scalars = events.Tags()["images"], events.Tags()["scalars"]
+    assert {f"explore/layers/fields_feature{j}_maps" for j in (1, 2, 3, 4)} <= set(images)
+    assert "explore/features/maps" in images  # the top's, as for the flat layer
+    assert [e.step for e in events.Scalars("explore/layers/fields_version")] == [100, 200, 300]
+    assert {"explore/layers/top_restarts", "explore/layers/fields_drift_mean",
+            "explore/layers/fields_slowness_1"} <= set(scalars)  # fmt: skip
     from experiments.hierarchical_room import RUN_FILES
 
     assert sorted(out.iterdir()) == RUN_FILES.existing(out)  # all of it --overwrite's
