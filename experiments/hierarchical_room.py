@@ -47,7 +47,7 @@ from pathlib import Path
 import torch
 from torch import Tensor, nn
 
-from torch_incsfa import IncSFA, QuadraticExpansion, ReceptiveFields, lineage, reference
+from torch_incsfa import IncSFA, QuadraticExpansion, ReceptiveFields, lineage
 
 from .agents.incsfa_td import Config, IncSFATD
 from .analysis import pvf_similarity
@@ -137,21 +137,6 @@ def build_hierarchy(config: HierConfig) -> nn.Sequential:
 def state_bytes(module: nn.Module) -> int:
     """Bytes of everything the module's state_dict holds."""
     return sum(t.numel() * t.element_size() for t in module.state_dict().values())
-
-
-def _map_drift(now: Tensor, then: Tensor) -> float:
-    """One minus the mean squared canonical correlation of two ``(n_cells, J)`` sets of
-    a layer's features (:func:`torch_incsfa.reference.subspace_similarity`), over the
-    directions both have: a field sees few cells, and its features over the room's
-    cells span no more directions than it sees (0 if either has none)."""
-    rank = min(_rank(now), _rank(then))
-    if rank == 0:
-        return 0.0
-    return 1.0 - float(reference.subspace_similarity(now, then)[:rank].square().mean())
-
-
-def _rank(features: Tensor) -> int:
-    return int(torch.linalg.matrix_rank(features.double() - features.double().mean(0)))
 
 
 class HierarchyFeatures(CellTableFeatures):
@@ -262,31 +247,34 @@ class HierarchyFeatures(CellTableFeatures):
 
     def layer_record(self, env: VisualRoom, previous: Tensor | None) -> tuple[dict, Tensor]:
         """One row of the per-layer training curves (:mod:`experiments.hierarchy_figures`)
-        and the fields' features it was made from (the next call's ``previous``).
+        and the fields' ``(F, J_f, I_f)`` maps it was made from (the next ``previous``).
 
-        ``fields_drift``: one minus the mean squared canonical correlation of each
-        field's features over the cells with its features at the previous record (mean
-        and largest over the fields; ``None`` at the first); the versions of the fields'
-        map and how often the top restarted for it; the slowness of every layer (the
-        fields' averaged over the fields)."""
-        fields, top = self.layer_features(env)
+        ``fields_drift``: how far each field's map moved since the previous record, by
+        :func:`torch_incsfa.lineage.subspace_drift` over the field's own input (what
+        the versions measure; mean and largest over the fields, ``None`` at the first);
+        the versions of the fields' map and how often the top restarted for it; the top's
+        first 3 canonical correlations with the PVFs; every layer's slowness (the fields'
+        averaged over the fields)."""
+        _, top = self.layer_features(env)
+        layers = self.stack[0].layers
+        weights = torch.stack([layer.weight for layer in layers])  # (F, J_f, I_f)
         drift = None
         if previous is not None:
-            per_field = [_map_drift(fields[:, f], previous[:, f]) for f in range(fields.shape[1])]
-            drift = (sum(per_field) / len(per_field), max(per_field))
-        layers = self.stack[0].layers
+            frames = torch.stack([layer.whitening.frame for layer in layers])
+            moments = torch.stack([layer.whitening.frame_covariance for layer in layers])
+            drift = lineage.subspace_drift(weights, previous, frames, moments)
         slowness = torch.stack([layer.slowness for layer in layers]).double().mean(0)
         row = {
             "step": self.steps,
             "top_pvf_first3": pvf_similarity(top, env)["first3"],
-            "fields_drift": None if drift is None else drift[0],
-            "fields_drift_max": None if drift is None else drift[1],
+            "fields_drift": None if drift is None else float(drift.mean()),
+            "fields_drift_max": None if drift is None else float(drift.max()),
             "fields_version": self.fields_version,
             "top_restarts": self.top_restarts,
             "fields_slowness": slowness.tolist(),
             "top_slowness": self.stack[-1].slowness.double().tolist(),
         }
-        return row, fields
+        return row, weights
 
     def reset_stream(self) -> None:
         for module in self.stack:
@@ -352,7 +340,7 @@ class HierarchicalRoomTD(IncSFATD):
         self.layer_curves.append(row)
         if self.writer is None:
             return
-        fields = self._last_fields
+        fields, _ = self.sfa.layer_features(self.env)
         columns = self.sfa.stack[0].grid_shape[1]
         for j in range(fields.shape[2]):
             image = field_maps_image(fields, self.env, columns, j)

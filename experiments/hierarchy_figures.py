@@ -96,8 +96,7 @@ def plot_layer_curves(rows: list[dict], path: Path) -> None:
         ax.semilogy([s for s, _ in moved],
                     [r["fields_drift_max"] for r in rows if r["fields_drift"] is not None],
                     label="largest field", alpha=0.7)  # fmt: skip
-    ax.set_title("fields: drift of their maps since the previous record (over the cells)",
-                 fontsize=9)  # fmt: skip
+    ax.set_title("fields: drift of their maps since the previous record", fontsize=9)
     ax.legend(fontsize=8)
     ax = axes[1, 0]
     ax.step(steps, [r["fields_version"] for r in rows], where="post", label="fields' version")
