@@ -81,9 +81,9 @@ still do late in the stream, and every late restart of the top costs it all it l
 STACKED_AMNESIA = Amnesia()
 """How an :class:`~torch_incsfa.IncSFA` with ``amnesia=None`` averages the outputs of a
 layer that learns too (CCIPCA's default, ``l(n) = 2`` and growing after 500 samples).
-Measured in ``docs/hierarchy.md``: on the room's online stack, 20 seeds, the smallest
-of the first three canonical correlations went from 0.21 at worst to 0.986 at worst
-when the top layer forgets."""
+Measured in ``docs/hierarchy.md``: on the room's online stack, the smallest of the first
+three canonical correlations with the PVFs went from 0.21 at worst (12 of 20 seeds at
+0.95 or more) to 0.986 at worst on the 18 of 20 seeds that run, once the top forgets."""
 
 _ATTRIBUTE = "_incsfa_version"
 _LEARNING = "_incsfa_learning"
