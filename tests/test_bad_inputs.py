@@ -270,7 +270,7 @@ BAD_CONSTRUCTORS = [
     ),
     (lambda: CCIPCA(6, 2, amnesia=(20, 500, 2)), ValueError, "amnesia needs 4 values"),
     (lambda: CCIPCA(6, 2, amnesia=(20, 500, float("nan"), 1000)), ValueError, "finite c >= 0"),
-    (lambda: CCIPCA(6, 2, amnesia=(20, 500, 2, float("nan"))), ValueError, "finite r > 0"),
+    (lambda: CCIPCA(6, 2, amnesia=(20, 500, 2, float("nan"))), ValueError, r"r > 0 \(inf"),
     (lambda: CCIPCA(6, 2, amnesia=(float("nan"), 500, 2, 1000)), ValueError, "n1 <= n2"),
     (lambda: CCIPCA(3, 4), ValueError, "n_components=4 exceeds in_features=3"),
     (lambda: CCIPCA(3, 2, orthonormalize_every=0), ValueError, "orthonormalize_every"),

@@ -16,6 +16,7 @@ import torch
 from torch import nn
 
 from torch_incsfa import CCIPCA, NO_AMNESIA, IncSFA, QuadraticExpansion, ReceptiveFields, lineage
+from torch_incsfa.amnesic import amnesic_weights
 
 
 def _mixed_stream(steps: int, seed: int, dim: int = 6, mixing: torch.Tensor | None = None):
@@ -151,6 +152,14 @@ def test_a_rejected_call_restarts_nothing():
 
 
 # --- forgetting -------------------------------------------------------------------------
+def test_stacked_amnesia_keeps_l_at_2():
+    n = torch.tensor([10.0, 260.0, 500.0, 60_000.0], dtype=torch.float64)
+    w_old, w_new = amnesic_weights(n, lineage.STACKED_AMNESIA)
+    ell = n * w_new - 1  # w_new = (1 + l) / n
+    torch.testing.assert_close(ell, torch.tensor([0.0, 1.0, 2.0, 2.0], dtype=torch.float64))
+    torch.testing.assert_close(w_old + w_new, torch.ones(4, dtype=torch.float64))
+
+
 def test_amnesia_none_forgets_only_a_learning_layers_outputs():
     x = _mixed_stream(2_000, seed=6)
     torch.manual_seed(0)

@@ -82,6 +82,8 @@ INCSFA_CASES = {
     "default": {},
     "eigen-warm-up": {"mca_start": 150},
     "eigen-amnesic": {"amnesia": FAST_AMNESIA, "orthonormalize_every": 3},
+    # l stays at c from n2 on (lineage.STACKED_AMNESIA's form): r = inf in both backends
+    "eigen-amnesic-fixed-l": {"amnesia": Amnesia(5.0, 30.0, 2.0, float("inf"))},
     "cimca": {"rule": RATE},
     "cimca-fixed-gamma-warm-up": {"rule": CIMCA(lr=0.05, gamma=4.0), "mca_start": 150},
     "cimca-schedule": {"rule": CIMCA(lr=0.05, lr_half_life=50.0, lr_feature_decay=1.2)},

@@ -21,7 +21,9 @@ class Amnesia(NamedTuple):
     A running average then weighs the old estimate by :math:`(n-1-l)/n` and the new
     sample by :math:`(1+l)/n`. ``l = 0`` is the plain arithmetic mean; a growing ``l``
     lets the estimate track a drifting input at the price of more noise (the new
-    sample's weight tends to ``1/r``).
+    sample's weight tends to ``1/r``). ``r = inf`` keeps ``l = c`` from ``n_2`` on: an
+    old sample's weight then falls as :math:`(n_0/n)^{1+c}`, and the average keeps a
+    fixed share of the samples' worth.
 
     The default ``(20, 500, 2, 10_000)`` forgets more slowly than the values often
     seen in public code (``r = 1000`` to ``2000``): the whitening stage of IncSFA is
@@ -50,16 +52,12 @@ def as_amnesia(value: Amnesia | tuple[float, float, float, float] | None) -> Amn
         )
     params = Amnesia(*(float(v) for v in values))
     # NaN fails every comparison: written so that it fails these too. n1, n2 may be inf
-    # (never forget, as NO_AMNESIA); c and r must be finite.
-    if not (
-        params.n1 <= params.n2
-        and math.isfinite(params.c)
-        and params.c >= 0
-        and math.isfinite(params.r)
-        and params.r > 0
-    ):
+    # (never forget, as NO_AMNESIA), r too (l stays at c, as lineage.STACKED_AMNESIA);
+    # c must be finite.
+    if not (params.n1 <= params.n2 and math.isfinite(params.c) and params.c >= 0 and params.r > 0):
         raise ValueError(
-            f"amnesia needs n1 <= n2, finite c >= 0 and finite r > 0, got {tuple(params)}"
+            f"amnesia needs n1 <= n2, finite c >= 0 and r > 0 (inf: l stays at c), "
+            f"got {tuple(params)}"
         )
     return params
 

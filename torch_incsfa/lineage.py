@@ -55,6 +55,7 @@ restart on its account). Measured in ``docs/hierarchy.md``: the room's online st
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import torch
@@ -78,9 +79,14 @@ DEFAULT_TOLERANCE = 0.1
 it a few times in their first few thousand samples and then not again; at 0.02 they
 still do late in the stream, and every late restart of the top costs it all it learned."""
 
-STACKED_AMNESIA = Amnesia()
-"""How an :class:`~torch_incsfa.IncSFA` with ``amnesia=None`` averages the outputs of a
-layer that learns too (CCIPCA's default, ``l(n) = 2`` and growing after 500 samples).
+STACKED_AMNESIA = Amnesia(n1=20.0, n2=500.0, c=2.0, r=math.inf)
+"""How an :class:`~torch_incsfa.IncSFA` with ``amnesia=None`` averages the outputs of
+layers that learn too: ``l(n)`` rises to 2 over the first 500 samples and stays there.
+An old sample's weight then falls as :math:`(n_0/n)^3`, and the averages keep 5/9 of
+the samples' worth (their effective sample size). CCIPCA's default, whose ``l`` keeps
+growing (``r = 10,000``), keeps ever fewer: at 60,000 samples a fifth, which cost the
+egocentric online stack of ``docs/egocentric.md`` its first feature (0.974 to 0.767 on
+GridMaze-7, seed 0) and made another of its runs stop on the magnitude limit.
 Measured in ``docs/hierarchy.md``: on the room's online stack, the smallest of the first
 three canonical correlations with the PVFs went from 0.21 at worst (12 of 20 seeds at
 0.95 or more) to 0.986 at worst on the 18 of 20 seeds that run, once the top forgets."""
