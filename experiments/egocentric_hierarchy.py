@@ -41,7 +41,7 @@ from dataclasses import asdict, dataclass
 import torch
 from torch import Tensor, nn
 
-from torch_incsfa import IncSFA, QuadraticExpansion, ReceptiveFields, field_index
+from torch_incsfa import NO_AMNESIA, IncSFA, QuadraticExpansion, ReceptiveFields, field_index
 from torch_incsfa.reference import (
     apply_fields,
     fields_sfa_from_moments,
@@ -228,7 +228,14 @@ def references(layout: str, seed: int, archs: list[Architecture], *, n_steps: in
 
 def build_stack(world: EgoWorld, arch: Architecture) -> nn.Sequential:
     """The architecture as layers: every field whitened with all its pixels, every
-    stage's IncSFA with ``whitening_dim`` the stage's (all of its input for ``None``)."""
+    stage's IncSFA with ``whitening_dim`` the stage's (all of its input for ``None``).
+
+    The stages above the fields keep plain averages (``NO_AMNESIA``) instead of the
+    forgetting of :data:`torch_incsfa.lineage.STACKED_AMNESIA`, this experiment's own
+    need (docs/egocentric.md): its views are exact and every layer learns for the whole
+    walk, so the upper layers would forget all along; measured on GridMaze-7, seed 0,
+    the first feature fell from 0.974 to 0.926, and one of the six runs of the page's
+    table stopped on the magnitude limit."""
     side = world.k * world.tile_px
     pixels = arch.field_px**2
     fields = ReceptiveFields(IncSFA, image_size=side, field_size=arch.field_px,
@@ -240,7 +247,8 @@ def build_stack(world: EgoWorld, arch: Architecture) -> nn.Sequential:
         groups = fields.n_fields if i == 0 else 1  # the first expansion field by field
         expand = QuadraticExpansion(size, groups=groups)
         size = expand.out_features
-        layers += [expand, IncSFA(size, out, whitening_dim=whitening or size)]
+        layers += [expand, IncSFA(size, out, whitening_dim=whitening or size,
+                                  amnesia=NO_AMNESIA)]  # fmt: skip
         size = out
     return nn.Sequential(*layers)
 
