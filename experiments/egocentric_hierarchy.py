@@ -234,7 +234,7 @@ def build_stack(world: EgoWorld, arch: Architecture) -> nn.Sequential:
     forgetting of :data:`torch_incsfa.lineage.STACKED_AMNESIA`, this experiment's own
     need (docs/egocentric.md): its views are exact and every layer learns for the whole
     walk, so the upper layers would forget all along; measured on GridMaze-7, seed 0,
-    the first feature fell from 0.974 to 0.926, and one of the six runs of the page's
+    the first feature fell from 0.974 to 0.767, and one of the six runs of the page's
     table stopped on the magnitude limit."""
     side = world.k * world.tile_px
     pixels = arch.field_px**2

@@ -15,7 +15,15 @@ import pytest
 import torch
 from torch import nn
 
-from torch_incsfa import CCIPCA, NO_AMNESIA, IncSFA, QuadraticExpansion, ReceptiveFields, lineage
+from torch_incsfa import (
+    CCIPCA,
+    NO_AMNESIA,
+    Amnesia,
+    IncSFA,
+    QuadraticExpansion,
+    ReceptiveFields,
+    lineage,
+)
 from torch_incsfa.amnesic import amnesic_weights
 
 
@@ -152,12 +160,13 @@ def test_a_rejected_call_restarts_nothing():
 
 
 # --- forgetting -------------------------------------------------------------------------
-def test_stacked_amnesia_keeps_l_at_2():
+def test_an_infinite_r_keeps_l_at_c_and_stacks_forget_as_ccipca():
     n = torch.tensor([10.0, 260.0, 500.0, 60_000.0], dtype=torch.float64)
-    w_old, w_new = amnesic_weights(n, lineage.STACKED_AMNESIA)
+    w_old, w_new = amnesic_weights(n, Amnesia(20.0, 500.0, 2.0, math.inf))
     ell = n * w_new - 1  # w_new = (1 + l) / n
     torch.testing.assert_close(ell, torch.tensor([0.0, 1.0, 2.0, 2.0], dtype=torch.float64))
     torch.testing.assert_close(w_old + w_new, torch.ones(4, dtype=torch.float64))
+    assert lineage.STACKED_AMNESIA == Amnesia() == CCIPCA(4, 2).amnesia
 
 
 def test_amnesia_none_forgets_only_a_learning_layers_outputs():

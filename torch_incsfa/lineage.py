@@ -55,7 +55,6 @@ restart on its account). Measured in ``docs/hierarchy.md``: the room's online st
 
 from __future__ import annotations
 
-import math
 from typing import Any
 
 import torch
@@ -79,17 +78,17 @@ DEFAULT_TOLERANCE = 0.1
 it a few times in their first few thousand samples and then not again; at 0.02 they
 still do late in the stream, and every late restart of the top costs it all it learned."""
 
-STACKED_AMNESIA = Amnesia(n1=20.0, n2=500.0, c=2.0, r=math.inf)
+STACKED_AMNESIA = Amnesia()
 """How an :class:`~torch_incsfa.IncSFA` with ``amnesia=None`` averages the outputs of
-layers that learn too: ``l(n)`` rises to 2 over the first 500 samples and stays there.
-An old sample's weight then falls as :math:`(n_0/n)^3`, and the averages keep 5/9 of
-the samples' worth (their effective sample size). CCIPCA's default, whose ``l`` keeps
-growing (``r = 10,000``), keeps ever fewer: at 60,000 samples a fifth, which cost the
-egocentric online stack of ``docs/egocentric.md`` its first feature (0.974 to 0.767 on
-GridMaze-7, seed 0) and made another of its runs stop on the magnitude limit.
-Measured in ``docs/hierarchy.md``: on the room's online stack, the smallest of the first
-three canonical correlations with the PVFs went from 0.21 at worst (12 of 20 seeds at
-0.95 or more) to 0.986 at worst on the 18 of 20 seeds that run, once the top forgets."""
+layers that learn too: CCIPCA's default, ``l(n)`` rising to 2 over the first 500 samples
+and growing by one per 10,000 after (an old sample's weight falls as
+:math:`(n_0/n)^{1+l}`). Measured in ``docs/hierarchy.md``: on the room's online stack,
+the smallest of the first three canonical correlations with the PVFs went from 0.21 at
+worst (12 of 20 seeds at 0.95 or more) to 0.986 at worst on the 18 of 20 seeds that
+run, every reward at 91.6 % of the optimal or more. ``l`` held at 2 (``r = inf``) kept
+the features (0.961 at worst) but lost seed 9's inner room (0.573). A stack whose
+layers all learn for a whole long stream of exact inputs forgets all along: the
+egocentric online stack of ``docs/egocentric.md`` keeps plain averages."""
 
 _ATTRIBUTE = "_incsfa_version"
 _LEARNING = "_incsfa_learning"
