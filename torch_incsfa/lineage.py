@@ -36,13 +36,14 @@ now is.
   an input it has not seen (the agent entering it for the first time) answers through
   directions whose variance it has barely estimated, tens of times its usual output, for
   a few hundred samples. A plain average keeps such samples for good (their weight falls
-  as ``1/n``): on the room, one such event at 2,000 samples still doubles the top
-  layer's largest eigenvalue at 8,000 and takes its third feature from 0.997 to 0.16.
-  So an :class:`~torch_incsfa.IncSFA` left at ``amnesia=None`` averages plainly raw
-  data and the outputs of frozen layers; learning from the outputs of layers that learn
-  while making them (:func:`learning_of`) it forgets as :data:`STACKED_AMNESIA` does,
-  where a sample's weight falls as :math:`(n_0/n)^3`. Once the layers below are frozen
-  (``.eval()``), it is back to plain averages and keeps what it learned: an agent's own
+  as ``1/n``): on the room, one such event at 2,000 samples leaves the top layer's
+  largest eigenvalue 7 times its settled value at 8,000 (a restart of the top just
+  before the event gives its third feature 0.156, just after it 0.997). So an
+  :class:`~torch_incsfa.IncSFA` left at ``amnesia=None`` averages plainly raw data and
+  the outputs of frozen layers; learning from the outputs of layers that learn while
+  making them (:func:`learning_of`) it forgets as :data:`STACKED_AMNESIA` does, where a
+  sample's weight falls as :math:`(n_0/n)^{1+l}`, ``l >= 2``. Once the layers below are
+  frozen (``.eval()``), it is back to plain averages and keeps what it learned: an agent's own
   visits later in a stream move it only by their share. Pass an explicit ``amnesia``
   (``NO_AMNESIA`` for plain averages) to choose for yourself.
 
