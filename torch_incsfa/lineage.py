@@ -37,7 +37,7 @@ now is.
   directions whose variance it has barely estimated, tens of times its usual output, for
   a few hundred samples. A plain average keeps such samples for good (their weight falls
   as ``1/n``): on the room, one such event at 2,000 samples leaves the top layer's
-  largest eigenvalue 7 times its settled value at 8,000 (a restart of the top just
+  largest eigenvalue 7 times its value before the event at 8,000 (a restart of the top just
   before the event gives its third feature 0.156, just after it 0.997). So an
   :class:`~torch_incsfa.IncSFA` left at ``amnesia=None`` averages plainly raw data and
   the outputs of frozen layers; learning from the outputs of layers that learn while
