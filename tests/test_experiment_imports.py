@@ -24,6 +24,7 @@ LIBRARY_LIKE = {
     "experiments.envs",
     "experiments.feature_sources",
     "experiments.figures",
+    "experiments.hierarchy_figures",
     "experiments.laplacian_allo",
     "experiments.laplacian_methods",
     "experiments.laplacian_metrics",
