@@ -245,9 +245,12 @@ class HierarchyFeatures(CellTableFeatures):
             for module, flag in zip(self.stack.modules(), flags, strict=True):
                 module.training = flag
 
-    def layer_record(self, env: VisualRoom, previous: Tensor | None) -> tuple[dict, Tensor]:
+    def layer_record(self, env: VisualRoom, top: Tensor, previous: Tensor | None
+                     ) -> tuple[dict, Tensor]:  # fmt: skip
         """One row of the per-layer training curves (:mod:`experiments.hierarchy_figures`)
-        and the fields' ``(F, J_f, I_f)`` maps it was made from (the next ``previous``).
+        and the fields' ``(F, J_f, I_f)`` maps it was made from (the next ``previous``);
+        ``top``: the top's ``(n_cells, J)`` features of the clean images
+        (:meth:`layer_features`).
 
         ``fields_drift``: how far each field's map moved since the previous record, by
         :func:`torch_incsfa.lineage.subspace_drift` over the field's own input (what
@@ -255,7 +258,6 @@ class HierarchyFeatures(CellTableFeatures):
         the versions of the fields' map and how often the top restarted for it; the top's
         first 3 canonical correlations with the PVFs; every layer's slowness (the fields'
         averaged over the fields)."""
-        _, top = self.layer_features(env)
         layers = self.stack[0].layers
         weights = torch.stack([layer.weight for layer in layers])  # (F, J_f, I_f)
         drift = None
@@ -335,12 +337,12 @@ class HierarchicalRoomTD(IncSFATD):
         super()._log_features(tag, step)  # the top's features (TensorBoard only)
         if self.model != "hierarchy":
             return
-        row, self._last_fields = self.sfa.layer_record(self.env, self._last_fields)
+        fields, top = self.sfa.layer_features(self.env)  # once per log, for both uses
+        row, self._last_fields = self.sfa.layer_record(self.env, top, self._last_fields)
         row["phase"] = tag
         self.layer_curves.append(row)
         if self.writer is None:
             return
-        fields, _ = self.sfa.layer_features(self.env)
         columns = self.sfa.stack[0].grid_shape[1]
         for j in range(fields.shape[2]):
             image = field_maps_image(fields, self.env, columns, j)
