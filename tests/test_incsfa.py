@@ -430,3 +430,42 @@ def test_solve_now_is_for_the_eigen_rule() -> None:
     assert all(torch.equal(v, before[k]) for k, v in fresh.state_dict().items())
     with pytest.raises(ValueError, match="rule='cimca' keeps no subspace statistics"):
         IncSFA(4, 2, whitening_dim=3, rule=CIMCA()).solve_()
+
+
+def _sprite_entering_noise(seed: int, n: int = 130, onset: int = 112) -> tuple[Tensor, Tensor]:
+    """``(n, 1000)`` pixel noise (sigma 0.05) with an 8-pixel sprite that appears at
+    ``onset``, 16 samples before the frame of a ``whitening_dim=4`` layer moves (at a
+    frame count of 128), and its unit direction."""
+    g = torch.Generator().manual_seed(seed)
+    x = 0.05 * torch.randn(n, 1000, generator=g)
+    sprite = torch.zeros(1000)
+    sprite[:8] = 1.0
+    brightness = torch.zeros(n)
+    brightness[onset:] = 1 + torch.sin(0.05 * torch.arange(n - onset, dtype=torch.float32))
+    return x + brightness[:, None] * sprite, sprite / sprite.norm()
+
+
+@pytest.mark.parametrize("backend", ["native", "torch"])
+def test_a_direction_that_enters_between_frames_is_held_at_its_variance(
+    backend, learn_with
+) -> None:
+    # Seeds 15 and 17 of the room's online hierarchy stopped at 190-200 samples: a field's
+    # CCIPCA vectors had swung to the agent between two moves of the frame, the carried
+    # statistics held 5e-5 of the variance along it (CCIPCA measured 11), and whitening
+    # by that scaled the field's outputs to thousands. subspace.rescale_unrecorded fills
+    # the unrecorded part from CCIPCA's estimate; without it the frame here holds 0.2-0.3
+    # of the sprite's variance (measured), with it 0.9-1.0.
+    if backend == "native":
+        from torch_incsfa import _native
+
+        if not _native.is_available():
+            pytest.skip("native kernels not available")
+    for seed in range(4):
+        x, sprite = _sprite_entering_noise(seed)
+        torch.manual_seed(seed)
+        sfa = IncSFA(1000, 2, whitening_dim=4)
+        learn_with(backend, sfa, x)
+        frame = sfa.whitening.frame.double() @ sprite.double()  # the sprite in the frame
+        held = float(frame @ sfa.whitening.frame_covariance @ frame / (frame @ frame))
+        true = float(((x - x.mean(0)).double() @ sprite.double()).var(unbiased=False))
+        assert 0.85 < held / true < 1.1, (seed, held / true)

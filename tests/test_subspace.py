@@ -6,7 +6,14 @@ import numpy as np
 import pytest
 import torch
 
-from torch_incsfa.subspace import accumulate, carry, frame_change, ritz, slow_directions
+from torch_incsfa.subspace import (
+    accumulate,
+    carry,
+    frame_change,
+    rescale_unrecorded,
+    ritz,
+    slow_directions,
+)
 
 
 def _orthonormal_rows(k: int, n: int, g: torch.Generator) -> torch.Tensor:
@@ -127,3 +134,33 @@ def test_slow_directions_stay_in_the_span_the_covariance_has() -> None:
                         (present.T @ derivative @ present).numpy())
     ).real  # fmt: skip
     np.testing.assert_allclose(slowness[:3].numpy(), np.sort(restricted), rtol=1e-9)
+
+
+def test_rescale_unrecorded_fills_what_the_old_frame_never_saw() -> None:
+    # The new frame keeps two directions of the old one and swaps the third for a
+    # direction orthogonal to it (a sprite entering a field whose frame held noise):
+    # that row is scaled so the carried variance is CCIPCA's estimate plus what was
+    # recorded; the kept rows are not touched.
+    g = torch.Generator().manual_seed(0)
+    basis = _orthonormal_rows(4, 20, g)  # (4, 20)
+    frame, new_frame = basis[:3], torch.cat([basis[:2], basis[3:]])
+    statistic = torch.diag(torch.tensor([2.0, 1.0, 0.5], dtype=torch.float64))
+    change = frame_change(new_frame, frame)
+    eigenvalues = torch.tensor([2.0, 1.0, 8.0], dtype=torch.float64)
+    carried = carry(statistic, rescale_unrecorded(change, statistic, eigenvalues))
+    torch.testing.assert_close(carried[:2, :2], statistic[:2, :2], rtol=1e-12, atol=1e-15)
+    # A direction wholly new has nothing carried: its zero row has nothing to scale.
+    assert float(carried[2, 2].abs()) < 1e-15
+    # Partly new: 1 % of the direction in the old span, recorded variance 0.5 * 0.01.
+    mixed = torch.cat([basis[:2], (0.1 * basis[2:3] + 0.99499 * basis[3:])])
+    mixed = mixed / mixed.norm(dim=1, keepdim=True)
+    change = frame_change(mixed, frame)
+    scaled = carry(statistic, rescale_unrecorded(change, statistic, eigenvalues))
+    recorded = float(carry(statistic, change)[2, 2])  # 0.005
+    unrecorded = 1 - float(change[2].square().sum())  # 0.99
+    assert float(scaled[2, 2]) == pytest.approx(recorded + unrecorded * 8.0, rel=1e-9)
+    torch.testing.assert_close(scaled[:2, :2], statistic[:2, :2], rtol=1e-12, atol=1e-15)
+    # A direction whose recorded part is not that small (ratio under UNRECORDED_RATIO)
+    # is carried as it is.
+    small = carry(statistic, rescale_unrecorded(change, statistic, eigenvalues * 1e-3))
+    torch.testing.assert_close(small, carry(statistic, change), rtol=0, atol=0)

@@ -37,6 +37,7 @@ from .subspace import (
     carry,
     early_reframe,
     frame_change,
+    rescale_unrecorded,
     ritz,
     slow_directions,
 )
@@ -201,6 +202,7 @@ def reframe(
     covariance = torch.zeros_like(state.frame_covariance)
     if progress.framed:
         change = frame_change(units, state.frame)  # (K, K), in the statistics dtype
+        change = rescale_unrecorded(change, state.frame_covariance, norms)
         covariance = carry(state.frame_covariance, change)
         if (
             hyper.rayleigh_ritz

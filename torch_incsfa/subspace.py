@@ -38,7 +38,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from .linalg import rank_tolerance
+from .linalg import TINY, rank_tolerance
 
 MOMENTS_DTYPE = torch.float64
 """The dtype of the ``K x K`` subspace statistics (CCIPCA's ``frame_covariance``,
@@ -75,6 +75,54 @@ def carry(statistic: Tensor, change: Tensor) -> Tensor:
     :math:`T S T^\\top`, in the statistic's dtype (the change may be in the layer's)."""
     change = change.to(statistic.dtype)
     return change @ statistic @ change.T  # (K, K) @ (K, K) @ (K, K)
+
+
+UNRECORDED_RATIO = 100.0
+"""How much more unrecorded than recorded variance (CCIPCA's estimate against the
+carried statistic) a new frame direction must have for :func:`rescale_unrecorded` to
+scale it. Below it the recorded part is kept as it is: early in a stream the frame moves
+every doubling of its count and CCIPCA's estimates are still rough (sinusoid mixtures
+give ratios up to about 7 there); scaling by them biases the slowest directions (by 18 %
+at 20,000 samples, measured), where the incomplete statistic only delays them."""
+
+
+def rescale_unrecorded(change: Tensor, statistic: Tensor, eigenvalues: Tensor) -> Tensor:
+    r"""``change`` with each row scaled so that the carried statistic holds, along each
+    new frame direction, the variance the frame could not record.
+
+    A frame only records the data's projections on itself: of a new direction
+    :math:`q_j` only the part in the old frame's span, a fraction
+    :math:`r_j = \lVert T_j \rVert^2` of it, has statistics. Where CCIPCA's vector swung
+    to something new (a sprite entering a receptive field whose vectors had so far seen
+    only noise), :math:`r_j` is small and the carried variance :math:`c_j = (T S
+    T^\top)_{jj}` a small part of the truth; whitening by it scales the direction up by
+    orders of magnitude (a field's outputs reach thousands). CCIPCA's own estimate
+    :math:`\lambda_j` (the vector's norm) saw every sample: it fills the unrecorded part,
+    :math:`c_j + (1 - r_j) \lambda_j`, by scaling row :math:`j` of ``T`` by
+    :math:`s_j = \sqrt{1 + (1 - r_j) \lambda_j / c_j}`. A congruence by
+    :math:`\mathrm{diag}(s)` of every carried statistic (the owning layer's derivative
+    covariance too) keeps their slowness ratios: the recorded part stands for the
+    direction, at the variance CCIPCA measured. Where the span did not change,
+    :math:`r_j = 1` to rounding and nothing moves (below ``K`` ulps of the change's
+    dtype, the rounding of :math:`r_j`, the fraction counts as zero).
+
+    Args:
+        change: ``(K, K)`` :func:`frame_change`, rows in the new frame.
+        statistic: ``(K, K)`` the frame covariance, in the old frame.
+        eigenvalues: ``(K,)`` CCIPCA's eigenvalue estimates along the new frame's rows.
+    """
+    moments = statistic.dtype
+    t = change.to(moments)
+    rounding = change.shape[0] * torch.finfo(change.dtype).eps
+    unrecorded = (1 - (t * t).sum(1)).clamp_min(0)  # (K,)
+    unrecorded = torch.where(unrecorded > rounding, unrecorded, 0)
+    carried = ((t @ statistic) * t).sum(1)  # (K,) diag(T S T^T)
+    # Below the statistic's rounding a direction has no recorded part to stand for it
+    # (the slow solve leaves it out, as a direction the data has not shown).
+    recorded = carried > rounding * float(carried.max().clamp_min(0))
+    ratio = unrecorded * eigenvalues.to(moments) / carried.clamp_min(TINY)
+    scale = torch.where(recorded & (ratio > UNRECORDED_RATIO), (1 + ratio).sqrt(), 1)
+    return (scale[:, None] * t).to(change.dtype)
 
 
 def accumulate(statistic: Tensor, projections: Tensor, w_old: Tensor, w_new: Tensor) -> Tensor:

@@ -76,6 +76,7 @@ class BlasThreads {
 
 // Same floor as _TINY in ccipca.py / cimca.py (a norm clamp that keeps 0/0 out).
 constexpr double kTiny = 1e-30;
+constexpr double kUnrecordedRatio = 100.0;  // subspace.UNRECORDED_RATIO
 // hyper.ROUNDING_ULPS: a part of a centred sample new against the frame starts a
 // component only above this many eps of the running mean's norm.
 constexpr double kRoundingUlps = 16;
@@ -922,6 +923,25 @@ struct Reframe {
 // The frame statistics of one CCIPCA layer, in place on its buffers, and the
 // re-orthonormalisations that move the frame: the part of CCIPCA._finish_step every loop
 // shares, whatever the layout of its vectors.
+// subspace.rescale_unrecorded: each row of the change (layer dtype) scaled so that the
+// carried covariance holds, along each new frame direction, CCIPCA's estimate of the
+// variance the old frame could not record: s_j = sqrt(1 + (1 - r_j) lambda_j / c_j).
+template <typename T>
+at::Tensor rescale_unrecorded(const at::Tensor& change, const at::Tensor& covariance,
+                              const at::Tensor& eigenvalues) {
+  const at::Tensor t = change.to(at::kDouble);
+  const double rounding = double(change.size(0)) * std::numeric_limits<T>::epsilon();
+  at::Tensor unrecorded = (1 - (t * t).sum(1)).clamp_min(0);
+  unrecorded = at::where(unrecorded > rounding, unrecorded, at::zeros_like(unrecorded));
+  const at::Tensor carried = (at::mm(t, covariance) * t).sum(1);
+  const at::Tensor recorded = carried > rounding * std::max(carried.max().item<double>(), 0.0);
+  const at::Tensor ratio =
+      unrecorded * eigenvalues.reshape({-1}).to(at::kDouble) / carried.clamp_min(kTiny);
+  const at::Tensor scale = at::where(recorded & (ratio > kUnrecordedRatio), (1 + ratio).sqrt(),
+                                     at::ones_like(carried));
+  return (scale.unsqueeze(1) * t).to(change.scalar_type());
+}
+
 template <typename T>
 struct Frame {
   CCIPCAHyper h;
@@ -1089,7 +1109,8 @@ struct Frame {
       at::Tensor t = vf.to(at::kDouble) * wrap(inv.data(), K, 1).to(at::kDouble);  // Q F^T
       // The change in the statistics dtype (an owning layer carries its moments with
       // it), the moments carried in float64, like subspace.carry in the reference.
-      at::Tensor t_stats = t.to(c10::CppTypeToScalarType<T>::value);
+      at::Tensor t_stats = rescale_unrecorded<T>(t.to(c10::CppTypeToScalarType<T>::value),
+                                              wrap(covariance, K, K), wrap(norms, K, 1));
       const at::Tensor t_moments = t_stats.to(at::kDouble);
       cov_new = at::mm(at::mm(t_moments, wrap(covariance, K, K)), t_moments.t());
       has_change = true;
