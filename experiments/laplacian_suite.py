@@ -14,16 +14,20 @@ on pixels of the large layouts). The streams are those of
 :func:`experiments.laplacian_methods.stream_data`: for one (layout, seed) every method
 learns from the same transitions.
 
-Besides the table the command measures why IncSFA falls short where it does
-(``diagnostics`` in ``results.json`` and in the report): the orthonormality of the
-whitening's frame under both backends at the start of a one-hot stream, IncSFA with the
-per-sample PyTorch backend on the smallest maze, and batch SFA on pixels against the
-pixel noise. ``--no-diagnostics`` skips them.
+A command runs the cells it was asked for and writes its report as soon as they are
+done. With ``--diagnostics`` it then also measures why IncSFA falls short where it does
+(``diagnostics`` in ``results.json`` and in the report, and the report is written again):
+a fixed plan of layouts and observations (:func:`diagnostics_plan`: the orthonormality
+of the whitening's frame under both backends at the start of a one-hot stream, IncSFA
+with the per-sample PyTorch backend on the smallest maze, coverage and cost of the large
+rooms, batch SFA on pixels against the pixel noise, ...), an hour or more of work that
+only docs/laplacian.md's own command asks for. Diagnostics a folder already holds are
+reported whatever the flag.
 
 Writes into ``--out``: ``config.json``, ``cells/``, ``diagnostics/``, ``results.json``
 and ``tensorboard/`` (scalars ``<layout>/<method>/<obs>/cosine`` etc. at step = seed);
-and the report ``--doc`` (default docs/laplacian.md) with its figure
-``docs/figures/laplacian_eigenvectors.png``.
+and the report ``--doc`` (default ``report.md`` in ``--out``; docs/laplacian.md for the
+project's page) with its figure in ``figures/laplacian_eigenvectors.png`` beside it.
 """
 
 from __future__ import annotations
@@ -70,10 +74,11 @@ from .laplacian_metrics import (
 )
 from .run_folder import RunFiles, RunFolderError, add_out_flags, out_folder
 
-ROOT = Path(__file__).resolve().parents[1]
 COMMAND = "python -m experiments.laplacian_suite"
 RUN_FILES = RunFiles(
-    COMMAND, ("config.json", "cells", "diagnostics", "results.json", "tensorboard"), resumable=True
+    COMMAND,
+    ("config.json", "cells", "diagnostics", "results.json", "tensorboard", "report.md", "figures"),
+    resumable=True,
 )
 
 TARGET = 0.95
@@ -504,7 +509,15 @@ def execute(
     return [json.loads((folder / f"{c.name}.json").read_text()) for c in cells]
 
 
+def stored_diagnostics(out: Path) -> dict[str, Any]:
+    """The diagnostics ``out/diagnostics`` already holds, by name (none run)."""
+    folder = out / "diagnostics"
+    return {p.stem: json.loads(p.read_text()) for p in sorted(folder.glob("*.json"))}
+
+
 def run_diagnostics(budget: Budget, out: Path, progress: bool) -> dict[str, Any]:
+    """Every diagnostic of :func:`diagnostics_plan` that ``out/diagnostics`` does not
+    hold yet, each saved as it finishes; returns the plan's results."""
     folder = out / "diagnostics"
     folder.mkdir(parents=True, exist_ok=True)
     jobs = diagnostics_plan(budget)
@@ -580,7 +593,13 @@ def report(
         "# Laplacian representations on the grid benchmark: IncSFA, batch SFA, ALLO",
         "",
         "Produced by (from the repository root, after `source .ci/env.sh`; resumable; "
-        "the commands after the first add cells to its folder with `--resume`):",
+        "the commands after the first add cells to its folder with `--resume`"
+        + (
+            "; the section *Why IncSFA falls short* is the first command's `--diagnostics`"
+            if diagnostics
+            else ""
+        )
+        + "):",
         "",
         *[f"    {c}" for c in commands],
         "",
@@ -991,11 +1010,22 @@ def parse_args(argv: list[str]) -> tuple[argparse.Namespace, argparse.ArgumentPa
     parser.add_argument(
         "--doc",
         type=Path,
-        default=ROOT / "docs" / "laplacian.md",
-        help="the report to write (its figure goes to figures/ beside it)",
+        default=None,
+        help="the report to write (default: report.md in --out; docs/laplacian.md for the "
+        "project's page); its figure goes to figures/ beside it",
     )
     parser.add_argument("--threads", type=flag_type(int, ge=1), default=1, help="torch threads")
-    parser.add_argument("--no-diagnostics", action="store_true", help="skip the diagnostics")
+    diagnostics = parser.add_mutually_exclusive_group()
+    diagnostics.add_argument(
+        "--diagnostics",
+        action="store_true",
+        help="after the cells, run the fixed diagnostics of docs/laplacian.md (an hour or more)",
+    )
+    diagnostics.add_argument(
+        "--no-diagnostics",
+        action="store_true",
+        help="the default (kept for older commands): no diagnostics are run",
+    )
     parser.add_argument("--no-progress", action="store_true")
     parser.add_argument("--no-tensorboard", action="store_true")
     return parser.parse_args(argv), parser
@@ -1095,10 +1125,20 @@ def main(argv: list[str] | None = None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     _write_json(out / "config.json", config)
     execute(cells, budget, out, progress=not args.no_progress, tensorboard=not args.no_tensorboard)
-    # The report covers every cell of the folder, made by any of its commands.
+    doc = out / "report.md" if args.doc is None else args.doc
+    # The report of the cells first, then (only if asked) the diagnostics and the report
+    # again: a small request ends in about the time of its cells.
+    write_report(out, config, doc, stored_diagnostics(out))
+    if args.diagnostics:
+        write_report(out, config, doc, run_diagnostics(budget, out, not args.no_progress))
+    return 0
+
+
+def write_report(out: Path, config: dict, doc: Path, diagnostics: dict) -> None:
+    """``results.json`` and the report ``doc`` (with its figure) of every cell of the
+    folder, made by any of its commands (``config["runs"]``)."""
     results = stored_cells(out)
     skipped = merge_skipped([plan(*_plan_args(r))[1] for r in config["runs"]])
-    diagnostics = {} if args.no_diagnostics else run_diagnostics(budget, out, not args.no_progress)
     rows = summarize(results)
     summary = {
         "config": config,
@@ -1108,11 +1148,10 @@ def main(argv: list[str] | None = None) -> int:
         "cells": [{k: v for k, v in r.items() if k != "features"} for r in results],
     }
     _write_json(out / "results.json", summary)
-    figure = plot(results, args.doc.parent / "figures" / "laplacian_eigenvectors.png")
-    args.doc.parent.mkdir(parents=True, exist_ok=True)
-    args.doc.write_text(report(rows, skipped, diagnostics, config, figure))
-    print(f"wrote {out / 'results.json'} and {args.doc}")
-    return 0
+    figure = plot(results, doc.parent / "figures" / "laplacian_eigenvectors.png")
+    doc.parent.mkdir(parents=True, exist_ok=True)
+    doc.write_text(report(rows, skipped, diagnostics, config, figure))
+    print(f"wrote {out / 'results.json'} and {doc}")
 
 
 if __name__ == "__main__":

@@ -45,3 +45,41 @@ def test_a_folder_grows_by_resumed_commands_and_reports_every_cell(tmp_path: Pat
     table = [line for line in text.splitlines() if line.startswith("| GridMaze-7 | 11 |")]
     assert len(table) == 5 and all("| 1 |" in line for line in table)  # one seed each
     assert "RadialBasisGrid" in text  # what SFA learns xy through
+
+
+def test_a_small_request_reports_its_cells_and_runs_diagnostics_only_when_asked(
+    tmp_path: Path, monkeypatch
+) -> None:
+    # Issue 25: a new user's two-layout request ran the docs' fixed diagnostics plan
+    # (layouts nobody asked for) after its cells and had written no report at 10 minutes.
+    # Now the report (default report.md in the folder) comes with the cells, and the plan
+    # runs only under --diagnostics, after that report is written.
+    ran: list[str] = []
+
+    def fake_plan(budget):
+        def job():
+            # The cells' report is on disk before any diagnostic starts.
+            assert (out / "report.md").exists() and (out / "results.json").exists()
+            ran.append("frames_GridMaze-7")
+            return {"measured": 1.0}
+
+        return {"frames_GridMaze-7": job}
+
+    monkeypatch.setattr(laplacian_suite, "diagnostics_plan", fake_plan)
+    out = tmp_path / "run"
+    request = ["--layouts", "GridMaze-7", "--methods", "empirical", "--obs", "onehot"]
+    quiet = ["--seeds", "0", "--no-progress", "--no-tensorboard", "--n-steps", "3000"]
+    assert laplacian_suite.main([*request, *quiet, "--out", str(out)]) == 0
+    assert ran == [] and not (out / "diagnostics").exists()
+    assert json.loads((out / "results.json").read_text())["diagnostics"] == {}
+    assert "GridMaze-7" in (out / "report.md").read_text()
+
+    assert laplacian_suite.main([*request, *quiet, "--resume", str(out), "--diagnostics"]) == 0
+    assert ran == ["frames_GridMaze-7"]
+    assert json.loads((out / "results.json").read_text())["diagnostics"] == {
+        "frames_GridMaze-7": {"measured": 1.0}
+    }
+    # Diagnostics the folder holds are reported by later commands without running again.
+    assert laplacian_suite.main([*request, *quiet, "--resume", str(out)]) == 0
+    assert ran == ["frames_GridMaze-7"]
+    assert "frames_GridMaze-7" in json.loads((out / "results.json").read_text())["diagnostics"]
