@@ -86,7 +86,9 @@ and growing by one per 10,000 after (an old sample's weight falls as
 :math:`(n_0/n)^{1+l}`). Measured in ``docs/hierarchy.md``: on the room's online stack,
 the smallest of the first three canonical correlations with the PVFs went from 0.21 at
 worst (12 of 20 seeds at 0.95 or more) to 0.986 at worst on the 18 of 20 seeds that
-run, every reward at 91.6 % of the optimal or more. ``l`` held at 2 (``r = inf``) kept
+ran, every reward at 91.6 % of the optimal or more (the other two stopped on a young
+field's magnitude, fixed by :func:`~torch_incsfa.subspace.rescale_unrecorded`: since, 20
+of 20 at 0.989 or more, every reward at 90.6 % or more). ``l`` held at 2 (``r = inf``) kept
 the features (0.961 at worst) but lost seed 9's inner room (0.573). A stack whose
 layers all learn for a whole long stream of exact inputs forgets all along: the
 egocentric online stack of ``docs/egocentric.md`` keeps plain averages."""
