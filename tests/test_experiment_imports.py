@@ -130,3 +130,17 @@ def test_the_library_never_imports_the_experiments_or_benchmarks(other: str) -> 
         if target == other or target.startswith(f"{other}.")
     )
     assert not offending, "\n".join(offending)
+
+
+def test_the_library_import_graph_has_no_cycle() -> None:
+    # Issue 25: torch_incsfa._native (the build) and torch_incsfa.backends (the switch)
+    # imported each other; now the build registers its probe with the switch. The
+    # package root imports every module and every ``from . import x`` names it, so it is
+    # left out: a cycle through it is the package's own import order, not two modules'.
+    edges = {
+        name: targets - {"torch_incsfa"}
+        for name, targets in graph("torch_incsfa").items()
+        if name != "torch_incsfa"
+    }
+    assert edges, "no modules found"
+    assert find_cycle(edges) is None, f"import cycle: {' -> '.join(find_cycle(edges))}"

@@ -232,6 +232,9 @@ def is_available() -> bool:
     return native_module() is not None
 
 
+backends.native.register_native(is_available)
+
+
 def _warn_once(key: str, message: str) -> None:
     if key not in _warned:
         _warned.add(key)

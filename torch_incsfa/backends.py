@@ -30,7 +30,7 @@ from __future__ import annotations
 
 import contextlib
 import os
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 
 MODES = ("auto", "native", "torch")
 """The modes, as ``TORCH_INCSFA_BACKEND`` spells them."""
@@ -57,6 +57,7 @@ class NativeBackend:
     def __init__(self) -> None:
         self._enabled: bool | None = None  # None: from the environment
         self._strict: bool | None = None
+        self._probe: Callable[[], bool] | None = None  # torch_incsfa._native's is_available
 
     @property
     def enabled(self) -> bool:
@@ -111,9 +112,15 @@ class NativeBackend:
 
     def is_available(self) -> bool:
         """Whether the native loops can be used (builds them on first call)."""
-        from . import _native
+        # The build belongs to torch_incsfa._native, which imports this module for the
+        # switch and registers its probe here (register_native): the switch itself knows
+        # nothing of the build, and the two modules do not import each other.
+        return self._probe is not None and self._probe()
 
-        return _native.is_available()
+    def register_native(self, probe: Callable[[], bool]) -> None:
+        """Set the function :meth:`is_available` asks (``torch_incsfa._native`` does, on
+        import, which ``import torch_incsfa`` always performs)."""
+        self._probe = probe
 
     def __repr__(self) -> str:
         return f"NativeBackend(enabled={self.enabled}, strict={self.strict})"
