@@ -228,3 +228,18 @@ def test_the_new_spellings_do_not_warn(small_stream) -> None:
         sfa.learning_rates()
         assert sfa.hyper.as_constructed
         _incsfa(rule="cimca")  # the string still names CIMCA()
+
+
+def test_incsfa_keeps_ten_parameters_once_the_aliases_are_dropped() -> None:
+    # Issue 25: the constructor reads as one learner's settings; the deprecated aliases
+    # (**deprecated) go in _deprecation.REMOVED_IN, which the warning names.
+    import inspect
+
+    from torch_incsfa import IncSFA
+    from torch_incsfa._deprecation import REMOVED_IN
+
+    parameters = inspect.signature(IncSFA.__init__).parameters.values()
+    named = [p.name for p in parameters if p.name != "self" and p.kind != p.VAR_KEYWORD]
+    assert len(named) <= 10, named
+    with pytest.warns(FutureWarning, match=f"removed in {REMOVED_IN}"):
+        IncSFA(4, 1, whitening_dim=2, sync_every=10)

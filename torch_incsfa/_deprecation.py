@@ -1,9 +1,14 @@
-"""Constructor arguments of earlier versions, accepted for one more version with a warning."""
+"""Constructor arguments of earlier versions, accepted for one more version with a warning.
+
+They are dropped in :data:`REMOVED_IN` (CHANGELOG.md)."""
 
 from __future__ import annotations
 
 import warnings
 from typing import Any
+
+REMOVED_IN = "0.3.0"
+"""The version that drops the deprecated constructor arguments."""
 
 EXECUTION_POLICY = {
     "backend": "the implementation is the process-wide setting torch_incsfa.backends.native",
@@ -24,7 +29,7 @@ def deprecated_arguments(
         raise TypeError(f"{layer}.__init__() got unexpected keyword argument(s) {unknown}")
     for name in given:
         warnings.warn(
-            f"{layer}({name}=...) is deprecated and will be removed in the next version: "
+            f"{layer}({name}=...) is deprecated and will be removed in {REMOVED_IN}: "
             f"{moved[name]}",
             FutureWarning,
             stacklevel=3,
