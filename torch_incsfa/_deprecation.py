@@ -29,8 +29,7 @@ def deprecated_arguments(
         raise TypeError(f"{layer}.__init__() got unexpected keyword argument(s) {unknown}")
     for name in given:
         warnings.warn(
-            f"{layer}({name}=...) is deprecated and will be removed in {REMOVED_IN}: "
-            f"{moved[name]}",
+            f"{layer}({name}=...) is deprecated and will be removed in {REMOVED_IN}: {moved[name]}",
             FutureWarning,
             stacklevel=3,
         )
