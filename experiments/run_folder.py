@@ -6,7 +6,10 @@ every experiment command runs in (progress bar, TensorBoard writer, stop request
   command writes, :class:`RunFiles`): it names ``--resume`` (where the command has it)
   and ``--overwrite``, which removes those files, and only those, before the run starts.
 * :func:`save_checkpoint` writes a temporary file and renames it over the checkpoint, so
-  a kill at any moment leaves either the previous checkpoint or the new one.
+  a kill at any moment leaves either the previous checkpoint or the new one; it and
+  :func:`write_results` write through :func:`atomic_file`, so a write that fails (a full
+  disk, a file-size limit) removes its temporary file, keeps the file it was to replace,
+  and ends in one :class:`RunFolderError` naming the file and the cause.
 * :func:`load_checkpoint` reads with ``torch.load(weights_only=True)``: a file that holds
   anything but tensors, numbers, strings, lists, tuples and dicts (a pickle that would
   call a function) is refused before any of it runs, and a damaged file (truncated,
@@ -20,13 +23,15 @@ every experiment command runs in (progress bar, TensorBoard writer, stop request
 from __future__ import annotations
 
 import argparse
+import contextlib
+import errno
 import json
 import os
 import pickle
 import shutil
 import signal
 import sys
-from collections.abc import Iterable
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -125,6 +130,36 @@ def out_folder(parser: argparse.ArgumentParser, args: argparse.Namespace) -> Pat
     return args._out_default if args.out is None else args.out
 
 
+@contextlib.contextmanager
+def atomic_file(path: Path) -> Iterator[Path]:
+    """``with atomic_file(path) as tmp: write(tmp)``: the block writes ``path.tmp``, which
+    then replaces ``path``. If the block fails to write (``OSError``, or the
+    ``RuntimeError`` with which ``torch.save``'s zip writer reports a short write), the
+    temporary file is removed, ``path`` keeps what it held, and :class:`RunFolderError`
+    names the file and the cause."""
+    tmp = path.with_name(path.name + ".tmp")
+    try:
+        yield tmp
+        tmp.replace(path)
+    except (OSError, RuntimeError) as exc:
+        tmp.unlink(missing_ok=True)
+        raise RunFolderError(_unwritten(path, exc)) from None
+
+
+def _unwritten(path: Path, exc: BaseException) -> str:
+    if isinstance(exc, OSError) and exc.errno in (errno.ENOSPC, errno.EFBIG, errno.EDQUOT):
+        cause = exc.strerror
+    elif isinstance(exc, OSError):
+        cause = f"{type(exc).__name__}: {exc.strerror or exc}"
+    else:  # torch.save: "[enforce fail at inline_container.cc] unexpected pos ..."
+        cause = "the write stopped short, as on a full disk or past a file-size limit"
+    kept = "it keeps its previous content" if path.exists() else "it was not created"
+    return (
+        f"could not write {path} ({cause}); {kept}. Make room, then run the command again "
+        "(a resumable one with --resume continues from its last checkpoint)"
+    )
+
+
 def write_results(
     out: Path, summary: dict, features: dict, places: dict[str, tuple[dict, dict]]
 ) -> None:
@@ -141,23 +176,26 @@ def write_results(
     for place, (place_summary, tensors) in places.items():
         place_dir = out / place
         place_dir.mkdir(exist_ok=True)
-        (place_dir / "results.json").write_text(json.dumps(place_summary, indent=2))
-        torch.save(tensors, place_dir / "features.pt")
+        with atomic_file(place_dir / "results.json") as tmp:
+            tmp.write_text(json.dumps(place_summary, indent=2))
+        with atomic_file(place_dir / "features.pt") as tmp:
+            torch.save(tensors, tmp)
     if len(places) == 1:
         summary |= next(iter(places.values()))[0]
-    (out / "results.json").write_text(json.dumps(summary, indent=2))
-    torch.save(features, out / "features.pt")
+    with atomic_file(out / "results.json") as tmp:
+        tmp.write_text(json.dumps(summary, indent=2))
+    with atomic_file(out / "features.pt") as tmp:
+        torch.save(features, tmp)
 
 
 def save_checkpoint(state: dict, path: Path) -> None:
     """``torch.save(state)`` to ``path`` atomically: to ``path.tmp``, flushed to disk,
-    then renamed over ``path`` (a kill at any point leaves the old file or the new)."""
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
+    then renamed over ``path`` (a kill at any point leaves the old file or the new; a
+    failed write, :func:`atomic_file`)."""
+    with atomic_file(path) as tmp, open(tmp, "wb") as f:
         torch.save(state, f)
         f.flush()
         os.fsync(f.fileno())
-    tmp.replace(path)
 
 
 def load_checkpoint(path: Path, *, keys: Iterable[str] = (), remedy: str) -> dict[str, Any]:

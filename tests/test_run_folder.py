@@ -322,3 +322,44 @@ def test_the_runner_turns_a_signal_into_a_stop_request_and_restores_the_handlers
     assert (tmp_path / "run" / "tensorboard").is_dir()
     with Runner(tmp_path / "plain", desc="test") as runner:  # no catch_stop: untouched
         assert signal.getsignal(signal.SIGINT) is before
+
+
+def _limited_to(kilobytes: int):
+    """A ``preexec_fn`` that caps the size of any file the child writes (``ulimit -f``),
+    as a full disk behaves: the write that crosses it fails with EFBIG."""
+
+    def limit() -> None:
+        import resource
+
+        resource.setrlimit(resource.RLIMIT_FSIZE, (kilobytes * 1024, kilobytes * 1024))
+
+    return limit
+
+
+def test_a_full_disk_ends_in_one_line_and_keeps_the_last_checkpoint(tmp_path: Path) -> None:
+    # Issue 25: under a 200 kB file-size limit this command ended with a raw
+    # "RuntimeError: [enforce fail at inline_container.cc:672] . unexpected pos ..." and
+    # left checkpoint.pt.tmp behind. At 600 kB the checkpoints of the first steps fit and
+    # a later one does not (the checkpoint grows with the run).
+    out = tmp_path / "run"
+    flags = ["--explore-steps", "3000", "--exploit-steps", "1000", "--checkpoint-every", "500",
+             "--no-progress", "--no-tensorboard"]  # fmt: skip
+    proc = subprocess.run(
+        [sys.executable, "-m", "experiments.incsfa_td", "--out", str(out), *flags],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        check=False,
+        preexec_fn=_limited_to(600),
+    )
+    assert proc.returncode == 2, proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1, proc.stderr
+    assert "could not write" in lines[0] and "checkpoint.pt" in lines[0]
+    assert "full disk" in lines[0] and "--resume" in lines[0]
+    assert not list(out.rglob("*.tmp"))
+    state = read_checkpoint(out)  # the last good one
+    assert 0 < state["total_steps"] < 3000 + 2 * (1000 + 1000)
+    # With room again, --resume finishes the run.
+    assert _run(["--resume", str(out), "--no-progress", "--no-tensorboard"]) == 0
+    assert (out / "results.json").exists() and not list(out.rglob("*.tmp"))
