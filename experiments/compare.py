@@ -29,7 +29,7 @@ from .agents.incsfa_td import Config
 from .cli import flag_type
 from .figures import moving_average
 from .protocol import PLACES
-from .run_folder import RunFolderError, load_checkpoint
+from .run_folder import RunFolderError, load_checkpoint, save_figure
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -203,7 +203,7 @@ def plot(runs: dict[str, list[dict]], path: Path) -> None:
     handles, labels = axes[0, 0].get_legend_handles_labels()
     fig.legend(handles, labels, loc="outside lower center", ncol=len(labels), fontsize=8,
                frameon=False)  # fmt: skip
-    fig.savefig(path, dpi=120)
+    save_figure(fig, path, dpi=120)
     plt.close(fig)
 
 

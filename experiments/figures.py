@@ -14,6 +14,7 @@ from torch import Tensor
 from .analysis import pvfs
 from .envs import VisualRoom
 from .envs.visual_room import GRID_SIZE, INNER_ROOM
+from .run_folder import save_figure
 
 SMOOTHING = 200
 """Width (steps) of the moving average in the reward-per-step panel."""
@@ -110,7 +111,7 @@ def plot_features(features: Tensor, env: VisualRoom, path: Path, k: int = 5) -> 
         "the first LEM eigenvectors",
         fontsize=10,
     )
-    fig.savefig(path, dpi=120)
+    save_figure(fig, path, dpi=120)
     plt.close(fig)
 
 
@@ -157,7 +158,7 @@ def _plot_trajectory_embeddings(
     fig.legend(handles=handles, loc="lower center", ncol=2, fontsize=8, frameon=False)
     fig.suptitle(title, fontsize=10)
     fig.tight_layout(rect=(0, 0.08, 1, 0.94))
-    fig.savefig(path, dpi=120)
+    save_figure(fig, path, dpi=120)
     plt.close(fig)
 
 
@@ -215,7 +216,7 @@ def plot_rewards(results: dict, places: tuple[str, ...], value_steps: int, path:
     ax.set_title("Same features, different reward functions", fontsize=10)
     ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.15), ncol=2, fontsize=8, frameon=False)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    save_figure(fig, path, dpi=120)
     plt.close(fig)
 
 

@@ -57,7 +57,7 @@ from .envs.visual_room import IMAGE_SIZE
 from .feature_sources import CellTableFeatures, IncSFAFeatures
 from .hierarchy_figures import field_maps_image, plot_layer_curves, plot_layers
 from .protocol import LAYER_OVERRIDES, PLACES, incsfa_arguments
-from .run_folder import RunFiles, RunFolderError, add_out_flags, out_folder
+from .run_folder import RunFiles, RunFolderError, add_out_flags, out_folder, save_figure
 from .tensorboard_log import write_image
 
 MODELS = ("hierarchy", "flat")
@@ -436,7 +436,7 @@ def plot_comparison(results: dict, path: Path) -> None:
     axes[2].set_xticklabels(models)
     axes[0].legend(loc="lower right")
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    save_figure(fig, path, dpi=120)
     plt.close(fig)
 
 

@@ -18,6 +18,7 @@ from torch import Tensor
 
 from .envs import VisualRoom
 from .figures import draw_feature_map, feature_maps_legend
+from .run_folder import save_figure
 from .tensorboard_log import feature_map_image
 
 
@@ -66,7 +67,7 @@ def plot_layers(fields: Tensor, top: Tensor, env: VisualRoom, columns: int, path
         "value; bottom: the top layer's slowest features",
         fontsize=10,
     )
-    fig.savefig(path, dpi=110)
+    save_figure(fig, path, dpi=110)
     plt.close(fig)
 
 
@@ -120,5 +121,5 @@ def plot_layer_curves(rows: list[dict], path: Path) -> None:
         ax.tick_params(labelsize=8)
     fig.suptitle("How each layer of the stack trained (online: all layers at once)", fontsize=10)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    save_figure(fig, path, dpi=110)
     plt.close(fig)

@@ -72,7 +72,7 @@ from .laplacian_metrics import (
     ground_truth,
     with_constant,
 )
-from .run_folder import RunFiles, RunFolderError, add_out_flags, out_folder
+from .run_folder import RunFiles, RunFolderError, add_out_flags, out_folder, save_figure
 
 COMMAND = "python -m experiments.laplacian_suite"
 RUN_FILES = RunFiles(
@@ -987,7 +987,7 @@ def plot(results: list[dict], path: Path) -> tuple[Path, list[str]] | None:
                     ax.set_ylabel(f"{name}\nvector {k}", fontsize=7)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
+    save_figure(fig, path, dpi=110)
     plt.close(fig)
     return path, layouts
 

@@ -49,7 +49,7 @@ from .analysis import (
 from .cli import SEEDS, command_module, flag_type, parse_seeds
 from .envs.visual_room import IMAGE_PIXELS
 from .protocol import PLACES, incsfa_arguments
-from .run_folder import RunFiles, RunFolderError
+from .run_folder import RunFiles, RunFolderError, save_figure
 
 ROOT = Path(__file__).resolve().parents[1]
 SOURCES = ("incsfa", "pvf", "batch-sfa")
@@ -563,7 +563,7 @@ def plot(rows: list[dict], figures: Path) -> None:
         axis.set_xlabel("value basis")
     left.set_title("features (end of every phase), a dot per run", fontsize=10)
     right.set_title("control (both places), a dot per run and place", fontsize=10)
-    fig.savefig(figures / "robustness.png", dpi=120)
+    save_figure(fig, figures / "robustness.png", dpi=120)
     plt.close(fig)
 
     fig, axes = plt.subplots(2, 3, figsize=(13, 7.6), layout="constrained")
@@ -622,7 +622,7 @@ def plot(rows: list[dict], figures: Path) -> None:
     unique = dict(zip(labels, handles, strict=True))  # one entry per label
     fig.legend(list(unique.values()), list(unique), loc="outside lower center",
                ncol=len(unique), fontsize=8, frameon=False)  # fmt: skip
-    fig.savefig(figures / "robustness_sensitivity.png", dpi=120)
+    save_figure(fig, figures / "robustness_sensitivity.png", dpi=120)
     plt.close(fig)
 
 

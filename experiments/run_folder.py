@@ -160,6 +160,13 @@ def _unwritten(path: Path, exc: BaseException) -> str:
     )
 
 
+def save_figure(fig: Any, path: Path, *, dpi: int) -> None:
+    """``fig.savefig(path, dpi=dpi)`` through :func:`atomic_file` (the format from
+    ``path``'s suffix): a full disk leaves no half image and ends in one error."""
+    with atomic_file(path) as tmp:
+        fig.savefig(tmp, dpi=dpi, format=path.suffix.lstrip(".") or "png")
+
+
 def write_results(
     out: Path, summary: dict, features: dict, places: dict[str, tuple[dict, dict]]
 ) -> None:

@@ -59,7 +59,7 @@ from .analysis import cell_features, pvf_similarity
 from .cli import add_config_flags, build_config, checked, flag_type, given_values, redefault
 from .envs import VisualRoom
 from .protocol import PLACES, ModelLookAhead, RoomProtocol, SlowFeatureLayer, incsfa_arguments
-from .run_folder import RunFiles, RunFolderError, Runner, add_out_flags, out_folder
+from .run_folder import RunFiles, RunFolderError, Runner, add_out_flags, out_folder, save_figure
 
 PROG = "python -m experiments.torchrl_td"
 RUN_FILES = RunFiles(PROG, ("results.json", "reward_per_step.png", "tensorboard"))
@@ -352,7 +352,7 @@ def plot_rewards(rewards: dict, results: dict, value_steps: int, path: Path) -> 
     ax.set_title("torchrl collector + IncSFA + TD(0) value head (dashed: optimal)", fontsize=10)
     ax.legend(loc="upper left")  # the random-walk phase leaves that corner empty
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    save_figure(fig, path, dpi=120)
     plt.close(fig)
 
 
