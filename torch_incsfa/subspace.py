@@ -119,7 +119,7 @@ def rescale_unrecorded(change: Tensor, statistic: Tensor, eigenvalues: Tensor) -
     carried = ((t @ statistic) * t).sum(1)  # (K,) diag(T S T^T)
     # Below the statistic's rounding a direction has no recorded part to stand for it
     # (the slow solve leaves it out, as a direction the data has not shown).
-    recorded = carried > rounding * float(carried.max().clamp_min(0))
+    recorded = carried > rounding * carried.max().clamp_min(0)
     ratio = unrecorded * eigenvalues.to(moments) / carried.clamp_min(TINY)
     scale = torch.where(recorded & (ratio > UNRECORDED_RATIO), (1 + ratio).sqrt(), 1)
     return (scale[:, None] * t).to(change.dtype)

@@ -920,9 +920,6 @@ struct Reframe {
   const T* change = nullptr;  // (K, K)
 };
 
-// The frame statistics of one CCIPCA layer, in place on its buffers, and the
-// re-orthonormalisations that move the frame: the part of CCIPCA._finish_step every loop
-// shares, whatever the layout of its vectors.
 // subspace.rescale_unrecorded: each row of the change (layer dtype) scaled so that the
 // carried covariance holds, along each new frame direction, CCIPCA's estimate of the
 // variance the old frame could not record: s_j = sqrt(1 + (1 - r_j) lambda_j / c_j).
@@ -942,6 +939,9 @@ at::Tensor rescale_unrecorded(const at::Tensor& change, const at::Tensor& covari
   return (scale.unsqueeze(1) * t).to(change.scalar_type());
 }
 
+// The frame statistics of one CCIPCA layer, in place on its buffers, and the
+// re-orthonormalisations that move the frame: the part of CCIPCA._finish_step every loop
+// shares, whatever the layout of its vectors.
 template <typename T>
 struct Frame {
   CCIPCAHyper h;
