@@ -305,3 +305,23 @@ def test_loading_a_checkpoint_never_restarts():
     again.load_state_dict(state)
     again(x[4_000:4_100])
     assert int(again[2].whitening.n_samples) == before + 100
+
+
+def test_output_maps_are_what_the_versions_compare():
+    """One row per map: an IncSFA's own, a ReceptiveFields' fields; the drift of a map from
+    itself is 0, from an earlier map what the versions measure (the layer bumps once it
+    passes the tolerance)."""
+    x = _mixed_stream(4_000, seed=3)
+    layer = IncSFA(6, 3, whitening_dim=6)
+    layer(x[:1_000])
+    weight, basis, covariance = lineage.output_maps(layer)
+    assert weight.shape == (1, 3, 6) and torch.equal(weight[0], layer.weight)
+    assert basis.shape[0] == covariance.shape[0] == 1
+    assert float(lineage.subspace_drift(weight, weight, basis, covariance).max()) < 1e-6
+    fields = ReceptiveFields(IncSFA, image_size=4, field_size=2, stride=2, out_features=2,
+                             whitening_dim=4)  # fmt: skip
+    fields(torch.randn(300, 16, generator=torch.Generator().manual_seed(0)))
+    weight, basis, covariance = lineage.output_maps(fields)
+    assert weight.shape == (4, 2, 4)
+    assert torch.equal(weight[3], fields.layers[3].weight)
+    assert basis.shape[:2] == covariance.shape[:2] and covariance.shape[0] == 4

@@ -250,22 +250,21 @@ class StatefulLayer(nn.Module):
         if tick == self.__dict__.get("_map_tick"):
             return
         self.__dict__["_map_tick"] = tick
-        maps = [layer._map_geometry() for layer in self._map_layers()]
-        if not maps or any(m is None for m in maps):
-            return
-        reference = self.__dict__.get("_map_reference")
-        weights = [weight.detach().clone() for weight, _, _ in maps]  # type: ignore[misc]
-        if reference is None or [r.shape for r in reference] != [w.shape for w in weights]:
-            self.__dict__["_map_reference"] = weights
-            return
         # One batched computation for all the maps: one layer, or the fields of a
         # ReceptiveFields, all built alike (the same shapes).
-        weight, basis, covariance = (torch.stack(part) for part in zip(*maps, strict=True))
-        old = torch.stack(reference).to(weight.device)
-        drift = float(lineage.subspace_drift(weight, old, basis, covariance).mean())
+        maps = lineage.output_maps(self)
+        if maps is None:
+            return
+        weight, basis, covariance = maps
+        reference = self.__dict__.get("_map_reference")
+        if reference is None or reference.shape != weight.shape:
+            self.__dict__["_map_reference"] = weight.detach().clone()
+            return
+        drift = float(lineage.subspace_drift(weight, reference.to(weight.device), basis,
+                                             covariance).mean())  # fmt: skip
         if drift > tolerance:
             self.__dict__["_map_version"] = self.__dict__.get("_map_version", 0) + 1
-            self.__dict__["_map_reference"] = weights
+            self.__dict__["_map_reference"] = weight.detach().clone()
 
     def _publish(self, y: Tensor, x: object) -> Tensor:
         """``y`` carrying the version of the map that made it from ``x``."""

@@ -68,6 +68,7 @@ __all__ = [
     "STACKED_AMNESIA",
     "carry",
     "learning_of",
+    "output_maps",
     "subspace_drift",
     "tag",
     "version_of",
@@ -119,6 +120,23 @@ def tag(y: Tensor, version: Any, learning: bool = False) -> Tensor:
 def carry(y: Tensor, x: object) -> Tensor:
     """``y`` carrying what ``x`` carries: a fixed map's output stands for its input."""
     return tag(y, version_of(x), learning_of(x))
+
+
+def output_maps(layer: Any) -> tuple[Tensor, Tensor, Tensor] | None:
+    """What a stateful layer's versions compare: ``(weight (F, J, I), basis (F, K, I),
+    covariance (F, K, K))``, its output map and its input's covariance in a basis of the
+    input's principal subspace, one row per layer whose map makes its output (``F = 1``
+    for an :class:`~torch_incsfa.IncSFA` or :class:`~torch_incsfa.CCIPCA`, the fields of
+    a :class:`~torch_incsfa.ReceptiveFields`); ``None`` for a layer without a linear map.
+
+    ``subspace_drift(*output_maps(layer))`` with an earlier ``weight`` in place of the
+    reference is how far the layer's outputs moved since (the experiments' training
+    curves of a stack's layers)."""
+    maps = [part._map_geometry() for part in layer._map_layers()]
+    if not maps or any(m is None for m in maps):
+        return None
+    weight, basis, covariance = (torch.stack(part) for part in zip(*maps, strict=True))
+    return weight, basis, covariance
 
 
 def subspace_drift(weight: Tensor, reference: Tensor, basis: Tensor, covariance: Tensor) -> Tensor:

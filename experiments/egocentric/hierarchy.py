@@ -32,11 +32,13 @@ import json
 import sys
 import time
 from dataclasses import asdict
+from pathlib import Path
 
 import torch
 from torch import Tensor
 
 from experiments.common.run_folder import run_command
+from experiments.egocentric.layer_log import LayerLog
 from experiments.egocentric.measures import (
     N_TARGETS,
     onehot_sfa,
@@ -123,16 +125,29 @@ def references(layout: str, seed: int, archs: list[Architecture], *, n_steps: in
 
 def online_against_batch(layout: str, seed: int, arch: Architecture, n_steps: int, *,
                          k: int = 7, tile_px: int = 4, texture_seed: int = 0,
-                         training: str = "all-at-once",
-                         upper_dtype: str = "float32") -> dict:  # fmt: skip
+                         training: str = "all-at-once", upper_dtype: str = "float32",
+                         figures: Path | None = None, records: int = 40,
+                         tensorboard: bool = True) -> dict:  # fmt: skip
     """Online (``training``: one of :data:`TRAININGS`; ``upper_dtype``: a key of
     :data:`~experiments.egocentric.stacks.UPPER_DTYPES`) against batch on one walk, as a
-    JSON-able row."""
+    JSON-able row. With ``figures``, the pass is recorded ``records`` times into the run's
+    folder under it (:class:`~experiments.egocentric.layer_log.LayerLog`: the per-layer
+    curves and maps, and with ``tensorboard`` their TensorBoard events)."""
     world = EgoWorld(layout, k=k, tile_px=tile_px, texture_seed=texture_seed)
     states, is_init = ego_random_walk(world, n_steps, generator=torch.Generator().manual_seed(seed))
     pvfs = position_pvfs(world, N_TARGETS + 1)[:, 1:]
+    log = None
+    if figures is not None:
+        run = f"{layout}-{arch.name}-{training}-seed{seed}"
+        title = (f"{layout}, {arch.describe()}, {training}, {upper_dtype} above the fields, "
+                 f"seed {seed}, {n_steps:,} steps")  # fmt: skip
+        log = LayerLog(world, pvfs, figures / run, title, arch.field_features, tensorboard)
     online, seconds = online_features(world, states, is_init, arch, training=training,
-                                      dtype=UPPER_DTYPES[upper_dtype])  # fmt: skip
+                                      dtype=UPPER_DTYPES[upper_dtype], on_record=log,
+                                      record_every=max(1, n_steps // records),
+                                      seed=seed)  # fmt: skip
+    if log is not None:
+        log.finish()
     start = time.perf_counter()
     batch, _ = hierarchy_features(world, states, is_init, arch)
     batch_seconds = time.perf_counter() - start
@@ -191,8 +206,21 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--upper-dtype", choices=UPPER_DTYPES, default="float32",
                         help="with --online: the statistics of the stages above the fields "
                         "(default: the library's float32)")  # fmt: skip
+    parser.add_argument("--figures", type=Path,
+                        help="with --online: record every stage of every run RECORDS times "
+                        "into DIR/<layout>-<architecture>-<training>-seed<S>/: "
+                        "layer_curves.json, layer_curves.png, layers.png, "
+                        "tensorboard/")  # fmt: skip
+    parser.add_argument("--records", type=int, default=40,
+                        help="with --figures: records per run (default 40)")  # fmt: skip
+    parser.add_argument("--no-tensorboard", action="store_true",
+                        help="with --figures: no TensorBoard events")  # fmt: skip
     args, names = parse_view_args(parser, argv)
     known = ARCHITECTURES | SWEEP
+    if args.records < 1:
+        parser.error(f"--records must be >= 1, got {args.records}")
+    if args.figures is not None and not args.online:
+        parser.error("--figures records the online stacks: it needs --online")
     if any(a not in known for a in args.archs.split(",")):
         parser.error(f"unknown architecture in {args.archs}; known: {', '.join(known)}")
     archs = [known[a] for a in args.archs.split(",")]
@@ -201,7 +229,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.online:
         found = [online_against_batch(name, seed, arch, args.steps, k=args.k,
                                       tile_px=args.tile_px, texture_seed=args.texture_seed,
-                                      training=args.training, upper_dtype=args.upper_dtype)
+                                      training=args.training, upper_dtype=args.upper_dtype,
+                                      figures=args.figures, records=args.records,
+                                      tensorboard=not args.no_tensorboard)
                  for name in names for arch in archs for seed in args.seeds]  # fmt: skip
         for r in found:
             print(json.dumps(r), flush=True)

@@ -18,6 +18,7 @@ the walk's visit and transition counts, in float64.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
@@ -190,12 +191,37 @@ def _solve(layer: nn.Module) -> None:
 @torch.no_grad()
 def online_features(world: EgoWorld, states: Tensor, is_init: Tensor, arch: Architecture,
                     chunk: int = 500, training: str = "all-at-once",
-                    dtype: torch.dtype | None = None) -> tuple[Tensor, float]:  # fmt: skip
+                    dtype: torch.dtype | None = None,
+                    on_record: Callable[[nn.Sequential, int], None] | None = None,
+                    record_every: int = 0, seed: int = 0) -> tuple[Tensor, float]:  # fmt: skip
     """One pass of the walk through the online stack (``training``: one of
     :data:`TRAININGS`; ``dtype``: that of :func:`build_stack`); the eval-mode features of
-    every state ``(n_states, out)`` float64 and the seconds the pass took."""
+    every state ``(n_states, out)`` float64 and the seconds the pass took.
+
+    ``seed`` seeds the layers' random starts (each IncSFA's first slow directions and those
+    it restarts from, drawn from torch's global RNG, which is left as it was): the same
+    walk and seed give the same stack. Before the eigen rule's first solve, and after each
+    restart, a stage's outputs are those of its random start, and the stages above learn
+    from them: unseeded, two runs of the same walk differed by 0.3 in the top's first
+    feature after 6,000 steps of GridMaze-7.
+
+    ``on_record(stack, step)`` is called once the pass has crossed every multiple of
+    ``record_every`` steps (at a chunk's end) and at its end; its time is not counted in
+    the seconds (the training curves of :mod:`~experiments.egocentric.layer_curves`)."""
     if training not in TRAININGS:
         raise ValueError(f"training must be one of {', '.join(TRAININGS)}, got {training!r}")
+    if on_record is not None and record_every < 1:
+        raise ValueError(f"record_every must be >= 1 with on_record, got {record_every}")
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        return _one_pass(world, states, is_init, arch, chunk, training, dtype, on_record,
+                         record_every)  # fmt: skip
+
+
+def _one_pass(world: EgoWorld, states: Tensor, is_init: Tensor, arch: Architecture, chunk: int,
+              training: str, dtype: torch.dtype | None,
+              on_record: Callable[[nn.Sequential, int], None] | None,
+              record_every: int) -> tuple[Tensor, float]:  # fmt: skip
     stack = build_stack(world, arch, dtype)
     views = world.views.reshape(world.n_states, -1)
     learning = [i for i, m in enumerate(stack) if hasattr(m, "reset_stream")]
@@ -203,15 +229,27 @@ def online_features(world: EgoWorld, states: Tensor, is_init: Tensor, arch: Arch
     # its j-th learning stage, the stages below it frozen.
     parts = [len(stack)] if training == "all-at-once" else [i + 1 for i in learning]
     bounds = torch.linspace(0, len(states), len(parts) + 1).long().tolist()
+    recording = 0.0  # seconds spent in on_record, left out of the pass's
+
+    def record(step: int) -> None:
+        nonlocal recording
+        began = time.perf_counter()
+        on_record(stack, step)
+        recording += time.perf_counter() - began
+
     start = time.perf_counter()
     for j, end in enumerate(parts):
         below = stack[:end]
         for begin in range(bounds[j], bounds[j + 1], chunk):
-            part = slice(begin, min(begin + chunk, bounds[j + 1]))
-            _forward(below, views[states[part]], is_init[part])
+            stop = min(begin + chunk, bounds[j + 1])
+            _forward(below, views[states[begin:stop]], is_init[begin:stop])
+            if on_record is not None and stop // record_every > begin // record_every:
+                record(stop)
         if training == "layer-by-layer":
             _solve(stack[end - 1])
             stack[end - 1].eval()
-    seconds = time.perf_counter() - start
+    if on_record is not None and len(states) % record_every:
+        record(len(states))
+    seconds = time.perf_counter() - start - recording
     stack.eval()
     return stack(views).double(), seconds

@@ -142,12 +142,13 @@ def hardest_goal(world: EgoWorld) -> int:
 
 def learn_features(source: str, world: EgoWorld, states: Tensor, is_init: Tensor,
                    arch: Architecture, out_features: int,
-                   upper_dtype: str = UPPER_DTYPE) -> Tensor:  # fmt: skip
+                   upper_dtype: str = UPPER_DTYPE, seed: int = 0) -> Tensor:  # fmt: skip
     """The feature table ``(n_states, out_features)`` float64 of ``source`` (one of
     :data:`FEATURES`) learned from the walk ``states``; ``arch``'s top stage is resized
     to ``out_features`` (``onehot`` has ``n_states`` columns whatever it is); the online
     stacks' stages above the fields keep ``upper_dtype`` statistics (a key of
-    :data:`~experiments.egocentric.stacks.UPPER_DTYPES`)."""
+    :data:`~experiments.egocentric.stacks.UPPER_DTYPES`) and start from ``seed``
+    (:func:`~experiments.egocentric.stacks.online_features`)."""
     if source not in FEATURES:
         raise ValueError(f"source must be one of {', '.join(FEATURES)}, got {source!r}")
     if source in ("onehot", "onehot-sfa"):
@@ -161,7 +162,7 @@ def learn_features(source: str, world: EgoWorld, states: Tensor, is_init: Tensor
         return hierarchy_features(world, states, is_init, arch)[0]
     training = TRAININGS[1] if source == "stack" else TRAININGS[0]
     return online_features(world, states, is_init, arch, training=training,
-                           dtype=UPPER_DTYPES[upper_dtype])[0]  # fmt: skip
+                           dtype=UPPER_DTYPES[upper_dtype], seed=seed)[0]  # fmt: skip
 
 
 def _greedy(state: int, nxt: Tensor, goal_next: Tensor, values_next: Tensor,
@@ -290,7 +291,8 @@ def _row(world: EgoWorld, layout: str, source: str, seed: int, steps: int, arch:
          out_features: int, goal_cell: int, upper_dtype: str) -> dict:  # fmt: skip
     states, is_init = ego_random_walk(world, steps, generator=torch.Generator().manual_seed(seed))
     start = time.perf_counter()
-    features = learn_features(source, world, states, is_init, arch, out_features, upper_dtype)
+    features = learn_features(source, world, states, is_init, arch, out_features, upper_dtype,
+                              seed)  # fmt: skip
     seconds = time.perf_counter() - start
     pvfs = position_pvfs(world, N_TARGETS + 1)[:, 1:]
     similarity = subspace_similarity(features[:, :N_TARGETS], pvfs)

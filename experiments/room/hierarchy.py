@@ -266,11 +266,9 @@ class HierarchyFeatures(CellTableFeatures):
         first 3 canonical correlations with the PVFs; every layer's slowness (the fields'
         averaged over the fields)."""
         layers = self.stack[0].layers
-        weights = torch.stack([layer.weight for layer in layers])  # (F, J_f, I_f)
+        weights, frames, moments = lineage.output_maps(self.stack[0])  # (F, J_f, I_f), ...
         drift = None
         if previous is not None:
-            frames = torch.stack([layer.whitening.frame for layer in layers])
-            moments = torch.stack([layer.whitening.frame_covariance for layer in layers])
             drift = lineage.subspace_drift(weights, previous, frames, moments)
         slowness = torch.stack([layer.slowness for layer in layers]).double().mean(0)
         row = {

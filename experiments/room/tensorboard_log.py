@@ -160,8 +160,10 @@ def feature_map_image(
     *,
     cell_px: int = CELL_PX,
     columns: int = COLUMNS,
+    grid: tuple[int, int] = (GRID_SIZE, GRID_SIZE),
 ) -> Tensor:
-    """The features over the room as one RGB image: a tile per feature.
+    """The features over the room (or any grid of cells) as one RGB image: a tile per
+    feature.
 
     Each feature is divided by its largest absolute value over the free cells (a
     feature's sign and scale are arbitrary), then coloured by :data:`COLOUR_MAP`
@@ -172,13 +174,15 @@ def feature_map_image(
         free_cells: the ``(row, col)`` of each of the ``n_cells`` free cells.
         cell_px: pixels per cell.
         columns: tiles per row (at most J are used).
+        grid: ``(height, width)`` in cells of a tile (the room's 6 x 6 by default; a
+            grid layout's for the egocentric study).
 
     Returns:
         ``(H, W, 3)`` uint8 image (``add_image(..., dataformats="HWC")``).
 
     Raises:
         ValueError: if ``features`` is not ``(len(free_cells), J)``, or ``cell_px`` or
-            ``columns`` is below 1.
+            ``columns`` is below 1, or a free cell lies outside ``grid``.
 
     Examples:
         Two features on two free cells, (0, 0) and (0, 1): two 120-pixel tiles.
@@ -198,6 +202,9 @@ def feature_map_image(
         )
     if cell_px < 1 or columns < 1:
         raise ValueError(f"cell_px and columns must be >= 1, got {cell_px} and {columns}")
+    outside = [(r, c) for r, c in free_cells if not (0 <= r < grid[0] and 0 <= c < grid[1])]
+    if outside:
+        raise ValueError(f"free cells {outside[:3]} lie outside the {grid[0]} x {grid[1]} grid")
     n_features = features.shape[1]
     values = torch.nan_to_num(features.double().T, nan=0.0, posinf=0.0, neginf=0.0)  # (J, n)
     scale = values.abs().amax(1, keepdim=True)
@@ -205,30 +212,37 @@ def feature_map_image(
     index = ((normed + 1) * 127.5).round().long().clamp(0, 255)  # (J, n) rows of the map
     fixed = torch.tensor([(0, 0, 0), WALL_RGB], dtype=torch.uint8)  # gap, wall
     table = torch.cat([fixed, _colour_table()[index.reshape(-1)]])  # (2 + J n, 3)
-    layout = _pixel_layout(tuple(map(tuple, free_cells)), n_features, cell_px, columns)
+    cells = tuple(map(tuple, free_cells))
+    layout = _pixel_layout(cells, n_features, cell_px, columns, tuple(grid))
     # index_select: a quarter of the time of table[layout] (0.6 ms for 12 features)
     return table.index_select(0, layout.reshape(-1)).reshape(*layout.shape, 3)
 
 
 @cache
 def _pixel_layout(
-    free_cells: tuple[tuple[int, int], ...], n_features: int, cell_px: int, columns: int
+    free_cells: tuple[tuple[int, int], ...],
+    n_features: int,
+    cell_px: int,
+    columns: int,
+    grid: tuple[int, int],
 ) -> Tensor:
     """``(H, W)`` row of :func:`feature_map_image`'s colour table per pixel: 0 the gaps,
     1 the walls, ``2 + j n_cells + i`` feature j at free cell i (made once per layout)."""
-    cell = torch.ones(GRID_SIZE, GRID_SIZE, dtype=torch.long)  # walls
+    cell = torch.ones(*grid, dtype=torch.long)  # walls
     for i, (r, c) in enumerate(free_cells):
         cell[r, c] = 2 + i
-    cell = cell.repeat_interleave(cell_px, 0).repeat_interleave(cell_px, 1)  # (T, T)
-    tile = GRID_SIZE * cell_px
+    cell = cell.repeat_interleave(cell_px, 0).repeat_interleave(cell_px, 1)  # (T_h, T_w)
+    tile_h, tile_w = grid[0] * cell_px, grid[1] * cell_px
     columns = min(columns, n_features)
     n_rows = -(-n_features // columns)
-    step = tile + GAP_PX
-    layout = torch.zeros(n_rows * step - GAP_PX, columns * step - GAP_PX, dtype=torch.long)
+    layout = torch.zeros(
+        n_rows * (tile_h + GAP_PX) - GAP_PX, columns * (tile_w + GAP_PX) - GAP_PX, dtype=torch.long
+    )
     for j in range(n_features):
         r, c = divmod(j, columns)
+        top, left = r * (tile_h + GAP_PX), c * (tile_w + GAP_PX)
         offset = torch.where(cell >= 2, j * len(free_cells), 0)
-        layout[r * step : r * step + tile, c * step : c * step + tile] = cell + offset
+        layout[top : top + tile_h, left : left + tile_w] = cell + offset
     return layout
 
 
