@@ -10,7 +10,7 @@ import json
 import pytest
 import torch
 
-from experiments.egocentric.figures import centre_field, state_map_image
+from experiments.egocentric.figures import centre_field, onto, state_map_image
 from experiments.egocentric.hierarchy import main
 from experiments.egocentric.layer_curves import layer_record, stage_names, stage_outputs
 from experiments.egocentric.layer_log import LayerLog
@@ -137,3 +137,15 @@ def test_the_command_refuses_figures_without_online(tmp_path, capsys):
     with pytest.raises(SystemExit):
         main(["--layouts", "GridMaze-7", "--online", "--records", "0"])
     assert not any(tmp_path.iterdir())
+
+
+def test_onto_recovers_targets_inside_the_span_and_nothing_outside():
+    g = torch.Generator().manual_seed(0)
+    targets = torch.randn(50, 2, generator=g, dtype=torch.float64)
+    mixed = targets @ torch.randn(2, 3, generator=g, dtype=torch.float64) + 5.0
+    assert torch.allclose(onto(mixed, targets), targets - targets.mean(0), atol=1e-10)
+    centred = targets - targets.mean(0)
+    other = torch.randn(50, 1, generator=g, dtype=torch.float64)
+    other = other - other.mean(0)
+    orthogonal = other - centred @ torch.linalg.lstsq(centred, other).solution
+    assert float(onto(orthogonal, targets).abs().max()) < 1e-10  # none of the targets in it

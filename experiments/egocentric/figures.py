@@ -15,6 +15,7 @@ from __future__ import annotations
 from functools import cache
 from pathlib import Path
 
+import torch
 from torch import Tensor
 
 from experiments.common.run_folder import save_figure
@@ -22,7 +23,7 @@ from experiments.envs.egocentric import HEADINGS, EgoWorld
 from experiments.room.figures import FEATURE_CMAP, WALL_COLOUR
 from experiments.room.tensorboard_log import feature_map_image
 
-__all__ = ["centre_field", "plot_layer_curves", "plot_layer_maps", "state_map_image"]
+__all__ = ["centre_field", "onto", "plot_layer_curves", "plot_layer_maps", "state_map_image"]
 
 STATE_CELL_PX = 6
 """Pixels per cell of a layout in :func:`state_map_image` (TensorBoard's)."""
@@ -60,12 +61,21 @@ def centre_field(fields: Tensor, field_features: int, k: int) -> Tensor:
     return fields[:, first : first + min(k, field_features)]
 
 
+def onto(features: Tensor, targets: Tensor) -> Tensor:
+    """``features`` (``(n, J)``) mapped onto ``targets`` (``(n, d)``) by the least-squares
+    linear map of the centred columns: what of the targets the features' span holds, in
+    the targets' own frame (a feature's sign, scale and rotation are arbitrary)."""
+    x = features.double() - features.double().mean(0)
+    y = targets.double() - targets.double().mean(0)
+    return x @ torch.linalg.lstsq(x, y).solution
+
+
 def plot_layer_maps(outputs: list[Tensor], names: list[str], pvfs: Tensor, world: EgoWorld,
                     field_features: int, path: Path, title: str, k: int = 3) -> None:  # fmt: skip
     """A row per stage: the first ``k`` features of the field at the view's centre
     (``outputs[0]`` holds ``field_features`` per field, field by field), each stage's
-    first ``k`` features, then the first ``k`` non-constant position PVFs (``pvfs``,
-    ``(n_states, >= k)``)."""
+    first ``k`` features, the top's mapped onto the PVFs (:func:`onto`), then the first
+    ``k`` non-constant position PVFs (``pvfs``, ``(n_states, >= k)``)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -79,6 +89,8 @@ def plot_layer_maps(outputs: list[Tensor], names: list[str], pvfs: Tensor, world
              centre_field(outputs[0], field_features, k))]  # fmt: skip
     rows += [(f"{name}: features 1-{min(k, y.shape[1])}", y[:, :k])
              for name, y in zip(names[1:], outputs[1:], strict=True)]  # fmt: skip
+    rows.append((f"top: its features mapped onto PVFs 2-{k + 1} (least squares, centred)",
+                 onto(outputs[-1], pvfs[:, :k])))  # fmt: skip
     rows.append((f"truth: position PVFs 2-{k + 1} (the same in every heading)", pvfs[:, :k]))
     cell_px = max(2, ROW_PX // _heading_cells(world)[1][1])  # a row about ROW_PX wide
     images = [state_map_image(values, world, cell_px) for _, values in rows]
