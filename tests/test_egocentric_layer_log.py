@@ -149,3 +149,16 @@ def test_onto_recovers_targets_inside_the_span_and_nothing_outside():
     other = other - other.mean(0)
     orthogonal = other - centred @ torch.linalg.lstsq(centred, other).solution
     assert float(onto(orthogonal, targets).abs().max()) < 1e-10  # none of the targets in it
+
+
+def test_layer_by_layer_records_a_stage_waiting_then_learning_then_frozen(walk):
+    """Thirds of 1,000 steps: the top has learned nothing at 1,000 (no read-out, no
+    drift), the fields are frozen from 1,000 on (drift 0, samples fixed)."""
+    world, states, is_init = walk
+    _, rows, _, _ = _recorded(world, states, is_init, training="layer-by-layer", seed=0)
+    by_step = {r["step"]: {s["stage"]: s for s in r["stages"]} for r in rows}
+    assert by_step[500]["top"]["samples"] == 0
+    assert by_step[500]["top"]["pvf_readout"] is None and by_step[500]["top"]["drift"] is None
+    assert by_step[2_000]["fields"]["samples"] == by_step[3_000]["fields"]["samples"] == 1_000
+    assert by_step[2_000]["fields"]["drift"] == 0.0
+    assert by_step[3_000]["top"]["samples"] == 1_000

@@ -122,8 +122,8 @@ def plot_layer_maps(outputs: list[Tensor], names: list[str], pvfs: Tensor, world
 def plot_layer_curves(records: list[dict], path: Path, title: str) -> None:
     """Four panels over the pass, a line per stage: what a linear read-out of its output
     holds of the first 3 PVFs (the smallest of the 3; the top's own 3 features dashed),
-    how far its map moved between records, the samples its statistics hold (a drop is a
-    restart) and its slowest feature's slowness."""
+    how far its map moved between records (a frozen stage's 0 is not drawn), the samples
+    its statistics hold (a drop is a restart) and its slowest feature's slowness."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -150,10 +150,11 @@ def plot_layer_curves(records: list[dict], path: Path, title: str) -> None:
     ax.legend(fontsize=7)
     ax = axes[0, 1]
     for i, name in enumerate(names):
-        s, v = series(i, lambda s: None if s["drift"] is None else max(s["drift"], 1e-12))
+        s, v = series(i, lambda s: s["drift"] if s["drift"] else None)  # 0: it did not move
         if s:
             ax.semilogy(s, v, label=name)
-    ax.set_title("drift of each stage's map since the previous record", fontsize=9)
+    ax.set_title("drift of each stage's map since the previous record (none: frozen)",
+                 fontsize=9)  # fmt: skip
     ax.legend(fontsize=7)
     ax = axes[1, 0]
     for i, name in enumerate(names):

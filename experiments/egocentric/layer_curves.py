@@ -13,7 +13,8 @@ stage a record holds
   above);
 * ``drift``: how far its outputs moved since the previous record
   (:func:`torch_incsfa.lineage.subspace_drift` over its own input, what the versions
-  measure; the mean over the fields);
+  measure; the mean over the fields; ``None`` at the first record and before the stage
+  has learned, 0 once it is frozen);
 * ``pvf_readout``: the canonical correlations of the first 3 position PVFs with the
   stage's whole output over the states: what a linear read-out of the stage holds of
   them (the top's 3 outputs: its own first 3 features);
@@ -95,11 +96,15 @@ def layer_record(
         zip(stage_names(stack), stages, outputs, strict=True)
     ):
         weight, basis, covariance = lineage.output_maps(stage)
-        drift = None
-        if previous is not None:
-            drift = float(lineage.subspace_drift(weight, previous[i], basis, covariance).mean())
-        maps.append(weight)
         samples = _samples(stage)
+        drift = None  # none at the first record, and for a stage that has not started
+        if previous is not None and samples > 0:
+            # An unchanged (frozen) map is 0, not the measure's rounding (about 1e-16).
+            drift = 0.0
+            if not torch.equal(weight, previous[i]):
+                moved = lineage.subspace_drift(weight, previous[i], basis, covariance)
+                drift = float(moved.mean())
+        maps.append(weight)
         learned = samples > 0 and bool(y.isfinite().all()) and bool(y.std(0).gt(0).any())
         readout = subspace_similarity(pvfs, y) if learned else None
         slowness = torch.stack([f.slowness for f in getattr(stage, "layers", [stage])])
