@@ -26,11 +26,11 @@ ARCH = Architecture("test", field_px=4, stride=2, field_features=2, stages=((6, 
 @pytest.fixture(scope="module")
 def walk():
     world = EgoWorld("GridMaze-7", k=5, tile_px=2, texture_seed=3)
-    states, is_init = ego_random_walk(world, 3_000, generator=torch.Generator().manual_seed(1))
+    states, is_init = ego_random_walk(world, 12_000, generator=torch.Generator().manual_seed(1))
     return world, states, is_init
 
 
-def _recorded(world, states, is_init, every=500, **kwargs):
+def _recorded(world, states, is_init, every=1_000, **kwargs):
     pvfs = position_pvfs(world, 4)[:, 1:]
     rows, kept = [], {}
 
@@ -50,17 +50,25 @@ def test_records_hold_each_stage_and_change_nothing(walk):
     online, rows, stack, pvfs = _recorded(world, states, is_init, seed=4)
     plain, _ = online_features(world, states, is_init, ARCH, seed=4)
     assert torch.equal(online, plain)  # recording leaves the pass as it was
-    assert [r["step"] for r in rows] == list(range(500, 3_001, 500))
+    assert [r["step"] for r in rows] == list(range(1_000, 12_001, 1_000))
     assert stage_names(stack) == ["fields", "stage 2", "top"]
+    samples = torch.tensor([[s["samples"] for s in r["stages"]] for r in rows])  # (records, 3)
+    # All at once, the stages settle bottom up (torch_incsfa.lineage): a stage learns
+    # until it settles and then for good not, and the one above learns only from then on,
+    # so every sample of the walk goes to exactly one stage, in order, none restarts.
+    for below in range(2):
+        final = samples[-1, below]
+        assert (samples[-4:, below] == final).all()  # settled for good
+        reached = int(torch.nonzero(samples[:, below] == final)[0])
+        assert (samples[:reached, below + 1] == 0).all()  # the one above waited
+    assert int(samples[-1].sum()) == 12_000
+    assert int(samples[-1, 2]) > 0 and not stack[-1].settled  # nothing reads the top
     last = rows[-1]["stages"]
-    # All at once, every stage learns on every step: the fields never restart, and each
-    # stage above holds at most the samples since its last restart.
-    assert last[0]["samples"] == 3_000
-    assert all(s["samples"] <= 3_000 for s in last)
-    assert rows[0]["stages"][0]["drift"] is None and last[0]["drift"] >= 0.0
+    assert rows[0]["stages"][0]["drift"] is None and last[0]["drift"] == 0.0  # settled
     # The top's read-out is its own first 3 features against the PVFs, as measured at the end.
     top = subspace_similarity(online[:, :3], pvfs)
     assert last[-1]["pvf_readout"] == pytest.approx(top.tolist(), abs=1e-4)
+    assert min(top.tolist()) > 0.95
     # A stage's read-out: the PVFs against all of its outputs.
     fields = stage_outputs(stack, world.views.reshape(world.n_states, -1))[0][0]
     assert fields.shape == (world.n_states, stack[0].out_features)
@@ -112,11 +120,11 @@ def test_a_recorded_run_writes_its_curves_figures_and_tensorboard(walk, tmp_path
 
     world, states, is_init = walk
     log = LayerLog(world, position_pvfs(world, 4)[:, 1:], tmp_path / "run", "test", 2)
-    online_features(world, states, is_init, ARCH, on_record=log, record_every=1_000)
+    online_features(world, states, is_init, ARCH, on_record=log, record_every=4_000)
     paths = log.finish()
     assert [p.name for p in paths] == ["layer_curves.json", "layers.png", "layer_curves.png"]
     records = json.loads(paths[0].read_text())
-    assert [r["step"] for r in records] == [1_000, 2_000, 3_000]
+    assert [r["step"] for r in records] == [4_000, 8_000, 12_000]
     events = EventAccumulator(str(tmp_path / "run" / "tensorboard")).Reload()
     scalars = set(events.Tags()["scalars"])
     for stage in ("fields", "stage_2", "top"):
@@ -124,7 +132,7 @@ def test_a_recorded_run_writes_its_curves_figures_and_tensorboard(walk, tmp_path
         assert f"layers/{stage}/maps" in events.Tags()["images"]
     assert "layers/top/pvf_readout_cc3" in scalars
     steps = [e.step for e in events.Scalars("layers/top/pvf_readout_cc1")]
-    assert steps == [1_000, 2_000, 3_000]
+    assert steps == [r["step"] for r in records if r["stages"][-1]["pvf_readout"]]
     assert events.Scalars("layers/top/pvf_readout_cc1")[-1].value == pytest.approx(
         records[-1]["stages"][-1]["pvf_readout"][0], abs=1e-6
     )
@@ -152,13 +160,13 @@ def test_onto_recovers_targets_inside_the_span_and_nothing_outside():
 
 
 def test_layer_by_layer_records_a_stage_waiting_then_learning_then_frozen(walk):
-    """Thirds of 1,000 steps: the top has learned nothing at 1,000 (no read-out, no
-    drift), the fields are frozen from 1,000 on (drift 0, samples fixed)."""
+    """Thirds of 4,000 steps: the top has learned nothing at 1,000 (no read-out, no
+    drift), the fields are frozen from 4,000 on (samples fixed, then drift 0)."""
     world, states, is_init = walk
     _, rows, _, _ = _recorded(world, states, is_init, training="layer-by-layer", seed=0)
     by_step = {r["step"]: {s["stage"]: s for s in r["stages"]} for r in rows}
-    assert by_step[500]["top"]["samples"] == 0
-    assert by_step[500]["top"]["pvf_readout"] is None and by_step[500]["top"]["drift"] is None
-    assert by_step[2_000]["fields"]["samples"] == by_step[3_000]["fields"]["samples"] == 1_000
-    assert by_step[2_000]["fields"]["drift"] == 0.0
-    assert by_step[3_000]["top"]["samples"] == 1_000
+    assert by_step[1_000]["top"]["samples"] == 0
+    assert by_step[1_000]["top"]["pvf_readout"] is None and by_step[1_000]["top"]["drift"] is None
+    assert by_step[5_000]["fields"]["samples"] == by_step[12_000]["fields"]["samples"] == 4_000
+    assert by_step[6_000]["fields"]["drift"] == 0.0  # (at 5,000: the solve at 4,000)
+    assert by_step[12_000]["top"]["samples"] == 4_000

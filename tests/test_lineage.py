@@ -85,6 +85,20 @@ def test_drift_of_a_batch_is_the_drift_of_each():
     assert bool((batched > 0).all() and (batched < 1).all())
 
 
+def test_outputs_zero_in_both_maps_do_not_count():
+    # A rank-deficient input: the third output is zero in both maps (it reads a direction
+    # of no variance); the other two are the same span.
+    eye = torch.eye(4, dtype=torch.float64)
+    covariance = torch.diag(torch.tensor([1.0, 1.0, 1.0, 0.0], dtype=torch.float64))
+    reference = torch.stack([eye[0], eye[1], eye[3]])
+    weight = torch.stack([eye[0] + eye[1], eye[1], 2 * eye[3]])
+    assert float(lineage.subspace_drift(weight, reference, eye, covariance)) == pytest.approx(
+        0, abs=1e-12
+    )
+    zero = torch.zeros(3, 4, dtype=torch.float64)
+    assert float(lineage.subspace_drift(zero, zero, eye, covariance)) == 0.0
+
+
 # --- publishing -----------------------------------------------------------------------
 def test_a_layer_publishes_while_it_moves_and_stops_once_settled():
     x = _mixed_stream(24_000, seed=1)
@@ -198,7 +212,7 @@ def test_amnesia_none_forgets_only_a_learning_layers_outputs():
 
 
 def test_a_stack_tells_whether_its_layers_learned():
-    stack = _stack()
+    stack = _stack(settle=False)
     y = stack[1](stack[0](_images(200, seed=3)))
     assert lineage.learning_of(y) and stack[2].amnesia == NO_AMNESIA
     stack[2](y)
@@ -246,9 +260,13 @@ def _images(steps: int, seed: int) -> torch.Tensor:
     return (blob + 0.05 * torch.randn(steps, 8, 8, generator=g)).reshape(steps, 64)
 
 
-def _stack() -> nn.Sequential:
+def _stack(settle: bool = True) -> nn.Sequential:
+    """Fields, an expansion and a top; ``settle=False``: the fields never settle and the
+    top never waits for them (it follows their versions, learning all along)."""
     fields = ReceptiveFields(IncSFA, image_size=8, field_size=4, stride=4, out_features=2,
                              whitening_dim=4)  # fmt: skip
+    if not settle:
+        fields.settle_tolerance = None
     n = fields.out_features
     top = IncSFA(QuadraticExpansion.out_features_for(n), 3, whitening_dim=10)
     return nn.Sequential(fields, QuadraticExpansion(n), top)
@@ -265,7 +283,7 @@ def _version(module: nn.Module, x: torch.Tensor):
 
 def test_versions_travel_up_a_stack_and_the_top_restarts_when_the_fields_move():
     torch.manual_seed(0)
-    stack = _stack()
+    stack = _stack(settle=False)
     fields, expand, top = stack
     x = _images(6_000, seed=6)
     for chunk in x.split(200):
@@ -287,12 +305,12 @@ def test_versions_travel_up_a_stack_and_the_top_restarts_when_the_fields_move():
 
 def test_loading_a_checkpoint_never_restarts():
     torch.manual_seed(0)
-    stack = _stack()
+    stack = _stack(settle=False)
     x = _images(6_000, seed=7)
     for chunk in x[:4_000].split(200):
         stack(chunk)
     state = stack.state_dict()
-    loaded = _stack()
+    loaded = _stack(settle=False)
     loaded.load_state_dict(state)
     loaded[2].map_tolerance = None  # its fields cannot move it, whatever they do
     top = loaded[2]
@@ -301,7 +319,7 @@ def test_loading_a_checkpoint_never_restarts():
     assert int(top.whitening.n_samples) == before + 100
     # The same for the layers that can restart: the fields' loaded map is the
     # reference, the version the top saw is taken afresh.
-    again = _stack()
+    again = _stack(settle=False)
     again.load_state_dict(state)
     again(x[4_000:4_100])
     assert int(again[2].whitening.n_samples) == before + 100
@@ -325,3 +343,61 @@ def test_output_maps_are_what_the_versions_compare():
     assert weight.shape == (4, 2, 4)
     assert torch.equal(weight[3], fields.layers[3].weight)
     assert basis.shape[:2] == covariance.shape[:2] and covariance.shape[0] == 4
+
+
+# --- settling -----------------------------------------------------------------------------
+def test_a_stack_settles_bottom_up_and_the_top_learns_only_from_settled_fields():
+    torch.manual_seed(0)
+    stack = _stack()
+    fields, _, top = stack
+    x = _images(8_000, seed=8)
+    settled_after = None
+    for i, chunk in enumerate(x.split(200)):
+        before = fields.settled
+        y = stack(chunk)
+        if not before:
+            # the fields learn (or settle in this call): the top waits, learns nothing
+            assert int(top.whitening.n_samples) == 0
+            assert lineage.waiting_of(y)
+        if fields.settled and settled_after is None:
+            settled_after = i + 1
+    assert settled_after is not None and settled_after < 20  # the blob is learned quickly
+    learned = int(fields.layers[0].whitening.n_samples)
+    assert learned == 200 * settled_after  # nothing learned since
+    # The top learned from every chunk after the one in which the fields settled.
+    assert int(top.whitening.n_samples) == 8_000 - 200 * settled_after
+    assert not fields.layers[0].settled  # the container settles, not its fields' layers
+    # Settled, the fields map as in eval mode.
+    fields.eval()
+    frozen = fields(x[:50])
+    fields.train()
+    torch.testing.assert_close(fields(x[:50]), frozen, rtol=0, atol=0)
+
+
+def test_a_layer_nothing_learns_from_never_settles():
+    layer = IncSFA(6, 3, whitening_dim=6)
+    for chunk in _mixed_stream(12_000, seed=1).split(500):
+        y = layer(chunk)
+    assert not layer.settled and int(layer.whitening.n_samples) == 12_000
+    assert lineage.waiting_of(y)  # a layer reading it would wait
+    layer.eval()
+    assert not lineage.waiting_of(layer(_mixed_stream(10, seed=2)))  # a frozen map
+
+
+def test_a_settled_layer_learns_again_after_a_reset_or_a_load():
+    torch.manual_seed(0)
+    stack = _stack()
+    fields = stack[0]
+    for chunk in _images(8_000, seed=8).split(200):
+        stack(chunk)
+    assert fields.settled
+    state = fields.state_dict()
+    fields.load_state_dict(state)
+    assert not fields.settled  # loading: settling starts over
+    for chunk in _images(8_000, seed=9).split(200):
+        stack(chunk)
+    assert fields.settled
+    fields.reset_running_stats()
+    assert not fields.settled
+    stack(_images(200, seed=10))
+    assert int(fields.layers[0].whitening.n_samples) == 200  # it learns again

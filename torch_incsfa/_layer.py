@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import weakref
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -35,7 +36,14 @@ def _all_finite(tensors: list[Tensor]) -> bool:
     return bool(torch.stack(torch._foreach_norm(zeros)).eq(0).all())
 
 
-_VERSION_KEYS = ("_input_version", "_map_version", "_map_reference", "_stacked")
+_VERSION_KEYS = (
+    "_input_version",
+    "_map_version",
+    "_map_reference",
+    "_stacked",
+    "_map_previous",
+    "_settled",
+)
 """A layer's lineage (:mod:`torch_incsfa.lineage`): process state, outside the buffers."""
 
 
@@ -202,6 +210,34 @@ class StatefulLayer(nn.Module):
     layer publishes a new version of its map, restarting the layers that learn from its
     outputs; ``None``: never (a class default, settable per layer)."""
 
+    settle_tolerance: float | None = lineage.SETTLE_TOLERANCE
+    """Drift of the output span per 1,000 samples between two checks of the map below
+    which the layer settles, once a learning layer reads its outputs and its own input
+    is fixed (:mod:`torch_incsfa.lineage`); ``None``: never (its consumers do not wait
+    for it). A class default, settable per layer."""
+
+    @property
+    def settled(self) -> bool:
+        """Whether the layer has settled: in training mode it only maps, as in eval mode
+        (process state, not in the ``state_dict``: ``reset_running_stats()`` and loading
+        a checkpoint make it learn again until it settles anew)."""
+        return bool(self.__dict__.get("_settled", False))
+
+    def _unsettle(self) -> None:
+        """Learn again (after a reset or a load): settling starts over."""
+        self.__dict__.pop("_settled", None)
+        self.__dict__.pop("_map_previous", None)
+
+    def _waits(self, x: object) -> bool:
+        """In training mode: map ``x`` without learning from it (the layer has settled,
+        or ``x`` comes from layers that may still settle). Tells the layers that made
+        ``x`` that a layer reads them."""
+        for ref in lineage.makers_of(x):
+            maker = ref()
+            if maker is not None:
+                maker.__dict__["_consumed"] = True
+        return self.settled or lineage.waiting_of(x)
+
     def _map_layers(self) -> list[StatefulLayer]:
         """The layers whose output maps make this one's output (averaged drift)."""
         return [self]
@@ -241,9 +277,10 @@ class StatefulLayer(nn.Module):
             self.__dict__["_map_reference"] = None  # taken at the next check
 
     def _check_map(self) -> None:
-        """Publish a new version once the output span has drifted past the tolerance."""
-        tolerance = self.map_tolerance
-        if tolerance is None:
+        """Publish a new version once the output span has drifted past the tolerance;
+        settle once it has stopped moving (:mod:`torch_incsfa.lineage`)."""
+        tolerance, settle = self.map_tolerance, self.settle_tolerance
+        if tolerance is None and settle is None:
             return
         seen, period = self._map_clock()
         tick = seen // max(period, 1)
@@ -256,20 +293,46 @@ class StatefulLayer(nn.Module):
         if maps is None:
             return
         weight, basis, covariance = maps
+        weight = weight.detach().clone()  # kept as the previous check's (and a reference)
+
+        def drift_from(old: Tensor) -> float:
+            moved = lineage.subspace_drift(weight, old.to(weight.device), basis, covariance)
+            return float(moved.mean())
+
+        previous = self.__dict__.get("_map_previous")
+        self.__dict__["_map_previous"] = (seen, weight)
+        if (
+            settle is not None
+            and self.__dict__.get("_consumed", False)
+            and not self.__dict__.get("_stacked", False)  # its input stays as it is
+            and previous is not None
+            and seen > previous[0] >= period  # two maps solved from statistics
+            and previous[1].shape == weight.shape
+            and drift_from(previous[1]) * 1000 / (seen - previous[0]) < settle
+        ):
+            self.__dict__["_settled"] = True  # one last version: the map that stays
+            self.__dict__["_map_version"] = self.__dict__.get("_map_version", 0) + 1
+            self.__dict__["_map_reference"] = weight
+            return
+        if tolerance is None:
+            return
         reference = self.__dict__.get("_map_reference")
         if reference is None or reference.shape != weight.shape:
-            self.__dict__["_map_reference"] = weight.detach().clone()
+            self.__dict__["_map_reference"] = weight
             return
-        drift = float(lineage.subspace_drift(weight, reference.to(weight.device), basis,
-                                             covariance).mean())  # fmt: skip
-        if drift > tolerance:
+        if drift_from(reference) > tolerance:
             self.__dict__["_map_version"] = self.__dict__.get("_map_version", 0) + 1
-            self.__dict__["_map_reference"] = weight.detach().clone()
+            self.__dict__["_map_reference"] = weight
 
-    def _publish(self, y: Tensor, x: object) -> Tensor:
-        """``y`` carrying the version of the map that made it from ``x``."""
+    def _publish(self, y: Tensor, x: object, learned: bool | None = None) -> Tensor:
+        """``y`` carrying the version of the map that made it from ``x``; ``learned``:
+        whether the layer learned in making it (``None``: in training mode)."""
+        learned = self.training if learned is None else learned
         version = (self.__dict__.get("_map_version", 0), lineage.version_of(x))
-        return lineage.tag(y, version, learning=self.training or lineage.learning_of(x))
+        waiting = (learned and self.settle_tolerance is not None) or lineage.waiting_of(x)
+        makers = (weakref.ref(self), *lineage.makers_of(x))
+        return lineage.tag(y, version, learning=learned or lineage.learning_of(x),
+                           waiting=waiting, makers=makers)  # fmt: skip
 
     def __prepare_scriptable__(self) -> StatefulLayer:
         # torch.jit.script calls this first: say so plainly instead of a TorchScript
@@ -407,6 +470,7 @@ class StatefulLayer(nn.Module):
         # afresh: loading never restarts a layer (torch_incsfa.lineage).
         self.__dict__.pop("_map_reference", None)
         self.__dict__.pop("_input_version", None)
+        self._unsettle()
 
     def _fit_to_checkpoint(self, state_dict: dict[str, Any], prefix: str) -> None:
         """Resize this layer's buffers to a (checked) checkpoint's, for buffers whose shape

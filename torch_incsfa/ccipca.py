@@ -195,6 +195,7 @@ class CCIPCA(StatefulLayer, DistributedAliases):
 
     def reset_running_stats(self) -> None:
         """Forget everything learned (in place, so references to buffers stay valid)."""
+        self._unsettle()
         self.running_mean.zero_()
         self.vectors.zero_()
         self.counts.zero_()
@@ -328,15 +329,16 @@ class CCIPCA(StatefulLayer, DistributedAliases):
 
     def forward(self, x: Tensor) -> Tensor:
         """Project ``x``; in training mode learn from it first, sample by sample."""
-        if not self.training:
+        if not self.training or self._waits(x):  # eval, settled or waiting (lineage)
             # Row by row over any leading dims, values never read: safe under torch.vmap.
             check_stream_input("CCIPCA", x, self.in_features, self._device, batch_dims=True)
-            return self._publish(self._project(x.to(self._stats_dtype)).to(x.dtype), x)
+            y = self._project(x.to(self._stats_dtype)).to(x.dtype)
+            return self._publish(y, x, learned=False)
         with torch.no_grad():
             y = self._learn(x, collect=True)
         assert y is not None
         y = y.to(x.dtype)
-        return self._publish(y.squeeze(0) if x.dim() == 1 else y, x)
+        return self._publish(y.squeeze(0) if x.dim() == 1 else y, x, learned=True)
 
     def _covariance_basis(self) -> tuple[Tensor, Tensor]:
         """``(basis (K, I), covariance (K, K))`` of the centred input: the frame and its

@@ -286,6 +286,7 @@ class IncSFA(StatefulLayer, DistributedAliases):
     def reset_running_stats(self) -> None:
         """Forget everything learned; the slow features restart from random unit
         vectors drawn from the global RNG (seed it with ``torch.manual_seed``)."""
+        self._unsettle()
         self.whitening.reset_running_stats()
         self.derivative_pca.reset_running_stats()
         start = torch.randn(self.whitening_dim, self.out_features, dtype=torch.float64)
@@ -545,7 +546,8 @@ class IncSFA(StatefulLayer, DistributedAliases):
         or sample by sample leaves the same buffers. Inputs are validated before any
         statistic changes, so a rejected call leaves the layer exactly as it was.
         """
-        if self.training:
+        learn = self.training and not self._waits(x)  # settled, or waiting (lineage)
+        if learn:
             with torch.no_grad():
                 y = self._learn(x, is_init, collect=True)
             assert y is not None
@@ -560,7 +562,7 @@ class IncSFA(StatefulLayer, DistributedAliases):
             centred = x.to(self._stats_dtype) - self.mean
             y = centred @ self.weight.T  # (..., T, I) @ (I, J) -> (..., T, J)
         y = y.to(x.dtype)
-        return self._publish(y.squeeze(0) if x.dim() == 1 and y.dim() == 2 else y, x)
+        return self._publish(y.squeeze(0) if x.dim() == 1 and y.dim() == 2 else y, x, learn)
 
     def _map_geometry(self) -> tuple[Tensor, Tensor, Tensor]:
         return (self.weight, *self.whitening._covariance_basis())

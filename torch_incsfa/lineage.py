@@ -47,6 +47,21 @@ now is.
   visits later in a stream move it only by their share. Pass an explicit ``amnesia``
   (``NO_AMNESIA`` for plain averages) to choose for yourself.
 
+* **Settling.** Restarts alone leave the layer above learning from a map that keeps
+  moving below the tolerance, and every late version costs it all it learned. So a layer
+  whose outputs another layer learns from (it is told so through its outputs,
+  :func:`makers_of`) *settles* once its map has stopped moving: at a check where the
+  drift since the previous check, per 1,000 samples, is below its ``settle_tolerance``
+  (:data:`SETTLE_TOLERANCE`), while its own input is fixed (raw data, or the outputs of
+  settled or frozen layers). A settled layer publishes one last version and from then on
+  only maps, as in eval mode: its outputs no longer move. And a layer whose input comes
+  from layers that can still settle (:func:`waiting_of`) *waits*: it maps with what it
+  has and learns nothing, so that it learns only from inputs that stay, as when a stack
+  is trained layer by layer. Layers settle bottom-up without a schedule. A layer fed
+  raw data and read by nothing that learns (a flat layer) never settles; a layer with
+  ``settle_tolerance = None`` never settles and its consumers never wait for it (they
+  follow its versions as above). Measured in ``docs/egocentric.md``.
+
 Versions are process state, not checkpoint state (the ``state_dict`` is unchanged): a
 loaded layer takes its loaded map as the reference and its next input's version afresh,
 so loading never restarts a layer.
@@ -65,13 +80,16 @@ from .amnesic import Amnesia
 
 __all__ = [
     "DEFAULT_TOLERANCE",
+    "SETTLE_TOLERANCE",
     "STACKED_AMNESIA",
     "carry",
     "learning_of",
+    "makers_of",
     "output_maps",
     "subspace_drift",
     "tag",
     "version_of",
+    "waiting_of",
 ]
 
 DEFAULT_TOLERANCE = 0.1
@@ -94,8 +112,21 @@ the features (0.961 at worst) but lost seed 9's inner room (0.573). A stack whos
 layers all learn for a whole long stream of exact inputs forgets all along: the
 egocentric online stack of ``docs/egocentric.md`` keeps plain averages."""
 
+SETTLE_TOLERANCE = 0.02
+"""A layer read by a learning layer settles (stops learning; see the module docstring)
+once its output span drifts by less than this per 1,000 samples between two checks of
+its map (:func:`subspace_drift` between consecutive checks, both after a solve, times
+``1000 / samples`` between them). On the egocentric narrow-fields stack (60,000 steps,
+seeds 0-2) the fields settle after 3,500 (GridMaze-7) to 16,500 (GridRoom-4) samples,
+the middle stage at its second solve (16,500 samples), and the top learns from the
+remaining 27,000-40,000 steps: 0.997 or more on the first three canonical correlations
+with the PVFs, within 0.003 of the batch hierarchy (0.97 / 0.69 / 0.28 and 0.19 / 0.18 /
+0.09 on seed 0 with restarts alone)."""
+
 _ATTRIBUTE = "_incsfa_version"
 _LEARNING = "_incsfa_learning"
+_WAITING = "_incsfa_waiting"
+_MAKERS = "_incsfa_makers"
 
 
 def version_of(x: object) -> Any:
@@ -108,18 +139,33 @@ def learning_of(x: object) -> bool:
     return getattr(x, _LEARNING, False)
 
 
-def tag(y: Tensor, version: Any, learning: bool = False) -> Tensor:
-    """``y`` carrying ``version`` (``None``: nothing to carry) and whether a layer learned
-    in making it; returns ``y`` itself."""
+def waiting_of(x: object) -> bool:
+    """Whether a layer that made ``x`` learned while making it and may still settle: a
+    layer learning from ``x`` waits (``False`` for raw data)."""
+    return getattr(x, _WAITING, False)
+
+
+def makers_of(x: object) -> tuple:
+    """Weak references to the layers that made ``x`` (``()`` for raw data)."""
+    return getattr(x, _MAKERS, ())
+
+
+def tag(y: Tensor, version: Any, learning: bool = False, waiting: bool = False,
+        makers: tuple = ()) -> Tensor:  # fmt: skip
+    """``y`` carrying ``version`` (``None``: nothing to carry), whether a layer learned
+    in making it, whether its consumers wait (:func:`waiting_of`) and who made it
+    (:func:`makers_of`); returns ``y`` itself."""
     if version is not None:
         setattr(y, _ATTRIBUTE, version)
         setattr(y, _LEARNING, learning)
+        setattr(y, _WAITING, waiting)
+        setattr(y, _MAKERS, makers)
     return y
 
 
 def carry(y: Tensor, x: object) -> Tensor:
     """``y`` carrying what ``x`` carries: a fixed map's output stands for its input."""
-    return tag(y, version_of(x), learning_of(x))
+    return tag(y, version_of(x), learning_of(x), waiting_of(x), makers_of(x))
 
 
 def output_maps(layer: Any) -> tuple[Tensor, Tensor, Tensor] | None:
@@ -147,7 +193,9 @@ def subspace_drift(weight: Tensor, reference: Tensor, basis: Tensor, covariance:
     ``basis.T @ covariance @ basis`` (a ``(K, I)`` orthonormal basis and the ``(K, K)``
     covariance of the input in it): 0 when ``weight = A reference`` for an invertible
     ``A``, 1 when the outputs are uncorrelated with the old ones. A map with degenerate
-    outputs (all zero before a layer has learned) is 1 away from everything.
+    outputs (all zero before a layer has learned) is 1 away from everything. Outputs
+    that are zero in both maps (the directions a rank-deficient input lacks) do not
+    count: the sum is over the larger of the two maps' ranks, not ``J``.
 
     Args:
         weight: ``(*, J, I)`` the map now.
@@ -173,5 +221,10 @@ def subspace_drift(weight: Tensor, reference: Tensor, basis: Tensor, covariance:
     inverse_then = torch.linalg.pinv(gram_then, hermitian=True, rtol=1e-10)
     product = inverse_now @ cross @ inverse_then @ cross.transpose(-1, -2)
     shared = product.diagonal(dim1=-2, dim2=-1).sum(-1)
-    j = weight.shape[-2]
-    return 1.0 - shared.clamp(0.0, j) / j
+    rank = torch.maximum(
+        torch.linalg.matrix_rank(gram_now, hermitian=True, rtol=1e-10),
+        torch.linalg.matrix_rank(gram_then, hermitian=True, rtol=1e-10),
+    )
+    rank = rank.to(precise)
+    moved = 1.0 - shared.clamp(min=0.0).minimum(rank) / rank.clamp(min=1)
+    return torch.where(rank > 0, moved, torch.zeros_like(moved))  # two zero maps: equal

@@ -190,6 +190,7 @@ class ReceptiveFields(StatefulLayer):
         """Forget everything learned, in every field's layer (in place)."""
         for layer in self.layers:
             layer.reset_running_stats()
+        self._unsettle()
 
     def reset_stream(self) -> None:
         """The next sample starts a new episode in every field."""
@@ -440,7 +441,8 @@ class ReceptiveFields(StatefulLayer):
 
     def forward(self, x: Tensor, is_init: Tensor | None = None) -> Tensor:
         """Features of every field, concatenated; in training mode learn first."""
-        if self.training:
+        learn = self.training and not self._waits(x)  # settled, or waiting (lineage)
+        if learn:
             with torch.no_grad():
                 y = self._learn(x, is_init, collect=True)
             assert y is not None
@@ -451,7 +453,7 @@ class ReceptiveFields(StatefulLayer):
                 steps, streams = (lead[-1], lead[:-1] or None) if lead else (1, None)
                 check_is_init("ReceptiveFields", is_init, steps, self._device, streams)
             y = self._map(self._gather(flat))
-        return self._publish(y.reshape(*lead, self.out_features).to(x.dtype), x)
+        return self._publish(y.reshape(*lead, self.out_features).to(x.dtype), x, learn)
 
     # --- versions of the output map (torch_incsfa.lineage) --------------------------
     def _learn_as_stacked(self, stacked: bool) -> None:
