@@ -267,6 +267,7 @@ def _stack(settle: bool = True) -> nn.Sequential:
                              whitening_dim=4)  # fmt: skip
     if not settle:
         fields.settle_tolerance = None
+    fields.settle_after = 0  # the blob's fields settle within a few thousand samples
     n = fields.out_features
     top = IncSFA(QuadraticExpansion.out_features_for(n), 3, whitening_dim=10)
     return nn.Sequential(fields, QuadraticExpansion(n), top)
@@ -401,3 +402,18 @@ def test_a_settled_layer_learns_again_after_a_reset_or_a_load():
     assert not fields.settled
     stack(_images(200, seed=10))
     assert int(fields.layers[0].whitening.n_samples) == 200  # it learns again
+
+
+def test_a_layer_learns_settle_after_samples_before_it_may_settle():
+    """Calm from a few thousand samples on, the blob's fields settle at their first calm
+    check after ``settle_after``, and the top learns from every sample after that."""
+    assert lineage.SETTLE_AFTER == 10_000 == ReceptiveFields.settle_after
+    torch.manual_seed(0)
+    stack = _stack()
+    fields, _, top = stack
+    fields.settle_after = lineage.SETTLE_AFTER
+    for chunk in _images(16_000, seed=8).split(200):
+        stack(chunk)
+    learned = int(fields.layers[0].whitening.n_samples)
+    assert fields.settled and 10_000 <= learned < 11_000
+    assert int(top.whitening.n_samples) == 16_000 - learned

@@ -216,6 +216,10 @@ class StatefulLayer(nn.Module):
     is fixed (:mod:`torch_incsfa.lineage`); ``None``: never (its consumers do not wait
     for it). A class default, settable per layer."""
 
+    settle_after: int = lineage.SETTLE_AFTER
+    """Samples a layer learns before it may settle (:data:`~torch_incsfa.lineage.
+    SETTLE_AFTER`; a class default, settable per layer)."""
+
     @property
     def settled(self) -> bool:
         """Whether the layer has settled: in training mode it only maps, as in eval mode
@@ -303,6 +307,7 @@ class StatefulLayer(nn.Module):
         self.__dict__["_map_previous"] = (seen, weight)
         if (
             settle is not None
+            and seen >= self.settle_after
             and self.__dict__.get("_consumed", False)
             and not self.__dict__.get("_stacked", False)  # its input stays as it is
             and previous is not None

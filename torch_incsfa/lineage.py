@@ -4,10 +4,29 @@ A stack such as ``nn.Sequential(ReceptiveFields(IncSFA, ...), QuadraticExpansion
 IncSFA(...))`` in training mode trains every layer at once, each on the training output
 of the one below. While the lower layers are young their output maps move, and the
 layer above would keep the statistics of maps that no longer exist for good (plain
-averages; ``rule='eigen'`` then solves for all of it). So every stateful layer
-*publishes a version* of its output map, and a layer whose input's version changed
-*starts again* (``reset_running_stats``): it learns only from inputs of the map as it
-now is.
+averages; ``rule='eigen'`` then solves for all of it). Two mechanisms keep a layer from
+learning from a map that is gone, both carried on the output tensors, both without a
+schedule from the user:
+
+* **Settling** (the default). A layer whose outputs another layer learns from (it is
+  told so through its outputs, :func:`makers_of`) *settles* once its map has stopped
+  moving: at a check of its map where the drift since the previous check, per 1,000
+  samples, is below its ``settle_tolerance`` (:data:`SETTLE_TOLERANCE`), once it has
+  learned ``settle_after`` samples (:data:`SETTLE_AFTER`), while its own input is fixed
+  (raw data, or the outputs of settled or frozen layers). A settled layer publishes one
+  last version and from then on only maps, as in eval mode: its outputs no longer move.
+  A layer whose input comes from layers that can still settle (:func:`waiting_of`)
+  *waits*: it maps with what it has and learns nothing. So the layers learn bottom up,
+  each from an input that stays, as when a stack is trained layer by layer, and none
+  restarts. A layer fed raw data and read by nothing that learns (a flat layer, the top
+  of a stack) never settles and learns as it always did. ``settled`` is process state:
+  ``reset_running_stats()`` or loading a checkpoint makes a layer learn again until it
+  settles anew. Measured in ``docs/egocentric.md`` and ``docs/hierarchy.md``.
+* **Versions and restarts**, for the layers that keep learning below a learning layer
+  (``settle_tolerance = None`` on the layer below: its consumers do not wait for it).
+  A layer *publishes a version* of its output map, and a layer whose input's version
+  changed *starts again* (``reset_running_stats``): it learns only from inputs of the
+  map as it now is. A settled layer's last version is one too.
 
 * **Publishing.** A layer bumps its version when its output map has moved by more than
   :data:`DEFAULT_TOLERANCE` (the layer's ``map_tolerance``) since the last bump, by
@@ -17,56 +36,43 @@ now is.
   change inside the output span loses no information, and the layers above centre their
   inputs and span the same space after a linear (or quadratic) expansion. Containers of
   several layers (:class:`~torch_incsfa.ReceptiveFields`) average the drift of their
-  layers: one field of 25 turning moves a twenty-fifth of the input above. The check
-  runs once every ``orthonormalize_every`` samples (when the eigen rule solves), so it
-  costs ``O(I J K)`` per ``16 K`` samples.
+  layers (and settle as one): one field of 25 turning moves a twenty-fifth of the input
+  above. The check runs once every ``orthonormalize_every`` samples (when the eigen rule
+  solves), so it costs ``O(I J K)`` per ``16 K`` samples; settling compares the map
+  with the previous check's.
 * **Carrying.** The version rides on the output tensor as an attribute
-  (:func:`tag`, :func:`version_of`): ``nn.Sequential`` passes the tensor on as it is,
+  (:func:`tag`, :func:`version_of`, with :func:`learning_of`, :func:`waiting_of` and
+  :func:`makers_of`): ``nn.Sequential`` passes the tensor on as it is,
   :class:`~torch_incsfa.QuadraticExpansion` copies it to its output, and a layer's own
   version is combined with its input's, so a change anywhere below reaches the top.
   Other operations (``y * 2``, ``torch.cat``) make new tensors without it; their
-  consumer then sees raw data and never restarts.
+  consumer then sees raw data: it never waits and never restarts.
 * **Following.** A training call whose input carries a version other than the last one
   the layer saw restarts the layer before it learns from that input, inside the
   finiteness guard (a rejected call restarts nothing). The first version seen, and
   inputs with none, restart nothing.
 
-* **Forgetting.** Restarts handle the large moves; the lower layers keep moving below the
-  tolerance, and while they are young they also send *transients*: a field that meets
-  an input it has not seen (the agent entering it for the first time) answers through
+* **Forgetting.** A layer that learns from layers that learn too (those with
+  ``settle_tolerance = None``) also meets their *transients*: a field that meets an
+  input it has not seen (the agent entering it for the first time) answers through
   directions whose variance it has barely estimated, tens of times its usual output, for
   a few hundred samples. A plain average keeps such samples for good (their weight falls
   as ``1/n``): on the room, one such event at 2,000 samples leaves the top layer's
   largest eigenvalue 7 times its value before the event at 8,000 (a restart of the top just
   before the event gives its third feature 0.156, just after it 0.997). So an
   :class:`~torch_incsfa.IncSFA` left at ``amnesia=None`` averages plainly raw data and
-  the outputs of frozen layers; learning from the outputs of layers that learn while
-  making them (:func:`learning_of`) it forgets as :data:`STACKED_AMNESIA` does, where a
-  sample's weight falls as :math:`(n_0/n)^{1+l}`, ``l >= 2``. Once the layers below are
-  frozen (``.eval()``), it is back to plain averages and keeps what it learned: an agent's own
-  visits later in a stream move it only by their share. Pass an explicit ``amnesia``
-  (``NO_AMNESIA`` for plain averages) to choose for yourself.
-
-* **Settling.** Restarts alone leave the layer above learning from a map that keeps
-  moving below the tolerance, and every late version costs it all it learned. So a layer
-  whose outputs another layer learns from (it is told so through its outputs,
-  :func:`makers_of`) *settles* once its map has stopped moving: at a check where the
-  drift since the previous check, per 1,000 samples, is below its ``settle_tolerance``
-  (:data:`SETTLE_TOLERANCE`), while its own input is fixed (raw data, or the outputs of
-  settled or frozen layers). A settled layer publishes one last version and from then on
-  only maps, as in eval mode: its outputs no longer move. And a layer whose input comes
-  from layers that can still settle (:func:`waiting_of`) *waits*: it maps with what it
-  has and learns nothing, so that it learns only from inputs that stay, as when a stack
-  is trained layer by layer. Layers settle bottom-up without a schedule. A layer fed
-  raw data and read by nothing that learns (a flat layer) never settles; a layer with
-  ``settle_tolerance = None`` never settles and its consumers never wait for it (they
-  follow its versions as above). Measured in ``docs/egocentric.md``.
+  the outputs of frozen or settled layers; learning from the outputs of layers that learn
+  while making them (:func:`learning_of`) it forgets as :data:`STACKED_AMNESIA` does,
+  where a sample's weight falls as :math:`(n_0/n)^{1+l}`, ``l >= 2``. Once the layers
+  below are frozen (``.eval()``) or settled, it is back to plain averages and keeps what
+  it learned: an agent's own visits later in a stream move it only by their share. Pass
+  an explicit ``amnesia`` (``NO_AMNESIA`` for plain averages) to choose for yourself.
 
 Versions are process state, not checkpoint state (the ``state_dict`` is unchanged): a
 loaded layer takes its loaded map as the reference and its next input's version afresh,
 so loading never restarts a layer.
-Setting a layer's ``map_tolerance = None`` keeps its version fixed (its consumers never
-restart on its account). Measured in ``docs/hierarchy.md``: the room's online stack.
+Setting a layer's ``map_tolerance = None`` keeps its version fixed but for its settling
+(its consumers never restart on its account).
 """
 
 from __future__ import annotations
@@ -80,6 +86,7 @@ from .amnesic import Amnesia
 
 __all__ = [
     "DEFAULT_TOLERANCE",
+    "SETTLE_AFTER",
     "SETTLE_TOLERANCE",
     "STACKED_AMNESIA",
     "carry",
@@ -122,6 +129,15 @@ the middle stage at its second solve (16,500 samples), and the top learns from t
 remaining 27,000-40,000 steps: 0.997 or more on the first three canonical correlations
 with the PVFs, within 0.003 of the batch hierarchy (0.97 / 0.69 / 0.28 and 0.19 / 0.18 /
 0.09 on seed 0 with restarts alone)."""
+
+SETTLE_AFTER = 10_000
+"""Samples a layer learns before it may settle, whatever its drift. A map that moves little
+between two checks may still be young: on the room's stack (``docs/hierarchy.md``, noisy
+images) seed 1's fields settled after about 3,000 samples, before the walk had shown them
+the room, and the top, learning from them, ended at 0.898 for its third canonical
+correlation with the PVFs (1.000 / 1.000 / 0.999 with 10,000; the egocentric stacks'
+numbers are the same with either, their fields settling after 3,500-16,500 samples and
+their middle stage after 16,500)."""
 
 _ATTRIBUTE = "_incsfa_version"
 _LEARNING = "_incsfa_learning"

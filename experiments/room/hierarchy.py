@@ -191,8 +191,11 @@ class HierarchyFeatures(CellTableFeatures):
                 x = module(x)
             if module is self.stack[0]:
                 self.fields_version = (lineage.version_of(x) or (0,))[0]
-        if top.training and int(top.whitening.n_samples) < seen + len(x):
-            self.top_restarts += 1  # it started again on a new version of the fields
+        held = int(top.whitening.n_samples)
+        # Fewer than all the chunk's samples added: it started again on a new version of
+        # the fields (none added: it waited for the fields to settle, torch_incsfa.lineage).
+        if top.training and held != seen and held < seen + len(x):
+            self.top_restarts += 1
         return x
 
     @torch.no_grad()
