@@ -18,9 +18,18 @@ from experiments.egocentric.measures import position_pvfs
 from experiments.egocentric.stacks import Architecture, online_features
 from experiments.envs.egocentric import EgoWorld, ego_random_walk
 from experiments.room.tensorboard_log import WALL_RGB, feature_map_image
+from torch_incsfa import IncSFA, ReceptiveFields
 from torch_incsfa.reference import subspace_similarity
 
 ARCH = Architecture("test", field_px=4, stride=2, field_features=2, stages=((6, None), (3, 20)))
+
+
+@pytest.fixture(autouse=True)
+def _settle_early(monkeypatch):
+    """The test world's small stack settles within a few thousand samples: no minimum
+    (the default, lineage.SETTLE_AFTER, is tested in tests/test_lineage.py)."""
+    for layer in (IncSFA, ReceptiveFields):
+        monkeypatch.setattr(layer, "settle_after", 0)
 
 
 @pytest.fixture(scope="module")
