@@ -27,7 +27,7 @@ from torch import Tensor, nn
 from experiments.egocentric.measures import N_TARGETS, slow_features
 from experiments.envs.egocentric import EgoWorld
 from experiments.laplacian.methods import table_moments
-from torch_incsfa import NO_AMNESIA, IncSFA, QuadraticExpansion, ReceptiveFields, field_index
+from torch_incsfa import IncSFA, QuadraticExpansion, ReceptiveFields, field_index
 from torch_incsfa.reference import apply_fields, fields_sfa_from_moments
 
 __all__ = [
@@ -144,12 +144,14 @@ def build_stack(world: EgoWorld, arch: Architecture,
     ``dtype``: the factory dtype of the stages above the fields (``None``: the library's
     float32 statistics).
 
-    The stages above the fields keep plain averages (``NO_AMNESIA``) instead of the
-    forgetting of :data:`torch_incsfa.lineage.STACKED_AMNESIA`, this experiment's own
-    need (docs/egocentric.md): its views are exact and every layer learns for the whole
-    walk, so the upper layers would forget all along; measured on GridMaze-7, seed 0,
-    the first feature fell from 0.974 to 0.767, and one of the six runs of the page's
-    table stopped on the magnitude limit."""
+    Every layer is at the library's defaults but for its sizes (and ``dtype``). Trained
+    all at once, the layers settle bottom up (:mod:`torch_incsfa.lineage`); layer by
+    layer, each stage learns from frozen ones. Either way a stage above the fields
+    learns only from layers that no longer learn, and keeps plain averages
+    (``amnesia=None``). Before settling, this function passed ``amnesia=NO_AMNESIA``:
+    the upper stages then learnt from layers that learnt for the whole walk and would
+    have forgotten all along (the first feature fell from 0.974 to 0.767 on GridMaze-7,
+    seed 0, docs/egocentric.md)."""
     side = world.k * world.tile_px
     pixels = arch.field_px**2
     fields = ReceptiveFields(IncSFA, image_size=side, field_size=arch.field_px,
@@ -161,8 +163,7 @@ def build_stack(world: EgoWorld, arch: Architecture,
         groups = fields.n_fields if i == 0 else 1  # the first expansion field by field
         expand = QuadraticExpansion(size, groups=groups)
         size = expand.out_features
-        layers += [expand, IncSFA(size, out, whitening_dim=whitening or size,
-                                  amnesia=NO_AMNESIA, dtype=dtype)]  # fmt: skip
+        layers += [expand, IncSFA(size, out, whitening_dim=whitening or size, dtype=dtype)]
         size = out
     return nn.Sequential(*layers)
 
