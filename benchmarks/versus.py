@@ -5,11 +5,14 @@ both see the same machine load.
     python -m benchmarks.versus --rev f1248f1 --rounds 5
     python -m benchmarks.versus --rev f1248f1 --streams 64   # B parallel streams
     python -m benchmarks.versus --rev f1248f1 --per-call     # one sample per call
+    python -m benchmarks.versus --rev f1248f1 --forward      # one sfa(frame) per sample
 
 With ``--per-call`` every sample is its own ``update()`` call, as in an agent's loop
 (``for frame in stream: sfa(frame)``): the rate then includes each call's validation and
-dispatch. With ``--streams B`` each update is one time step of B streams (cut from one room walk,
-as ``benchmarks.throughput``'s streams section does) and the rate is in samples/s.
+dispatch. ``--forward`` calls ``sfa(frame)`` itself, the agent's call (the features and
+their :mod:`torch_incsfa.lineage` tags too). With ``--streams B`` each update is one time
+step of B streams (cut from one room walk, as ``benchmarks.throughput``'s streams section
+does) and the rate is in samples/s.
 
 The revision is checked out with ``git worktree`` into a temporary folder and its native
 extension built into its own ``TORCH_EXTENSIONS_DIR`` (once, about 30 s). Each round
@@ -80,6 +83,9 @@ else:
     x = torch.stack([walk[b * 600 : b * 600 + steps + 10] for b in range(B)])
     warm, timed = x[:, :10], x[:, 10:]
 samples = list(timed) if params["per_call"] else [timed]  # one (I,) sample a call
+# --forward: the agent's own call, sfa(frame) in training mode (learn, then the features
+# and their lineage tags), instead of update()
+learn = (lambda s: sfa(s)) if params.get("forward") else (lambda s: sfa.update(s))
 best = float("inf")
 for _ in range(3):
     torch.manual_seed(0)
@@ -90,16 +96,16 @@ for _ in range(3):
         sfa.update(warm)
         start = time.perf_counter()
         for chunk in samples:
-            sfa.update(chunk)
+            learn(chunk)
         best = min(best, time.perf_counter() - start)
 print(json.dumps(B * steps / best))
 """
 
 
 def rate(root: Path, extensions: Path, config: dict, steps: int, streams: int,
-         per_call: bool) -> float:  # fmt: skip
+         per_call: bool, forward: bool = False) -> float:  # fmt: skip
     params = {"root": str(root), "steps": steps, "config": config, "streams": streams,
-              "per_call": per_call}  # fmt: skip
+              "per_call": per_call, "forward": forward}  # fmt: skip
     env = {**os.environ, "TORCH_EXTENSIONS_DIR": str(extensions), "PYTHONPATH": str(root)}
     out = subprocess.run([sys.executable, "-c", TIMER, json.dumps(params)], cwd=root, env=env,
                          check=True, capture_output=True, text=True)  # fmt: skip
@@ -125,7 +131,14 @@ def main(argv: list[str] | None = None) -> int:
         help="one sample per update() call (the per-call cost: validation, records, "
         "dispatch) instead of one call for all steps",
     )
+    parser.add_argument(
+        "--forward",
+        action="store_true",
+        help="one sample per forward call, sfa(frame) in training mode, as the room's "
+        "agent calls it (implies --per-call)",
+    )
     args = parser.parse_args(argv)
+    args.per_call = args.per_call or args.forward
     if args.per_call and args.streams != 1:
         parser.error("--per-call times one stream (leave out --streams)")
     old_config, new_config = json.loads(args.old), json.loads(args.new)
@@ -144,7 +157,15 @@ def main(argv: list[str] | None = None) -> int:
             for _ in range(args.rounds):
                 for name, (root, extensions, config) in sides.items():
                     rates[name].append(
-                        rate(root, extensions, config, steps, args.streams, args.per_call)
+                        rate(
+                            root,
+                            extensions,
+                            config,
+                            steps,
+                            args.streams,
+                            args.per_call,
+                            args.forward,
+                        )
                     )
         finally:
             subprocess.run(["git", "worktree", "remove", "--force", str(tree)], cwd=ROOT,

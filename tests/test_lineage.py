@@ -417,3 +417,26 @@ def test_a_layer_learns_settle_after_samples_before_it_may_settle():
     learned = int(fields.layers[0].whitening.n_samples)
     assert fields.settled and 10_000 <= learned < 11_000
     assert int(top.whitening.n_samples) == 16_000 - learned
+
+
+def test_a_stack_output_pickles_and_saves_without_its_makers(tmp_path):
+    """The makers (weak references) ride beside the tensor, not on it: a layer's output
+    pickles and saves (a worker process returning features, torch.save), keeps its
+    version, and a loaded copy names no makers."""
+    import pickle
+
+    stack = _stack()
+    y = stack(_images(300, seed=1))
+    assert lineage.makers_of(y)  # the top, the expansion's fields ...
+    copy = pickle.loads(pickle.dumps(y))
+    torch.testing.assert_close(copy, y, rtol=0, atol=0)
+    assert lineage.version_of(copy) == lineage.version_of(y) and lineage.makers_of(copy) == ()
+    torch.save(y, tmp_path / "y.pt")
+    loaded = torch.load(tmp_path / "y.pt", weights_only=True)
+    torch.testing.assert_close(loaded, y, rtol=0, atol=0)
+    key = id(y)
+    del y, copy
+    import gc
+
+    gc.collect()
+    assert key not in lineage._MAKERS or lineage._MAKERS[key][0]() is not None  # dropped

@@ -77,6 +77,7 @@ Setting a layer's ``map_tolerance = None`` keeps its version fixed but for its s
 
 from __future__ import annotations
 
+import weakref
 from typing import Any
 
 import torch
@@ -142,7 +143,11 @@ their middle stage after 16,500)."""
 _ATTRIBUTE = "_incsfa_version"
 _LEARNING = "_incsfa_learning"
 _WAITING = "_incsfa_waiting"
-_MAKERS = "_incsfa_makers"
+_MAKERS: dict[int, tuple[weakref.ref, tuple]] = {}
+"""Who made a tensor, beside it rather than on it: ``id(y) -> (weakref to y, weak
+references to its makers)``, the entry dropped with ``y``. On the tensor, weak references
+would make it unpicklable (``torch.save`` of a layer's output, a worker process returning
+features); the other tags are plain values and pickle with it."""
 
 
 def version_of(x: object) -> Any:
@@ -162,8 +167,10 @@ def waiting_of(x: object) -> bool:
 
 
 def makers_of(x: object) -> tuple:
-    """Weak references to the layers that made ``x`` (``()`` for raw data)."""
-    return getattr(x, _MAKERS, ())
+    """Weak references to the layers that made ``x`` (``()`` for raw data, and for a
+    tensor that was pickled and loaded: its makers are of another process or time)."""
+    entry = _MAKERS.get(id(x))
+    return entry[1] if entry is not None and entry[0]() is x else ()
 
 
 def tag(y: Tensor, version: Any, learning: bool = False, waiting: bool = False,
@@ -175,7 +182,11 @@ def tag(y: Tensor, version: Any, learning: bool = False, waiting: bool = False,
         setattr(y, _ATTRIBUTE, version)
         setattr(y, _LEARNING, learning)
         setattr(y, _WAITING, waiting)
-        setattr(y, _MAKERS, makers)
+        key = id(y)
+        if makers:
+            _MAKERS[key] = (weakref.ref(y, lambda _, key=key: _MAKERS.pop(key, None)), makers)
+        else:
+            _MAKERS.pop(key, None)
     return y
 
 
