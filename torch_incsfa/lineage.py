@@ -116,20 +116,22 @@ worst (12 of 20 seeds at 0.95 or more) to 0.986 at worst on the 18 of 20 seeds t
 ran, every reward at 91.6 % of the optimal or more (the other two stopped on a young
 field's magnitude, fixed by :func:`~torch_incsfa.subspace.rescale_unrecorded`: since, 20
 of 20 at 0.989 or more, every reward at 90.6 % or more). ``l`` held at 2 (``r = inf``) kept
-the features (0.961 at worst) but lost seed 9's inner room (0.573). A stack whose
-layers all learn for a whole long stream of exact inputs forgets all along: the
-egocentric online stack of ``docs/egocentric.md`` keeps plain averages."""
+the features (0.961 at worst) but lost seed 9's inner room (0.573). Those were the
+room's numbers before settling; since, its fields settle and its top learns from them
+with plain averages, and this forgetting applies only below layers with
+``settle_tolerance = None``."""
 
 SETTLE_TOLERANCE = 0.02
 """A layer read by a learning layer settles (stops learning; see the module docstring)
 once its output span drifts by less than this per 1,000 samples between two checks of
 its map (:func:`subspace_drift` between consecutive checks, both after a solve, times
 ``1000 / samples`` between them). On the egocentric narrow-fields stack (60,000 steps,
-seeds 0-2) the fields settle after 3,500 (GridMaze-7) to 16,500 (GridRoom-4) samples,
-the middle stage at its second solve (16,500 samples), and the top learns from the
-remaining 27,000-40,000 steps: 0.997 or more on the first three canonical correlations
-with the PVFs, within 0.003 of the batch hierarchy (0.97 / 0.69 / 0.28 and 0.19 / 0.18 /
-0.09 on seed 0 with restarts alone)."""
+seeds 0-2, ``docs/egocentric.md``) the fields settle after 10,500 (GridMaze-7, the
+:data:`SETTLE_AFTER` minimum) to 16,500 (GridRoom-4) samples, the middle stage at its
+second check (16,500 samples), and the top learns from the remaining 27,000-33,000
+steps: 0.997 or more on the first three canonical correlations with the PVFs, within
+0.002 of the batch hierarchy (0.97 / 0.69 / 0.28 and 0.19 / 0.18 / 0.09 on seed 0 with
+restarts alone)."""
 
 SETTLE_AFTER = 10_000
 """Samples a layer learns before it may settle, whatever its drift. A map that moves little
