@@ -133,14 +133,14 @@ steps: 0.997 or more on the first three canonical correlations with the PVFs, wi
 0.002 of the batch hierarchy (0.97 / 0.69 / 0.28 and 0.19 / 0.18 / 0.09 on seed 0 with
 restarts alone)."""
 
-SETTLE_AFTER = 10_000
+SETTLE_AFTER = 20_000
 """Samples a layer learns before it may settle, whatever its drift. A map that moves little
 between two checks may still be young: on the room's stack (``docs/hierarchy.md``, noisy
-images) seed 1's fields settled after about 3,000 samples, before the walk had shown them
-the room, and the top, learning from them, ended at 0.898 for its third canonical
-correlation with the PVFs (1.000 / 1.000 / 0.999 with 10,000; the egocentric stacks'
-numbers are the same with either, their fields settling after 3,500-16,500 samples and
-their middle stage after 16,500)."""
+images) seed 1's fields settled after about 3,000 samples with no minimum, and seed 7's
+after 10,500 with a minimum of 10,000; the top, learning from them, ended at 0.898 and
+0.954 for its third canonical correlation with the PVFs (seed 7: 0.221 of the optimal
+reward at the bottom centre). With 20,000, seed 7 gets 0.9924 and 0.956 / 0.962 of the
+optimal reward."""
 
 _ATTRIBUTE = "_incsfa_version"
 _LEARNING = "_incsfa_learning"
