@@ -407,16 +407,16 @@ def test_a_settled_layer_learns_again_after_a_reset_or_a_load():
 def test_a_layer_learns_settle_after_samples_before_it_may_settle():
     """Calm from a few thousand samples on, the blob's fields settle at their first calm
     check after ``settle_after`` samples, and the top learns from every sample after."""
-    assert lineage.SETTLE_AFTER == 20_000 == ReceptiveFields.settle_after
+    assert lineage.SETTLE_AFTER == 10_000 == ReceptiveFields.settle_after
     torch.manual_seed(0)
     stack = _stack()
     fields, _, top = stack
     fields.settle_after = lineage.SETTLE_AFTER
-    for chunk in _images(26_000, seed=8).split(200):
+    for chunk in _images(16_000, seed=8).split(200):
         stack(chunk)
     learned = int(fields.layers[0].whitening.n_samples)
-    assert fields.settled and 20_000 <= learned < 21_000
-    assert int(top.whitening.n_samples) == 26_000 - learned
+    assert fields.settled and 10_000 <= learned < 11_000
+    assert int(top.whitening.n_samples) == 16_000 - learned
 
 
 def test_a_stack_output_pickles_and_saves_without_its_makers(tmp_path):

@@ -133,14 +133,16 @@ steps: 0.997 or more on the first three canonical correlations with the PVFs, wi
 0.002 of the batch hierarchy (0.97 / 0.69 / 0.28 and 0.19 / 0.18 / 0.09 on seed 0 with
 restarts alone)."""
 
-SETTLE_AFTER = 20_000
+SETTLE_AFTER = 10_000
 """Samples a layer learns before it may settle, whatever its drift. A map that moves little
 between two checks may still be young: on the room's stack (``docs/hierarchy.md``, noisy
-images) seed 1's fields settled after about 3,000 samples with no minimum, and seed 7's
-after 10,500 with a minimum of 10,000; the top, learning from them, ended at 0.898 and
-0.954 for its third canonical correlation with the PVFs (seed 7: 0.221 of the optimal
-reward at the bottom centre). With 20,000, seed 7 gets 0.9924 and 0.956 / 0.962 of the
-optimal reward."""
+images) seed 1's fields settled after about 3,000 samples with no minimum, and the top,
+learning from them, ended at 0.898 for its third canonical correlation with the PVFs
+(0.999 with 10,000). It is a trade: with 10,000 the room's seed 7 still settles too early
+(0.954, and 0.221 of the optimal reward at the bottom centre; 0.9924 with 20,000), while
+20,000 leaves the egocentric GridRoom-4 stack's top, 60,000 steps, fewer samples (0.952
+for its third feature against 0.998 with 10,000). The room's experiment keeps its fields
+learning instead (``docs/hierarchy.md``)."""
 
 _ATTRIBUTE = "_incsfa_version"
 _LEARNING = "_incsfa_learning"
