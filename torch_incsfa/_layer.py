@@ -217,8 +217,8 @@ class StatefulLayer(nn.Module):
     for it). A class default, settable per layer."""
 
     settle_after: int = lineage.SETTLE_AFTER
-    """Samples a layer learns before it may settle (:data:`~torch_incsfa.lineage.
-    SETTLE_AFTER`; a class default, settable per layer)."""
+    """Samples a layer learns before it may settle
+    (:data:`~torch_incsfa.lineage.SETTLE_AFTER`; a class default, settable per layer)."""
 
     @property
     def settled(self) -> bool:
