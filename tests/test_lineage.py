@@ -440,3 +440,18 @@ def test_a_stack_output_pickles_and_saves_without_its_makers(tmp_path):
 
     gc.collect()
     assert key not in lineage._MAKERS or lineage._MAKERS[key][0]() is not None  # dropped
+
+
+def test_drift_of_a_map_from_itself_is_exactly_zero():
+    """Identical maps are 0 exactly (a frozen layer's drift), not the rounding of the
+    pseudo-inverses; a map that moved by a rounding's worth is not."""
+    g = torch.Generator().manual_seed(0)
+    weight = torch.randn(2, 3, 6, generator=g, dtype=torch.float64)
+    basis = torch.linalg.qr(torch.randn(6, 6, generator=g, dtype=torch.float64))[0].T
+    basis = basis.expand(2, 6, 6)
+    covariance = torch.diag(torch.linspace(1.0, 3.0, 6, dtype=torch.float64)).expand(2, 6, 6)
+    assert lineage.subspace_drift(weight, weight.clone(), basis, covariance).tolist() == [0.0, 0.0]
+    moved = weight.clone()
+    moved[1, 0, 0] += 0.5
+    drift = lineage.subspace_drift(moved, weight, basis, covariance)
+    assert drift[0] == 0.0 and drift[1] > 1e-4

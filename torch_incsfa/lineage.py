@@ -116,10 +116,10 @@ worst (12 of 20 seeds at 0.95 or more) to 0.986 at worst on the 18 of 20 seeds t
 ran, every reward at 91.6 % of the optimal or more (the other two stopped on a young
 field's magnitude, fixed by :func:`~torch_incsfa.subspace.rescale_unrecorded`: since, 20
 of 20 at 0.989 or more, every reward at 90.6 % or more). ``l`` held at 2 (``r = inf``) kept
-the features (0.961 at worst) but lost seed 9's inner room (0.573). Those were the
-room's numbers before settling; since, its fields settle and its top learns from them
-with plain averages, and this forgetting applies only below layers with
-``settle_tolerance = None``."""
+the features (0.961 at worst) but lost seed 9's inner room (0.573). It applies only
+below layers with ``settle_tolerance = None``, as the room's fields are (their
+experiment keeps them learning, ``docs/hierarchy.md``); below settling layers a layer
+learns from settled maps only, with plain averages."""
 
 SETTLE_TOLERANCE = 0.02
 """A layer read by a learning layer settles (stops learning; see the module docstring)
@@ -258,4 +258,7 @@ def subspace_drift(weight: Tensor, reference: Tensor, basis: Tensor, covariance:
     )
     rank = rank.to(precise)
     moved = 1.0 - shared.clamp(min=0.0).minimum(rank) / rank.clamp(min=1)
-    return torch.where(rank > 0, moved, torch.zeros_like(moved))  # two zero maps: equal
+    # Two zero maps are equal, and so are two identical ones: exactly 0, not the
+    # rounding of the pseudo-inverses (about 1e-16; a frozen layer's drift).
+    same = (weight == reference).flatten(-2).all(-1).to(moved.device)
+    return torch.where((rank > 0) & ~same, moved, torch.zeros_like(moved))

@@ -29,6 +29,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
+from experiments.common.modes import evaluating
 from experiments.egocentric.measures import N_TARGETS
 from torch_incsfa import lineage
 from torch_incsfa.reference import subspace_similarity
@@ -51,19 +52,14 @@ def stage_outputs(stack: nn.Sequential, views: Tensor) -> list[tuple[Tensor, int
     """Every learning stage's eval-mode output of ``views`` (``(n_states, I)``) as
     ``(n_states, out)`` float64, with the version of its map; the stack's training flags
     are restored."""
-    flags = [m.training for m in stack.modules()]
-    stack.eval()
-    try:
-        found = []
+    found = []
+    with evaluating(stack):
         x = views
         for module in stack:
             x = module(x)
             if hasattr(module, "reset_stream"):
                 found.append((x.double(), (lineage.version_of(x) or (0,))[0]))
-        return found
-    finally:
-        for module, flag in zip(stack.modules(), flags, strict=True):
-            module.training = flag
+    return found
 
 
 def _samples(stage: nn.Module) -> int:
@@ -99,11 +95,8 @@ def layer_record(
         samples = _samples(stage)
         drift = None  # none at the first record, and for a stage that has not started
         if previous is not None and samples > 0:
-            # An unchanged (frozen) map is 0, not the measure's rounding (about 1e-16).
-            drift = 0.0
-            if not torch.equal(weight, previous[i]):
-                moved = lineage.subspace_drift(weight, previous[i], basis, covariance)
-                drift = float(moved.mean())
+            moved = lineage.subspace_drift(weight, previous[i], basis, covariance)
+            drift = float(moved.mean())
         maps.append(weight)
         learned = samples > 0 and bool(y.isfinite().all()) and bool(y.std(0).gt(0).any())
         readout = subspace_similarity(pvfs, y) if learned else None

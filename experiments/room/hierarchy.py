@@ -48,6 +48,7 @@ import torch
 from torch import Tensor, nn
 
 from experiments.common.cli import add_config_flags, build_config, checked, flag_type, given_values
+from experiments.common.modes import evaluating
 from experiments.common.run_folder import (
     RunFiles,
     RunFolderError,
@@ -247,10 +248,8 @@ class HierarchyFeatures(CellTableFeatures):
         """Eval-mode features of the noise-free image of every cell, per layer: the
         fields' ``(n_cells, F, J_f)`` and the top's ``(n_cells, J)``."""
         fields = self.stack[0]
-        flags = [m.training for m in self.stack.modules()]
         frozen = not fields.training
-        self.stack.eval()
-        try:
+        with evaluating(self.stack):
             images = env.clean_images.reshape(env.n_cells, -1)
             # Frozen fields map the (fixed) clean images to fixed codes: compute them
             # once, not at every look-ahead of the reward phases.
@@ -259,9 +258,6 @@ class HierarchyFeatures(CellTableFeatures):
                 self._codes = codes
             top = self.stack[1:](codes).double()
             return codes.reshape(env.n_cells, fields.n_fields, -1).double(), top
-        finally:
-            for module, flag in zip(self.stack.modules(), flags, strict=True):
-                module.training = flag
 
     def layer_record(self, env: VisualRoom, top: Tensor, previous: Tensor | None
                      ) -> tuple[dict, Tensor]:  # fmt: skip
