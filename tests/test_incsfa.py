@@ -469,3 +469,32 @@ def test_a_direction_that_enters_between_frames_is_held_at_its_variance(
         held = float(frame @ sfa.whitening.frame_covariance @ frame / (frame @ frame))
         true = float(((x - x.mean(0)).double() @ sprite.double()).var(unbiased=False))
         assert 0.85 < held / true < 1.1, (seed, held / true)
+
+
+def test_float32_solve_keeps_the_small_directions_exact_data_has() -> None:
+    # One-hot codes of a GridMaze-17 walk with every other cell's code 1,000 times larger:
+    # an invertible map of the one-hot code, so batch SFA's features are the same, but
+    # the small cells' directions have variance 4e-8 to 1e-6 of the largest. A float32
+    # layer holding a float64 layer's statistics (its moments stay float64) solves as
+    # the float64 one does. With the float32 moments' rank tolerance (largest * K * eps32
+    # = 1e-5 of it) the solve dropped the small directions: agreement 0.25 / 0.13 / 0.13.
+    # They are the data's, far above its rounding (K eps32^2 E|x|^2, 1e-10 of it here).
+    from experiments.envs.gridworld import load_layout, observe, random_walk
+
+    layout = load_layout("GridMaze-17")
+    cells, starts = random_walk(layout, 3000, generator=torch.Generator().manual_seed(0))
+    scale = torch.where(torch.arange(layout.n_cells) % 2 == 0, 1000.0, 1.0).double()
+    exact = observe(layout, cells, "onehot", dtype=torch.float64) * scale
+    weight, mean = reference.batch_sfa(exact, 3, layout.n_cells - 1, starts)
+    batch = (exact - mean) @ weight.T
+    torch.manual_seed(0)
+    f64 = IncSFA(layout.n_cells, 3, whitening_dim=layout.n_cells - 1, dtype=torch.float64)
+    f64(exact, is_init=starts)
+    f32 = IncSFA(layout.n_cells, 3, whitening_dim=layout.n_cells - 1)
+    f32.load_state_dict(f64.state_dict())
+    assert f32.whitening.frame_covariance.dtype == torch.float64
+    f32.solve_()
+    ours = ((exact.float() - f32.mean) @ f32.weight.T).double()
+    for i in range(3):
+        agreement = torch.corrcoef(torch.stack([ours[:, i], batch[:, i]]))[0, 1].abs()
+        assert float(agreement) > 0.9999, (i, float(agreement))

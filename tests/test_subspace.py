@@ -164,3 +164,29 @@ def test_rescale_unrecorded_fills_what_the_old_frame_never_saw() -> None:
     # is carried as it is.
     small = carry(statistic, rescale_unrecorded(change, statistic, eigenvalues * 1e-3))
     torch.testing.assert_close(small, carry(statistic, change), rtol=0, atol=0)
+
+
+def test_slow_directions_keep_small_directions_of_float32_samples() -> None:
+    # Float64 moments of float32 samples: a direction the data does not have has variance
+    # of the samples' rounding, eps32^2 E|x|^2; one of 1e-7 of the largest is the data's
+    # and is kept (the tolerance of float32 moments, largest * K * eps32 = 4.8e-7 of it
+    # here, dropped it), while one of 1e-18 is rounding and is dropped.
+    g = torch.Generator().manual_seed(7)
+    basis = torch.linalg.qr(torch.randn(4, 4, generator=g, dtype=torch.float64))[0]
+    variances = torch.tensor([1.0, 0.5, 1e-7, 1e-18], dtype=torch.float64)
+    covariance = basis @ torch.diag(variances) @ basis.T
+    derivative = basis @ torch.diag(torch.tensor([0.9, 0.5, 1e-9, 1e-18],
+                                                 dtype=torch.float64)) @ basis.T  # fmt: skip
+    kw = {"eps": 0.0, "precision": torch.float32}
+    directions, slowness = slow_directions(covariance, derivative, 4, **kw, raw_square=2.0)
+    # the small direction is the slowest (slowness 1e-9 / 1e-7 = 0.01), the rounding one is
+    # not solved for
+    assert float(slowness[0]) == pytest.approx(0.01, rel=1e-6)
+    unit = (basis.T @ directions[:, 0].double()).abs()[2] * 1e-7**0.5  # unit variance
+    assert float(unit) == pytest.approx(1.0, rel=1e-5)
+    assert torch.count_nonzero(directions[:, 3]) == 0 and float(slowness[3]) == 0.0
+    # the same statistics from samples of a larger raw scale (E|x|^2 = 1e9, a large mean:
+    # their rounding floor K eps32^2 E|x|^2 is 5.7e-5): 1e-7 is then rounding too
+    _, coarse = slow_directions(covariance, derivative, 4, **kw, raw_square=1e9)
+    torch.testing.assert_close(coarse.double(), torch.tensor([0.9, 1.0, 0.0, 0.0],
+                               dtype=torch.float64), rtol=1e-6, atol=0)  # fmt: skip

@@ -20,6 +20,28 @@ def rank_tolerance(eigenvalues: Tensor, size: int, dtype: torch.dtype | None = N
     return largest * size * torch.finfo(dtype or eigenvalues.dtype).eps
 
 
+def sample_rank_tolerance(eigenvalues: Tensor, size: int, moments_dtype: torch.dtype,
+                          sample_dtype: torch.dtype, raw_square: float) -> float:  # fmt: skip
+    r""":func:`rank_tolerance` of a ``(size, size)`` covariance whose moments were summed in
+    ``moments_dtype`` from samples rounded in ``sample_dtype`` (float32 samples, float64
+    moments: the layers' statistics): the larger of the moments' own rounding
+    (``rank_tolerance`` in ``moments_dtype``) and the samples', ``size * eps_s^2 *
+    raw_square``, with ``raw_square`` the samples' mean squared norm :math:`E|x|^2`.
+
+    Why the square: a direction the data does not have gets variance only from the
+    samples' rounding, of order :math:`\epsilon_s^2 E|x|^2` (rounding is relative to the
+    raw values, mean included); ``size`` is the same margin as in ``rank_tolerance``. A
+    direction above it is one the data has, however small against the largest. The
+    tolerance of ``sample_dtype`` moments (``largest * size * eps_s``) is a far coarser
+    one: on float32 samples it dropped directions of variance 1e-9 to 6e-5 of the largest
+    that the data had, the later slow features of an egocentric stack's top stage
+    (``docs/exact_inputs.md``). With ``sample_dtype == moments_dtype`` it is
+    ``rank_tolerance`` (the second term is below the first unless ``raw_square`` exceeds
+    the largest eigenvalue ``1 / eps`` times)."""
+    eps = torch.finfo(sample_dtype).eps
+    return max(rank_tolerance(eigenvalues, size, moments_dtype), size * eps * eps * raw_square)
+
+
 def unit_rows(vectors: Tensor) -> Tensor:
     """``vectors`` with each row divided by its norm (zero rows stay zero)."""
     return vectors / vectors.norm(dim=1, keepdim=True).clamp_min(TINY)

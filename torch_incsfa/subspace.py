@@ -38,7 +38,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from .linalg import TINY, rank_tolerance
+from .linalg import TINY, sample_rank_tolerance
 
 MOMENTS_DTYPE = torch.float64
 """The dtype of the ``K x K`` subspace statistics (CCIPCA's ``frame_covariance``,
@@ -199,6 +199,13 @@ def ritz(covariance: Tensor) -> tuple[Tensor, Tensor]:
     return values.flip(0).to(covariance.dtype), rotation.to(covariance.dtype)
 
 
+def raw_square(mean: Tensor, covariance: Tensor) -> float:
+    r"""The samples' mean squared norm :math:`E|x|^2 = |m|^2 + \mathrm{tr}\, C` as far as
+    a layer knows it (``mean`` its running mean, ``covariance`` its frame covariance), in
+    float64: the scale of the samples' rounding (:func:`slow_directions`)."""
+    return float(mean.double().square().sum()) + float(torch.diagonal(covariance.double()).sum())
+
+
 def slow_directions(
     covariance: Tensor,
     derivative_covariance: Tensor,
@@ -207,6 +214,7 @@ def slow_directions(
     eps: float,
     reference: Tensor | None = None,
     precision: torch.dtype | None = None,
+    raw_square: float | None = None,
 ) -> tuple[Tensor, Tensor] | None:
     """Linear SFA inside the subspace: the generalised eigenproblem
     :math:`\\dot C g = \\lambda C g`, smallest :math:`\\lambda` first.
@@ -230,13 +238,17 @@ def slow_directions(
         precision: the dtype the data was rounded in (the layer's, when the moments are
             float64 from float32 samples); ``None``: ``covariance``'s. It sets the rank
             tolerance and the dtype of the result.
+        raw_square: the samples' mean squared norm :math:`E|x|^2` (the running mean's
+            squared norm plus the covariance's trace), which sets their rounding;
+            ``None``: the trace of ``covariance`` (samples of mean zero).
 
     Where :math:`C` has fewer directions than ``K`` (exact, rank-deficient data: one-hot
     codes, rendered frames, constant pixels), the problem is solved only in the span
-    :math:`C` has (eigenvalues above :func:`~torch_incsfa.linalg.rank_tolerance` of the
-    data's dtype, ``precision``): a direction the data does not have has rounding-level variance
-    in both :math:`C` and :math:`\\dot C`, so its ratio is arbitrary and would come out
-    "slowest". Directions beyond that span are zero, with slowness zero.
+    :math:`C` has (eigenvalues above :func:`~torch_incsfa.linalg.sample_rank_tolerance`
+    of the moments and of the samples, ``precision``): a direction the data does not have
+    has rounding-level variance in both :math:`C` and :math:`\\dot C`, so its ratio is
+    arbitrary and would come out "slowest". Directions beyond that span are zero, with
+    slowness zero.
 
     Returns:
         ``(directions, slowness)``: ``(K, J)`` columns :math:`g_i` and ``(J,)``
@@ -249,7 +261,9 @@ def slow_directions(
     d = derivative_covariance.double()
     d = (d + d.T) / 2
     spectrum, basis = torch.linalg.eigh(c)  # ascending
-    present = spectrum > rank_tolerance(spectrum, c.shape[0], dtype)
+    square = float(torch.diagonal(c).sum()) if raw_square is None else raw_square
+    present = spectrum > sample_rank_tolerance(spectrum, c.shape[0], covariance.dtype, dtype,
+                                               square)  # fmt: skip
     if bool(present.all()):
         c = c + eps * torch.eye(c.shape[0], dtype=torch.float64, device=c.device)
         factor, info = torch.linalg.cholesky_ex(c)

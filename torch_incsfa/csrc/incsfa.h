@@ -136,6 +136,8 @@ struct SlowFeatures {
   int64_t* dcnt;
   double* dcov;  // float64 (subspace.MOMENTS_DTYPE)
   int64_t* dcov_count;
+  const T* mean;  // the whitening's running mean (I): the samples' scale at a solve
+  int64_t I;
   const T* lr0;
   int64_t dn, nder;
   T dnorm;
@@ -151,7 +153,9 @@ struct SlowFeatures {
         dv(s.derivative_pca.vectors.data_ptr<T>()),
         dcnt(s.derivative_pca.counts.data_ptr<int64_t>()),
         dcov(s.derivative_covariance.data_ptr<double>()),
-        dcov_count(s.derivative_count.data_ptr<int64_t>()), lr0(base_lr.data_ptr<T>()),
+        dcov_count(s.derivative_count.data_ptr<int64_t>()),
+        mean(s.whitening.running_mean.data_ptr<T>()), I(s.whitening.running_mean.size(0)),
+        lr0(base_lr.data_ptr<T>()),
         dn(s.derivative_pca.n_samples.item<int64_t>()), nder(s.n_derivatives.item<int64_t>()),
         lr(size_t(J)), moment_weights(amnesia_of<double>(h.whitening)) {
     dnorm = std::sqrt(dot(dv, dv, K));
@@ -255,7 +259,11 @@ struct SlowFeatures {
     if (*fr.count < K || *dcov_count < K) return;
     fr.finish();
     mirror(dcov, K);
-    solve_slow(fr.covariance, dcov, K, J, double(eps), norms, W, slow);
+    // subspace.raw_square: |m|^2 + tr C, the samples' rounding scale
+    double square = 0.0;
+    for (int64_t i = 0; i < I; ++i) square += double(mean[i]) * double(mean[i]);
+    for (int64_t j = 0; j < K; ++j) square += fr.covariance[j * K + j];
+    solve_slow(fr.covariance, dcov, K, J, double(eps), square, norms, W, slow);
   }
 };
 

@@ -353,11 +353,12 @@ void carry_in_place(double* S, int64_t K, const T* change) {
 // (C, dC), coefficients on the whitened coordinates z_j = (F u)_j / root_j; signs agree
 // with the current W; slowness (J) <- their eigenvalues. False (nothing written) if
 // C + eps I is not positive definite. Where C has fewer directions than K (eigenvalues
-// at most linalg.rank_tolerance of T), only its span is whitened and the directions
+// at most linalg.sample_rank_tolerance: float64 moments of samples rounded in T, whose
+// mean squared norm is raw_square), only its span is whitened and the directions
 // beyond it are zero, slowness zero (see slow_directions).
 template <typename T>
 bool solve_slow(const double* C, const double* dC, int64_t K, int64_t J, double eps,
-                const T* norms, T* W, T* slowness) {
+                double raw_square, const T* norms, T* W, T* slowness) {
   BlasThreads threads(double(K) * K * K);  // K x K LAPACK: one thread (see BlasThreads)
   at::Tensor c = double_copy(C, K, K);
   c = (c + c.t()) / 2;
@@ -366,7 +367,9 @@ bool solve_slow(const double* C, const double* dC, int64_t K, int64_t J, double 
   auto spectrum = at::linalg_eigh(c);  // ascending
   const at::Tensor& values = std::get<0>(spectrum);
   const double largest = values.abs().max().item<double>();
-  const double tolerance = largest * double(K) * double(std::numeric_limits<T>::epsilon());
+  const double sample_eps = double(std::numeric_limits<T>::epsilon());
+  const double tolerance = std::max(largest * double(K) * std::numeric_limits<double>::epsilon(),
+                                    double(K) * sample_eps * sample_eps * raw_square);
   at::Tensor present = values > tolerance;
   const int64_t rank = present.sum().item<int64_t>();
   at::Tensor directions, slowest;
