@@ -14,16 +14,14 @@ exploration walk and then fixed, so a feature source is a table ``(n_states, J)`
   features of a perfect code give: the ceiling of the others);
 * ``onehot``: the one-hot code itself, a tabular value (the ceiling of the protocol).
 
-The stages above the fields keep **float64 statistics** (``--upper-dtype``), this
-experiment's own need: the value uses all ``J`` features, not only the first 3 of the
-other pages, and the top stage's input (a quadratic expansion of exact slow features)
-holds the later slow directions at variances below float32's resolution of the
-largest ones (on GridMaze-7, seed 6, its centred singular values fall to 2e-5 of the
-largest). With float32 statistics the stack's features 13-24 missed the batch
-hierarchy's (canonical correlations 0.79 down to 0.004, the first 12 at 1.000) and the
-agent got 0.375 and 0.439 of the optimal on seeds 6 and 9; with float64, 0.946 and
-0.913 (the lower stages were exact either way: batch SFA on the stack's own middle
-stage gave 0.946 on seed 6).
+The stacks keep the library's float32 statistics (``--upper-dtype float64`` for float64
+above the fields). The value uses all ``J`` features, not only the first 3 of the other
+pages, and the top stage's input (a quadratic expansion of exact slow features) has
+directions down to 1e-9 of its largest variance: until the slow solve's rank
+tolerance was set by the samples' rounding
+(:func:`torch_incsfa.linalg.sample_rank_tolerance`), float32 layers dropped them, the
+stack's features 13-24 missed the batch hierarchy's and the agent got 0.375 and 0.439
+of the optimal on GridMaze-7's seeds 6 and 9 (0.946 and 0.915 since, as with float64).
 
 The architecture's top stage gives ``J`` features (``--out-features``, 24 by default:
 the room's 12 are too few here, as the value depends on the heading and the
@@ -94,8 +92,9 @@ FEATURES = ("stack", "all-at-once", "batch-hierarchy", "onehot-sfa", "onehot")
 OUT_FEATURES = 2 * LayerSize.out_features
 """The value basis' size: 24 slow features (and a constant), twice the room's (see the
 module docstring)."""
-UPPER_DTYPE = "float64"
-"""The statistics of the online stacks' stages above the fields (module docstring)."""
+UPPER_DTYPE = "float32"
+"""The statistics of the online stacks' stages above the fields: the library's (module
+docstring)."""
 _TD_SEED_OFFSET = 1_000_003  # the TD phases' randomness, apart from the walk's
 
 
