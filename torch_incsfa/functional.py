@@ -37,7 +37,7 @@ from .subspace import (
     carry,
     early_reframe,
     frame_change,
-    raw_square,
+    mean_square_norm,
     rescale_unrecorded,
     ritz,
     slow_directions,
@@ -293,7 +293,7 @@ def solve_slow_features(state: IncSFAState, hyper: IncSFAHyper) -> None:
         eps=eps,
         reference=(state.mca_weights / root).T,  # (K, J): the current features
         precision=state.mca_weights.dtype,  # the samples' rounding, not the moments'
-        raw_square=raw_square(w.running_mean, w.frame_covariance),
+        raw_square=mean_square_norm(w.running_mean, w.frame_covariance),
     )
     if solved is not None:
         directions, slowness = solved  # (K, J), (J,)

@@ -199,10 +199,11 @@ def ritz(covariance: Tensor) -> tuple[Tensor, Tensor]:
     return values.flip(0).to(covariance.dtype), rotation.to(covariance.dtype)
 
 
-def raw_square(mean: Tensor, covariance: Tensor) -> float:
+def mean_square_norm(mean: Tensor, covariance: Tensor) -> float:
     r"""The samples' mean squared norm :math:`E|x|^2 = |m|^2 + \mathrm{tr}\, C` as far as
     a layer knows it (``mean`` its running mean, ``covariance`` its frame covariance), in
-    float64: the scale of the samples' rounding (:func:`slow_directions`)."""
+    float64: the scale of the samples' rounding (``raw_square`` of :func:`slow_directions`;
+    an empty ``mean`` for samples of mean zero)."""
     return float(mean.double().square().sum()) + float(torch.diagonal(covariance.double()).sum())
 
 
@@ -240,7 +241,8 @@ def slow_directions(
             tolerance and the dtype of the result.
         raw_square: the samples' mean squared norm :math:`E|x|^2` (the running mean's
             squared norm plus the covariance's trace), which sets their rounding;
-            ``None``: the trace of ``covariance`` (samples of mean zero).
+            ``None``: the trace of ``covariance`` (samples of mean zero;
+            :func:`mean_square_norm`).
 
     Where :math:`C` has fewer directions than ``K`` (exact, rank-deficient data: one-hot
     codes, rendered frames, constant pixels), the problem is solved only in the span
@@ -261,7 +263,7 @@ def slow_directions(
     d = derivative_covariance.double()
     d = (d + d.T) / 2
     spectrum, basis = torch.linalg.eigh(c)  # ascending
-    square = float(torch.diagonal(c).sum()) if raw_square is None else raw_square
+    square = mean_square_norm(c.new_zeros(0), c) if raw_square is None else raw_square
     present = spectrum > sample_rank_tolerance(spectrum, c.shape[0], covariance.dtype, dtype,
                                                square)  # fmt: skip
     if bool(present.all()):

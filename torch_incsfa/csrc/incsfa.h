@@ -259,7 +259,7 @@ struct SlowFeatures {
     if (*fr.count < K || *dcov_count < K) return;
     fr.finish();
     mirror(dcov, K);
-    // subspace.raw_square: |m|^2 + tr C, the samples' rounding scale
+    // subspace.mean_square_norm: |m|^2 + tr C, the samples' rounding scale
     double square = 0.0;
     for (int64_t i = 0; i < I; ++i) square += double(mean[i]) * double(mean[i]);
     for (int64_t j = 0; j < K; ++j) square += fr.covariance[j * K + j];
