@@ -498,3 +498,44 @@ def test_float32_solve_keeps_the_small_directions_exact_data_has() -> None:
     for i in range(3):
         agreement = torch.corrcoef(torch.stack([ours[:, i], batch[:, i]]))[0, 1].abs()
         assert float(agreement) > 0.9999, (i, float(agreement))
+
+
+@pytest.mark.parametrize("backend", ["native", "torch"])
+def test_float32_layer_learns_badly_scaled_exact_data_as_batch_sfa(backend, learn_with) -> None:
+    # The stream of the test above, learned by a float32 layer itself. Between two
+    # re-orthonormalisations the small cells' components swing into the span of the large
+    # ones (new fractions 1e-7 to 1e-4); Gram-Schmidt made their frame rows from float32
+    # rounding, up to 0.99 of a frame row lay in the direction no centred sample has (the
+    # codes' affine constraint) and a direction of the data was missing: agreement
+    # 0.88 / 0.68 / 0.72 (native) with the frame covariance's smallest eigenvalue 1/70 of
+    # the truth. subspace.keep_shown_directions puts the old frame's row in their place.
+    from experiments.envs.gridworld import load_layout, observe, random_walk
+
+    if backend == "native":
+        from torch_incsfa import _native
+
+        if not _native.is_available():
+            pytest.skip("native kernels not available")
+    layout = load_layout("GridMaze-17")
+    cells, starts = random_walk(layout, 3000, generator=torch.Generator().manual_seed(0))
+    scale = torch.where(torch.arange(layout.n_cells) % 2 == 0, 1000.0, 1.0).double()
+    exact = observe(layout, cells, "onehot", dtype=torch.float64) * scale
+    weight, mean = reference.batch_sfa(exact, 3, layout.n_cells - 1, starts)
+    batch = (exact - mean) @ weight.T
+    torch.manual_seed(0)
+    sfa = IncSFA(layout.n_cells, 3, whitening_dim=layout.n_cells - 1)
+    learn_with(backend, sfa, exact.float(), is_init=starts)
+    frame = sfa.whitening.frame.double()
+    centred = exact - exact.mean(0)
+    codes = 1 / scale  # every centred code is orthogonal to it (the codes sum to 1 in it)
+    assert float(centred.abs().max()) > 0 and float((centred @ codes).abs().max()) < 1e-9
+    outside = float((frame @ (codes / codes.norm())).norm())
+    assert outside < 0.1, outside  # 0.87 (torch) and 0.82 (native) before
+    held = torch.linalg.eigvalsh(sfa.whitening.frame_covariance)
+    true = torch.linalg.eigvalsh(frame @ torch.cov(exact.T, correction=0) @ frame.T)
+    assert float(held[0] / true[0]) > 0.9, float(held[0] / true[0])  # 0.03 / 0.02 before
+    sfa.solve_()
+    ours = ((exact.float() - sfa.mean) @ sfa.weight.T).double()
+    for i in range(3):
+        agreement = torch.corrcoef(torch.stack([ours[:, i], batch[:, i]]))[0, 1].abs()
+        assert float(agreement) > 0.999, (i, float(agreement))

@@ -9,6 +9,7 @@ from torch import Tensor
 from .amnesic import Amnesia, amnesic_weights
 from .hyper import INIT_TOLERANCE
 from .linalg import TINY as _TINY
+from .linalg import new_part
 
 
 def ccipca_update(
@@ -168,9 +169,7 @@ def new_direction(
     orthogonalised twice (once is not enough in floating point, twice is: Giraud et al.
     2005); ``None`` if that residual is no more than ``init_tolerance`` of the sample's
     norm, as for data the span already holds, or no more than ``rounding``."""
-    residual = sample
-    for _ in range(2):
-        residual = residual - (basis @ residual) @ basis  # (K,) @ (K, I) -> (I,)
+    residual = new_part(sample, basis)
     floor = max(init_tolerance**2 * float(sample @ sample), rounding**2)
     return residual if float(residual @ residual) > floor else None
 

@@ -29,7 +29,7 @@ from .amnesic import amnesic_weights
 from .ccipca_rules import ccipca_batch_update, ccipca_update
 from .cimca import cimca_batch_update, cimca_update
 from .hyper import CIMCA, ROUNDING_ULPS, CCIPCAHyper, IncSFAHyper
-from .linalg import TINY, orthonormalize, unit_rows, whitening_scale
+from .linalg import TINY, orthonormal_rows, orthonormalize, unit_rows, whitening_scale
 from .state import CCIPCAState, IncSFAState
 from .subspace import (
     accumulate,
@@ -37,6 +37,7 @@ from .subspace import (
     carry,
     early_reframe,
     frame_change,
+    keep_shown_directions,
     mean_square_norm,
     rescale_unrecorded,
     ritz,
@@ -195,16 +196,22 @@ def reframe(
     if not hyper.track_subspace:
         return orthonormalize(vectors), Reframe(None)  # each row keeps its norm
     started = len(vectors) if progress.all_started else int((counts > 0).sum())
-    orthogonal = torch.zeros_like(vectors)
-    orthogonal[:started] = orthonormalize(vectors[:started])
+    units = torch.zeros_like(vectors)  # (K, I)
+    units[:started], fractions = orthonormal_rows(vectors[:started])
     norms = vectors.norm(dim=1)  # (K,)
-    units = orthogonal / norms.clamp_min(TINY)[:, None]  # (K, I)
     change = None
     covariance = torch.zeros_like(state.frame_covariance)
     if progress.framed:
+        units[:started], replaced = keep_shown_directions(
+            units[:started], fractions, unit_rows(vectors[:started]), state.frame[:started]
+        )
         change = frame_change(units, state.frame)  # (K, K), in the statistics dtype
         change = rescale_unrecorded(change, state.frame_covariance, norms)
         covariance = carry(state.frame_covariance, change)
+        # A row taken from the old frame has its variance recorded: that, not the
+        # collapsed vector's length, is its eigenvalue estimate.
+        recorded = covariance.diagonal()[:started].to(norms.dtype).clamp_min(TINY)
+        norms[:started] = torch.where(replaced, recorded, norms[:started])
         if (
             hyper.rayleigh_ritz
             and progress.all_started

@@ -47,6 +47,15 @@ def unit_rows(vectors: Tensor) -> Tensor:
     return vectors / vectors.norm(dim=1, keepdim=True).clamp_min(TINY)
 
 
+def new_part(vector: Tensor, rows: Tensor) -> Tensor:
+    """What of ``vector`` (``(I,)``) is orthogonal to the orthonormal ``rows`` (``(j, I)``,
+    zero rows allowed): classical Gram-Schmidt, twice (once is not enough in floating
+    point, twice is: Giraud et al. 2005)."""
+    for _ in range(2):
+        vector = vector - (rows @ vector) @ rows  # (j,) @ (j, I) -> (I,)
+    return vector
+
+
 def whitening_scale(norms: Tensor, eps: float) -> Tensor:
     r"""Factors :math:`1 / (\lambda_j \sqrt{\max(\lambda_j, \epsilon)})` that turn raw
     projections onto CCIPCA's unnormalised vectors (norm :math:`\lambda_j`) into whitened
@@ -54,8 +63,31 @@ def whitening_scale(norms: Tensor, eps: float) -> Tensor:
     return 1.0 / (norms.clamp_min(TINY) * norms.clamp_min(eps).sqrt())
 
 
+def orthonormal_rows(vectors: Tensor) -> tuple[Tensor, Tensor]:
+    """Gram-Schmidt of the directions of ``vectors`` in row order: ``(units, fractions)``,
+    the orthonormal rows (row ``j`` combines rows ``<= j``, with a positive weight on row
+    ``j``) and, per row, the share of its unit vector that is new against the rows
+    before it (``1`` for a row orthogonal to them, ``0`` for one in their span).
+
+    The rows are normalised before the QR: Householder QR's error is relative to the
+    largest column, so rows whose norms (CCIPCA's eigenvalue estimates) span eight orders
+    of magnitude, as on badly scaled exact data, would otherwise lose the smallest rows'
+    directions to rounding. A small ``fraction`` says the row's direction is mostly the
+    rounding of its part in the earlier rows' span (see
+    :func:`~torch_incsfa.subspace.keep_shown_directions`).
+
+    Args:
+        vectors: ``(K, I)`` with ``K <= I`` and non-zero rows.
+    """
+    q, r = torch.linalg.qr(unit_rows(vectors).T)  # (I, K), (K, K)
+    diagonal = torch.diagonal(r)
+    signs = torch.where(diagonal < 0, -1.0, 1.0).to(vectors.dtype)  # (K,)
+    return (q * signs).T, diagonal.abs()
+
+
 def orthonormalize(vectors: Tensor) -> Tensor:
-    """Gram-Schmidt the directions of ``vectors`` in row order, keeping their norms.
+    """Gram-Schmidt the directions of ``vectors`` in row order, keeping their norms
+    (:func:`orthonormal_rows`, each row scaled back to its length).
 
     CCIPCA's estimates lose orthogonality where eigenvalues are close; whitening
     with a non-orthogonal basis gives a signal that is not white. Row ``j`` keeps its
@@ -75,7 +107,4 @@ def orthonormalize(vectors: Tensor) -> Tensor:
         >>> v[1].abs()  # row 1 is now orthogonal to row 0
         tensor([0.0000, 1.4142])
     """
-    norms = vectors.norm(dim=1, keepdim=True)  # (K, 1)
-    q, r = torch.linalg.qr(vectors.T)  # (I, K), (K, K)
-    signs = torch.where(torch.diagonal(r) < 0, -1.0, 1.0).to(vectors.dtype)  # (K,)
-    return (q * signs).T * norms
+    return orthonormal_rows(vectors)[0] * vectors.norm(dim=1, keepdim=True)

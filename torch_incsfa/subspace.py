@@ -38,7 +38,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from .linalg import TINY, sample_rank_tolerance
+from .linalg import TINY, new_part, sample_rank_tolerance
 
 MOMENTS_DTYPE = torch.float64
 """The dtype of the ``K x K`` subspace statistics (CCIPCA's ``frame_covariance``,
@@ -68,6 +68,68 @@ def frame_change(new_frame: Tensor, frame: Tensor) -> Tensor:
     ``frame``, ``new_frame @ x == T @ (frame @ x)``. Whatever of ``frame``'s span lies
     outside the new one is dropped."""
     return new_frame @ frame.T  # (K, I) @ (I, K) -> (K, K)
+
+
+COLLAPSE_ULPS = 4096
+"""A row of the re-orthonormalised frame whose unit vector is new against the rows
+before it by less than this many ``eps`` of the vectors' dtype is *collapsed*
+(:func:`keep_shown_directions`): about ``eps / fraction`` of its direction, here more
+than 1/4096, is the rounding of what it shares with the earlier rows. In float32 that
+is a fraction below 4.9e-4; in float64, below 9.1e-13."""
+
+
+def keep_shown_directions(
+    units: Tensor, fractions: Tensor, directions: Tensor, frame: Tensor
+) -> tuple[Tensor, Tensor]:
+    r"""The re-orthonormalised frame with each *collapsed* row (new fraction below
+    :data:`COLLAPSE_ULPS` ``eps``) replaced by the old frame's row that the rows before
+    it cover least, and the rows after the first collapsed one orthogonalised again in
+    order.
+
+    Why: between two re-orthonormalisations CCIPCA's sequential deflation by vectors that
+    are not orthogonal lets a component of small variance swing into the span of the
+    larger ones (on exact data whose variances span many orders of magnitude: measured,
+    new fractions of 1e-7 to 1e-4 within a few hundred samples). Gram-Schmidt then makes its row
+    out of that tiny new part, in which the vector's rounding, ``eps`` of its length, is
+    a share ``eps / fraction``: in float32 the frame row is then mostly rounding and
+    points largely outside the data's span (on a one-hot walk with every other cell's
+    code 1,000 times larger, 0.87 of a frame row lay in the direction no centred sample
+    has, and a direction the data has was missing from the frame). The old frame's rows
+    hold directions the data has shown (a component starts only from one, and the frame
+    follows them), and the one least covered by the rows so far is the direction the
+    collapse would lose: it stands in for the collapsed row, whose statistics are then
+    carried exactly. If even that one lies in the earlier rows' span, the row keeps its
+    Gram-Schmidt direction. On data whose rows never collapse (noisy images, float64
+    layers in practice) nothing changes.
+
+    Args:
+        units: ``(K, I)`` the orthonormal rows (:func:`~torch_incsfa.linalg.orthonormal_rows`).
+        fractions: ``(K,)`` their new fractions.
+        directions: ``(K, I)`` the unit vectors they were made from.
+        frame: ``(K, I)`` the old frame's rows.
+
+    Returns:
+        ``(units, replaced)``: the rows, and a ``(K,)`` bool mask of the rows now taken
+        from the old frame.
+    """
+    floor = COLLAPSE_ULPS * torch.finfo(units.dtype).eps
+    replaced = torch.zeros(len(units), dtype=torch.bool, device=units.device)
+    collapsed = (fractions < floor).nonzero().flatten()
+    if not len(collapsed):
+        return units, replaced
+    units = units.clone()
+    for j in range(int(collapsed[0]), len(units)):
+        row = new_part(directions[j], units[:j])
+        if float(row.norm()) < floor:
+            # The old frame's row that the rows so far cover least (the direction the
+            # collapse lost: not necessarily row j's own, which the earlier rows may have
+            # turned into).
+            covered = (units[:j] @ frame.T).square().sum(0)  # (K,)
+            old = new_part(frame[int(covered.argmin())], units[:j])
+            if float(old.norm()) >= floor:
+                row, replaced[j] = old, True
+        units[j] = row / row.norm().clamp_min(TINY)
+    return units, replaced
 
 
 def carry(statistic: Tensor, change: Tensor) -> Tensor:

@@ -24,9 +24,10 @@ void project_out(T* __restrict q, const T* basis, int64_t rows, int64_t stride, 
 
 // Classical Gram-Schmidt of the rows, reorthogonalised when a row lost much of its
 // length (Daniel et al. 1976). K passes over V: only the fallback of the one below.
+// fraction (K): each unit row's share new against the rows before it.
 template <typename T>
 void gram_schmidt_rows(T* __restrict V, int64_t K, int64_t I, int64_t ld, T* __restrict units,
-                       T* __restrict coef) {
+                       T* __restrict coef, double* fraction) {
   const T tiny = T(kTiny);
   for (int64_t j = 0; j < K; ++j) {
     T* __restrict v = V + j * ld;
@@ -44,6 +45,7 @@ void gram_schmidt_rows(T* __restrict V, int64_t K, int64_t I, int64_t ld, T* __r
         break;
       }
     }
+    fraction[j] = j == 0 ? 1.0 : double(left) / std::max(double(length), kTiny);
     if (!converged) {
       // Row j lies (numerically) in the span of rows < j: what is left is rounding
       // noise, confined to the same coordinates, and no longer orthogonal once
@@ -85,7 +87,9 @@ void gram_schmidt_rows(T* __restrict V, int64_t K, int64_t I, int64_t ld, T* __r
 // read V twice instead of K times. CCIPCA's rows are nearly orthogonal (they are
 // re-orthonormalised regularly), so the correlation matrix is well conditioned and
 // Cholesky QR is as accurate as Householder here; if it is not positive definite
-// (degenerate rows), Gram-Schmidt takes over. units is a (K, I) scratch.
+// (degenerate rows), Gram-Schmidt takes over. units is a (K, I) scratch; fraction (K)
+// receives linalg.orthonormal_rows' fractions (L_jj: the unit row's share new against
+// the rows before it).
 //
 // Cholesky QR's rounding error grows like eps / L_jj^2, so it only runs while every
 // row keeps at least sqrt(kCholeskyFloor) = 30% of its length away from the rows before
@@ -94,7 +98,7 @@ void gram_schmidt_rows(T* __restrict V, int64_t K, int64_t I, int64_t ld, T* __r
 constexpr double kCholeskyFloor = 0.09;
 template <typename T>
 void orthonormalize_rows(T* __restrict V, int64_t K, int64_t I, int64_t ld,
-                         T* __restrict units, T* __restrict coef) {
+                         T* __restrict units, T* __restrict coef, double* fraction) {
   at::Tensor gram;
   {
     BlasThreads threads(double(K) * K * I);
@@ -118,9 +122,10 @@ void orthonormalize_rows(T* __restrict V, int64_t K, int64_t I, int64_t ld,
     }
   }
   if (!ok) {
-    gram_schmidt_rows(V, K, I, ld, units, coef);
+    gram_schmidt_rows(V, K, I, ld, units, coef, fraction);
     return;
   }
+  for (int64_t j = 0; j < K; ++j) fraction[j] = L[j * K + j];
   // Row j of Q = (v_j / |v_j| - sum_{i<j} L_ji q_i) / L_jj, then every row gets its
   // length back. Column blocks of one vector width: the block's unit rows stay in a
   // (K, kLanes) tile in L1, so V is read and written once and the K^2/2 multiply-adds

@@ -14,6 +14,7 @@ constexpr double kUnrecordedRatio = 100.0;  // subspace.UNRECORDED_RATIO
 // hyper.ROUNDING_ULPS: a part of a centred sample new against the frame starts a
 // component only above this many eps of the running mean's norm.
 constexpr double kRoundingUlps = 16;
+constexpr double kCollapseUlps = 4096;  // subspace.COLLAPSE_ULPS
 
 // subspace.early_reframe.
 inline bool early_reframe(int64_t count, int64_t K, int64_t every) {
@@ -143,6 +144,9 @@ struct Frame {
 
   // The re-orthonormalisation's scratch, and the change of coordinates it leaves.
   std::vector<T> units_, coef_;
+  std::vector<T> directions_;   // anchor(): the unit vectors before re-orthonormalising
+  std::vector<double> fraction_;  // anchor(): their new fractions (orthonormalize_rows)
+  std::vector<char> replaced_;    // anchor(): the rows keep_shown_directions took
   AlignedVector<T> change_;  // a BLAS operand (carry)
   AlignedVector<T> fresh_;   // start(): the new direction
   std::vector<T> mean_;      // add(): the mean of the step's coordinates
@@ -236,12 +240,72 @@ struct Frame {
   // holds a change of frame coordinates.
   bool anchor(T* V, int64_t ld, T* norms, int64_t started) {
     // With subspace statistics only the started rows (the others are zero).
-    orthonormalize_rows(V, track ? started : K, I, ld, units_.data(), coef_.data());
+    const int64_t rows = track ? started : K;
+    fraction_.assign(size_t(K), 1.0);
+    replaced_.assign(size_t(K), 0);
+    if (track && framed) {
+      directions_.resize(size_t(rows * I));
+      for (int64_t j = 0; j < rows; ++j) {
+        const T* v = V + j * ld;
+        const T inv = T(1) / std::max(std::sqrt(sumsq(v, I)), T(kTiny));
+        for (int64_t i = 0; i < I; ++i) directions_[j * I + i] = v[i] * inv;
+      }
+    }
+    orthonormalize_rows(V, rows, I, ld, units_.data(), coef_.data(), fraction_.data());
     if (!track) {
       row_norms(V, K, ld, norms, ld);
       return false;
     }
+    if (framed) keep_shown_directions(V, ld, rows);
     return reframe(V, ld, norms, change_.data(), started);
+  }
+
+  // subspace.keep_shown_directions on the rows of V (orthogonal, lengths kept) before
+  // the frame F moves: from the first row whose new fraction is below kCollapseUlps eps,
+  // each row again in order, from its unit vector (directions_) or, if that is in the
+  // span of the rows before it, from the row of F they cover least; replaced_ marks those.
+  void keep_shown_directions(T* V, int64_t ld, int64_t rows) {
+    const double floor = kCollapseUlps * std::numeric_limits<T>::epsilon();
+    int64_t first = 0;
+    while (first < rows && !(fraction_[first] < floor)) ++first;
+    if (first == rows) return;
+    // units_: the unit rows so far (the orthonormal basis the later rows are made against).
+    std::vector<T> length(static_cast<size_t>(rows)), covered(static_cast<size_t>(rows));
+    std::vector<T> q(static_cast<size_t>(I));
+    for (int64_t j = 0; j < rows; ++j) {
+      const T* v = V + j * ld;
+      length[j] = std::sqrt(sumsq(v, I));
+      const T inv = T(1) / std::max(length[j], T(kTiny));
+      for (int64_t i = 0; i < I; ++i) units_[j * I + i] = v[i] * inv;
+    }
+    for (int64_t j = first; j < rows; ++j) {
+      std::copy(directions_.begin() + j * I, directions_.begin() + (j + 1) * I, q.begin());
+      for (int pass = 0; pass < 2; ++pass) project_out(q.data(), units_.data(), j, I, I, coef_.data());
+      if (std::sqrt(double(sumsq(q.data(), I))) < floor) {
+        int64_t least = 0;
+        for (int64_t k = 0; k < rows; ++k) {
+          double sum = 0;
+          for (int64_t i = 0; i < j; ++i) {
+            const double c = dot(units_.data() + i * I, F + k * I, I);
+            sum += c * c;
+          }
+          covered[k] = T(sum);
+          if (covered[k] < covered[least]) least = k;
+        }
+        std::vector<T> old(F + least * I, F + (least + 1) * I);
+        for (int pass = 0; pass < 2; ++pass) project_out(old.data(), units_.data(), j, I, I, coef_.data());
+        if (std::sqrt(double(sumsq(old.data(), I))) >= floor) {
+          q = old;
+          replaced_[j] = 1;
+        }
+      }
+      const T inv = T(1) / std::max(std::sqrt(sumsq(q.data(), I)), T(kTiny));
+      T* v = V + j * ld;
+      for (int64_t i = 0; i < I; ++i) {
+        units_[j * I + i] = q[i] * inv;
+        v[i] = units_[j * I + i] * length[j];
+      }
+    }
   }
 
   // CCIPCA._finish_step's accumulation (subspace.accumulate_centred): the B samples'
@@ -297,6 +361,18 @@ struct Frame {
       const at::Tensor t_moments = t_stats.to(at::kDouble);
       cov_new = at::mm(at::mm(t_moments, wrap(covariance, K, K)), t_moments.t());
       has_change = true;
+      // A row taken from the old frame (keep_shown_directions) has its variance recorded:
+      // that, not the collapsed vector's length, is its eigenvalue estimate.
+      const double* cn = cov_new.data_ptr<double>();
+      for (int64_t j = 0; j < K; ++j) {
+        if (!replaced_.empty() && replaced_[j]) {
+          const T value = std::max(T(cn[j * K + j]), tiny);
+          T* v = V + j * ld;
+          for (int64_t i = 0; i < I; ++i) v[i] *= value * inv[j];
+          norms[j] = value;
+          inv[j] = T(1) / value;
+        }
+      }
       if (rayleigh_ritz && started == K && *count >= K) {
         const at::Tensor sym = (cov_new + cov_new.t()) / 2;
         auto eig = at::linalg_eigh(sym);
