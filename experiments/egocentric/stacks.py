@@ -179,14 +179,28 @@ UPPER_DTYPES: dict[str, torch.dtype | None] = {"float32": None, "float64": torch
 
 TRAININGS = ("all-at-once", "layer-by-layer")
 """How ``--online`` trains the stack in its one pass over the walk: every layer on every
-step, or the walk split into one equal part per learning stage, each stage learning in
-its part from the frozen stages below (``solve_()``, then ``eval()``; the stages above
-not run yet): greedy training without a second pass."""
+step (at the end, the layers that have not settled ``solve_()``), or the walk split into
+one equal part per learning stage, each stage learning in its part from the frozen
+stages below (``solve_()``, then ``eval()``; the stages above not run yet): greedy
+training without a second pass."""
 
 
 def _solve(layer: nn.Module) -> None:
     for field in getattr(layer, "layers", [layer]):  # ReceptiveFields: each field's IncSFA
         field.solve_()
+
+
+def _end_part(stack: nn.Sequential, stages: list[int]) -> None:
+    """The end of a part of the pass: its ``stages`` (indices into ``stack``) that still
+    learn solve for all their statistics and stop learning. Layer by layer that is the
+    part's stage; all at once, every layer that has not settled (the top: a settled
+    layer's map is that of its last solve). Without it the top's features would be those
+    of its last periodic solve, up to ``16 K`` samples before the end (GridMaze-26 seed 1,
+    the top's ``K = 400``: third feature 0.963, with it 0.968; docs/egocentric.md)."""
+    for i in stages:
+        if not stack[i].settled:
+            _solve(stack[i])
+        stack[i].eval()
 
 
 @torch.no_grad()
@@ -244,11 +258,10 @@ def _one_pass(world: EgoWorld, states: Tensor, is_init: Tensor, arch: Architectu
         for begin in range(bounds[j], bounds[j + 1], chunk):
             stop = min(begin + chunk, bounds[j + 1])
             _forward(below, views[states[begin:stop]], is_init[begin:stop])
+            if stop == bounds[j + 1]:  # the part's end, recorded as it leaves the stack
+                _end_part(stack, learning if training == "all-at-once" else [end - 1])
             if on_record is not None and stop // record_every > begin // record_every:
                 record(stop)
-        if training == "layer-by-layer":
-            _solve(stack[end - 1])
-            stack[end - 1].eval()
     if on_record is not None and len(states) % record_every:
         record(len(states))
     seconds = time.perf_counter() - start - recording
