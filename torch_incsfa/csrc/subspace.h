@@ -270,8 +270,7 @@ struct Frame {
     while (first < rows && !(fraction_[first] < floor)) ++first;
     if (first == rows) return;
     // units_: the unit rows so far (the orthonormal basis the later rows are made against).
-    std::vector<T> length(static_cast<size_t>(rows)), covered(static_cast<size_t>(rows));
-    std::vector<T> q(static_cast<size_t>(I));
+    std::vector<T> length(static_cast<size_t>(rows)), q(static_cast<size_t>(I));
     for (int64_t j = 0; j < rows; ++j) {
       const T* v = V + j * ld;
       length[j] = std::sqrt(sumsq(v, I));
@@ -280,20 +279,22 @@ struct Frame {
     }
     for (int64_t j = first; j < rows; ++j) {
       std::copy(directions_.begin() + j * I, directions_.begin() + (j + 1) * I, q.begin());
-      for (int pass = 0; pass < 2; ++pass) project_out(q.data(), units_.data(), j, I, I, coef_.data());
+      new_part(q.data(), j);
       if (std::sqrt(double(sumsq(q.data(), I))) < floor) {
+        // The old frame's row the rows so far cover least (the direction the collapse
+        // lost: not necessarily row j's own, which the earlier rows may have turned into).
         int64_t least = 0;
+        double least_covered = 2;
         for (int64_t k = 0; k < rows; ++k) {
-          double sum = 0;
+          double covered = 0;
           for (int64_t i = 0; i < j; ++i) {
             const double c = dot(units_.data() + i * I, F + k * I, I);
-            sum += c * c;
+            covered += c * c;
           }
-          covered[k] = T(sum);
-          if (covered[k] < covered[least]) least = k;
+          if (covered < least_covered) least = k, least_covered = covered;
         }
         std::vector<T> old(F + least * I, F + (least + 1) * I);
-        for (int pass = 0; pass < 2; ++pass) project_out(old.data(), units_.data(), j, I, I, coef_.data());
+        new_part(old.data(), j);
         if (std::sqrt(double(sumsq(old.data(), I))) >= floor) {
           q = old;
           replaced_[j] = 1;
@@ -306,6 +307,12 @@ struct Frame {
         v[i] = units_[j * I + i] * length[j];
       }
     }
+  }
+
+  // linalg.new_part: q (I) minus its projections on the first `rows` rows of units_,
+  // classical Gram-Schmidt twice.
+  void new_part(T* q, int64_t rows) {
+    for (int pass = 0; pass < 2; ++pass) project_out(q, units_.data(), rows, I, I, coef_.data());
   }
 
   // CCIPCA._finish_step's accumulation (subspace.accumulate_centred): the B samples'
