@@ -123,7 +123,8 @@ def plot_layer_curves(records: list[dict], path: Path, title: str) -> None:
     """Four panels over the pass, a line per stage: what a linear read-out of its output
     holds of the first 3 PVFs (the smallest of the 3; the top's own 3 features dashed),
     how far its map moved between records (a frozen stage's 0 is not drawn), the samples
-    its statistics hold (a drop is a restart) and its slowest feature's slowness."""
+    its statistics hold (a drop is a restart) and its slowest feature's slowness (once it
+    has solved)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -163,10 +164,11 @@ def plot_layer_curves(records: list[dict], path: Path, title: str) -> None:
     ax.legend(fontsize=7)
     ax = axes[1, 1]
     for i, name in enumerate(names):
-        s, v = series(i, lambda s: s["slowness"][0] if s["samples"] else None)
+        # Zero until a stage's first solve (and after a restart): nothing solved yet.
+        s, v = series(i, lambda s: s["slowness"][0] if s["slowness"][0] > 0 else None)
         if s:
             ax.semilogy(s, v, label=name)
-    ax.set_title("slowness of each stage's first feature", fontsize=9)
+    ax.set_title("slowness of each stage's first feature (from its first solve)", fontsize=9)
     ax.legend(fontsize=7)
     for ax in axes.flat:
         ax.set_xlabel("walk step", fontsize=8)
