@@ -6,10 +6,13 @@ import numpy as np
 import pytest
 import torch
 
+from torch_incsfa.linalg import orthonormal_rows, orthonormalize
 from torch_incsfa.subspace import (
+    COLLAPSE_ULPS,
     accumulate,
     carry,
     frame_change,
+    keep_shown_directions,
     rescale_unrecorded,
     ritz,
     slow_directions,
@@ -190,3 +193,41 @@ def test_slow_directions_keep_small_directions_of_float32_samples() -> None:
     _, coarse = slow_directions(covariance, derivative, 4, **kw, raw_square=1e9)
     torch.testing.assert_close(coarse.double(), torch.tensor([0.9, 1.0, 0.0, 0.0],
                                dtype=torch.float64), rtol=1e-6, atol=0)  # fmt: skip
+
+
+def test_orthonormal_rows_report_each_rows_new_fraction() -> None:
+    # Rows of norms 1e4 and 1e-4 (CCIPCA's eigenvalue estimates on badly scaled data):
+    # normalised before the QR, the small row's direction is exact, and its new part
+    # against the first row is the fraction.
+    vectors = torch.tensor([[1e4, 0.0, 0.0], [1e-4, 1e-4 * 1e-3, 0.0]], dtype=torch.float64)
+    units, fractions = orthonormal_rows(vectors)
+    torch.testing.assert_close(units, torch.tensor([[1.0, 0, 0], [0, 1.0, 0]], dtype=torch.float64))
+    torch.testing.assert_close(fractions, torch.tensor([1.0, 1e-3], dtype=torch.float64))
+    torch.testing.assert_close(orthonormalize(vectors).norm(dim=1), vectors.norm(dim=1))
+
+
+def test_keep_shown_directions_replaces_a_collapsed_row_with_the_old_frames_least_covered() -> None:
+    # The old frame spans e0, e1, e2 (directions the data has shown). The new vectors: row
+    # 0 turned into e1; row 1 is e1 but for float32 rounding towards e3, a direction outside
+    # the old frame; row 2 is e2. Gram-Schmidt would make row 1 of that rounding (e3); the
+    # guard takes the old row the new rows cover least, e0.
+    eye = torch.eye(4)
+    frame = eye[:3]
+    vectors = torch.stack([eye[1], eye[1] + 1e-6 * eye[3], eye[2]])
+    units, fractions = orthonormal_rows(vectors)
+    assert float(fractions[1]) < COLLAPSE_ULPS * torch.finfo(torch.float32).eps
+    assert float(units[1] @ eye[3]) ** 2 > 0.99  # the rounding, made a frame row
+    kept, replaced = keep_shown_directions(
+        units, fractions, vectors / vectors.norm(dim=1, keepdim=True), frame
+    )
+    assert replaced.tolist() == [False, True, False]
+    torch.testing.assert_close(kept @ kept.T, torch.eye(3), atol=1e-6, rtol=0)
+    torch.testing.assert_close(kept[1].abs(), eye[0])
+    assert float((kept @ eye[3]).norm()) < 1e-6  # nothing outside the data's directions
+    # A row new by more than the floor keeps its Gram-Schmidt direction.
+    vectors[1] = eye[1] + 1e-2 * eye[3]
+    units, fractions = orthonormal_rows(vectors)
+    same, replaced = keep_shown_directions(
+        units, fractions, vectors / vectors.norm(dim=1, keepdim=True), frame
+    )
+    assert not bool(replaced.any()) and torch.equal(same, units)
