@@ -471,6 +471,27 @@ def test_a_direction_that_enters_between_frames_is_held_at_its_variance(
         assert 0.85 < held / true < 1.1, (seed, held / true)
 
 
+def _scaled_one_hot_walk() -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """``(exact, starts, scale, batch)``: the one-hot codes (float64) of a 3,000-step
+    GridMaze-17 walk with every other cell's code 1,000 times larger, its episode starts,
+    the per-cell scale and batch SFA's first 3 features on it."""
+    from experiments.envs.gridworld import load_layout, observe, random_walk
+
+    layout = load_layout("GridMaze-17")
+    cells, starts = random_walk(layout, 3000, generator=torch.Generator().manual_seed(0))
+    scale = torch.where(torch.arange(layout.n_cells) % 2 == 0, 1000.0, 1.0).double()
+    exact = observe(layout, cells, "onehot", dtype=torch.float64) * scale
+    weight, mean = reference.batch_sfa(exact, 3, layout.n_cells - 1, starts)
+    return exact, starts, scale, (exact - mean) @ weight.T
+
+
+def _agreements(sfa: IncSFA, exact: Tensor, batch: Tensor) -> list[float]:
+    """|corr| of each of ``sfa``'s 3 features on ``exact`` with batch SFA's."""
+    ours = ((exact.to(sfa.mean.dtype) - sfa.mean) @ sfa.weight.T).double()
+    return [float(torch.corrcoef(torch.stack([ours[:, i], batch[:, i]]))[0, 1].abs())
+            for i in range(3)]  # fmt: skip
+
+
 def test_float32_solve_keeps_the_small_directions_exact_data_has() -> None:
     # One-hot codes of a GridMaze-17 walk with every other cell's code 1,000 times larger:
     # an invertible map of the one-hot code, so batch SFA's features are the same, but
@@ -479,25 +500,17 @@ def test_float32_solve_keeps_the_small_directions_exact_data_has() -> None:
     # the float64 one does. With the float32 moments' rank tolerance (largest * K * eps32
     # = 1e-5 of it) the solve dropped the small directions: agreement 0.25 / 0.13 / 0.13.
     # They are the data's, far above its rounding (K eps32^2 E|x|^2, 1e-10 of it here).
-    from experiments.envs.gridworld import load_layout, observe, random_walk
-
-    layout = load_layout("GridMaze-17")
-    cells, starts = random_walk(layout, 3000, generator=torch.Generator().manual_seed(0))
-    scale = torch.where(torch.arange(layout.n_cells) % 2 == 0, 1000.0, 1.0).double()
-    exact = observe(layout, cells, "onehot", dtype=torch.float64) * scale
-    weight, mean = reference.batch_sfa(exact, 3, layout.n_cells - 1, starts)
-    batch = (exact - mean) @ weight.T
+    exact, starts, _, batch = _scaled_one_hot_walk()
+    n_cells = exact.shape[1]
     torch.manual_seed(0)
-    f64 = IncSFA(layout.n_cells, 3, whitening_dim=layout.n_cells - 1, dtype=torch.float64)
+    f64 = IncSFA(n_cells, 3, whitening_dim=n_cells - 1, dtype=torch.float64)
     f64(exact, is_init=starts)
-    f32 = IncSFA(layout.n_cells, 3, whitening_dim=layout.n_cells - 1)
+    f32 = IncSFA(n_cells, 3, whitening_dim=n_cells - 1)
     f32.load_state_dict(f64.state_dict())
     assert f32.whitening.frame_covariance.dtype == torch.float64
     f32.solve_()
-    ours = ((exact.float() - f32.mean) @ f32.weight.T).double()
-    for i in range(3):
-        agreement = torch.corrcoef(torch.stack([ours[:, i], batch[:, i]]))[0, 1].abs()
-        assert float(agreement) > 0.9999, (i, float(agreement))
+    agreements = _agreements(f32, exact, batch)
+    assert min(agreements) > 0.9999, agreements
 
 
 @pytest.mark.parametrize("backend", ["native", "torch"])
@@ -509,21 +522,15 @@ def test_float32_layer_learns_badly_scaled_exact_data_as_batch_sfa(backend, lear
     # codes' affine constraint) and a direction of the data was missing: agreement
     # 0.88 / 0.68 / 0.72 (native) with the frame covariance's smallest eigenvalue 1/70 of
     # the truth. subspace.keep_shown_directions puts the old frame's row in their place.
-    from experiments.envs.gridworld import load_layout, observe, random_walk
-
     if backend == "native":
         from torch_incsfa import _native
 
         if not _native.is_available():
             pytest.skip("native kernels not available")
-    layout = load_layout("GridMaze-17")
-    cells, starts = random_walk(layout, 3000, generator=torch.Generator().manual_seed(0))
-    scale = torch.where(torch.arange(layout.n_cells) % 2 == 0, 1000.0, 1.0).double()
-    exact = observe(layout, cells, "onehot", dtype=torch.float64) * scale
-    weight, mean = reference.batch_sfa(exact, 3, layout.n_cells - 1, starts)
-    batch = (exact - mean) @ weight.T
+    exact, starts, scale, batch = _scaled_one_hot_walk()
+    n_cells = exact.shape[1]
     torch.manual_seed(0)
-    sfa = IncSFA(layout.n_cells, 3, whitening_dim=layout.n_cells - 1)
+    sfa = IncSFA(n_cells, 3, whitening_dim=n_cells - 1)
     learn_with(backend, sfa, exact.float(), is_init=starts)
     frame = sfa.whitening.frame.double()
     centred = exact - exact.mean(0)
@@ -535,7 +542,5 @@ def test_float32_layer_learns_badly_scaled_exact_data_as_batch_sfa(backend, lear
     true = torch.linalg.eigvalsh(frame @ torch.cov(exact.T, correction=0) @ frame.T)
     assert float(held[0] / true[0]) > 0.9, float(held[0] / true[0])  # 0.03 / 0.02 before
     sfa.solve_()
-    ours = ((exact.float() - sfa.mean) @ sfa.weight.T).double()
-    for i in range(3):
-        agreement = torch.corrcoef(torch.stack([ours[:, i], batch[:, i]]))[0, 1].abs()
-        assert float(agreement) > 0.999, (i, float(agreement))
+    agreements = _agreements(sfa, exact, batch)
+    assert min(agreements) > 0.999, agreements

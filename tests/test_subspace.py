@@ -217,9 +217,7 @@ def test_keep_shown_directions_replaces_a_collapsed_row_with_the_old_frames_leas
     units, fractions = orthonormal_rows(vectors)
     assert float(fractions[1]) < COLLAPSE_ULPS * torch.finfo(torch.float32).eps
     assert float(units[1] @ eye[3]) ** 2 > 0.99  # the rounding, made a frame row
-    kept, replaced = keep_shown_directions(
-        units, fractions, vectors / vectors.norm(dim=1, keepdim=True), frame
-    )
+    kept, replaced = keep_shown_directions(units, fractions, vectors, frame)
     assert replaced.tolist() == [False, True, False]
     torch.testing.assert_close(kept @ kept.T, torch.eye(3), atol=1e-6, rtol=0)
     torch.testing.assert_close(kept[1].abs(), eye[0])
@@ -227,7 +225,5 @@ def test_keep_shown_directions_replaces_a_collapsed_row_with_the_old_frames_leas
     # A row new by more than the floor keeps its Gram-Schmidt direction.
     vectors[1] = eye[1] + 1e-2 * eye[3]
     units, fractions = orthonormal_rows(vectors)
-    same, replaced = keep_shown_directions(
-        units, fractions, vectors / vectors.norm(dim=1, keepdim=True), frame
-    )
+    same, replaced = keep_shown_directions(units, fractions, vectors, frame)
     assert not bool(replaced.any()) and torch.equal(same, units)

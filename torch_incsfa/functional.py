@@ -203,7 +203,7 @@ def reframe(
     covariance = torch.zeros_like(state.frame_covariance)
     if progress.framed:
         units[:started], replaced = keep_shown_directions(
-            units[:started], fractions, unit_rows(vectors[:started]), state.frame[:started]
+            units[:started], fractions, vectors[:started], state.frame[:started]
         )
         change = frame_change(units, state.frame)  # (K, K), in the statistics dtype
         change = rescale_unrecorded(change, state.frame_covariance, norms)

@@ -79,7 +79,7 @@ is a fraction below 4.9e-4; in float64, below 9.1e-13."""
 
 
 def keep_shown_directions(
-    units: Tensor, fractions: Tensor, directions: Tensor, frame: Tensor
+    units: Tensor, fractions: Tensor, vectors: Tensor, frame: Tensor
 ) -> tuple[Tensor, Tensor]:
     r"""The re-orthonormalised frame with each *collapsed* row (new fraction below
     :data:`COLLAPSE_ULPS` ``eps``) replaced by the old frame's row that the rows before
@@ -105,7 +105,7 @@ def keep_shown_directions(
     Args:
         units: ``(K, I)`` the orthonormal rows (:func:`~torch_incsfa.linalg.orthonormal_rows`).
         fractions: ``(K,)`` their new fractions.
-        directions: ``(K, I)`` the unit vectors they were made from.
+        vectors: ``(K, I)`` the vectors they were made from (non-zero rows).
         frame: ``(K, I)`` the old frame's rows.
 
     Returns:
@@ -119,7 +119,7 @@ def keep_shown_directions(
         return units, replaced
     units = units.clone()
     for j in range(int(collapsed[0]), len(units)):
-        row = new_part(directions[j], units[:j])
+        row = new_part(vectors[j] / vectors[j].norm().clamp_min(TINY), units[:j])
         if float(row.norm()) < floor:
             # The old frame's row that the rows so far cover least (the direction the
             # collapse lost: not necessarily row j's own, which the earlier rows may have
