@@ -455,3 +455,92 @@ def test_drift_of_a_map_from_itself_is_exactly_zero():
     moved[1, 0, 0] += 0.5
     drift = lineage.subspace_drift(moved, weight, basis, covariance)
     assert drift[0] == 0.0 and drift[1] > 1e-4
+
+
+# --- the end of a stream: solve_stack_ ------------------------------------------------------
+def _weights(stack: nn.Sequential) -> list[torch.Tensor]:
+    return [m.weight.clone() for m in stack.modules() if isinstance(m, IncSFA)]
+
+
+def test_solve_stack_solves_the_top_and_leaves_the_settled_fields():
+    """After a pass all at once the top's features lag its statistics (its last periodic
+    solve); ``solve_stack_`` gives it the features of all of them, exactly its own
+    ``solve_()``, and leaves the settled fields' map, the one the top learned from."""
+    import copy
+
+    torch.manual_seed(0)
+    stack = _stack()
+    fields, _, top = stack
+    for chunk in _images(7_900, seed=8).split(100):
+        stack(chunk)
+    assert fields.settled
+    n, period = int(top.whitening.n_samples), top.orthonormalize_every
+    assert n > 2 * period and n % period  # the top's last solve is behind its statistics
+    before = _weights(stack)
+    alone = copy.deepcopy(top).solve_()
+    assert lineage.solve_stack_(stack) is stack
+    after = _weights(stack)
+    for field_before, field_after in zip(before[:-1], after[:-1], strict=True):
+        assert torch.equal(field_before, field_after)  # settled: its map stays
+    assert not torch.equal(before[-1], after[-1])  # the top moved to all its statistics
+    torch.testing.assert_close(after[-1], alone.weight, rtol=0, atol=0)
+
+
+def test_solve_stack_leaves_fields_read_while_they_learn_and_frozen_layers():
+    """Fields that never settle were read while they learned: solving them would move
+    the map under what the top holds, so only the top solves. A frozen (eval-mode) top,
+    a CCIPCA and a CIMCA layer have nothing the helper may solve."""
+    torch.manual_seed(0)
+    stack = _stack(settle=False)
+    fields, _, top = stack
+    for chunk in _images(3_050, seed=8).split(50):
+        stack(chunk)
+    assert not fields.settled and int(top.whitening.n_samples) > 0
+    before = _weights(stack)
+    lineage.solve_stack_(stack)
+    after = _weights(stack)
+    assert all(torch.equal(a, b) for a, b in zip(before[:-1], after[:-1], strict=True))
+    assert not torch.equal(before[-1], after[-1])
+    # Frozen: a fixed map, left alone.
+    top.eval()
+    frozen = top.weight.clone()
+    for chunk in _images(500, seed=9).split(50):
+        stack[:2](chunk)  # the fields go on learning; the top is not fed
+    lineage.solve_stack_(stack)
+    assert torch.equal(top.weight, frozen)
+    # Nothing to solve: step-by-step learners.
+    pca = CCIPCA(6, 3)
+    pca(_mixed_stream(500, seed=1))
+    cimca = IncSFA(6, 2, whitening_dim=4, rule="cimca")
+    cimca(_mixed_stream(500, seed=1))
+    weights = (pca.weight.clone(), cimca.weight.clone())
+    lineage.solve_stack_(nn.Sequential(pca))
+    lineage.solve_stack_(cimca)
+    assert torch.equal(pca.weight, weights[0]) and torch.equal(cimca.weight, weights[1])
+
+
+def test_receptive_fields_solve_is_every_fields_own_solve():
+    import copy
+
+    torch.manual_seed(0)
+    fields = ReceptiveFields(IncSFA, image_size=8, field_size=4, stride=4, out_features=2,
+                             whitening_dim=4)  # fmt: skip
+    fields(_images(1_000, seed=3))  # 1,000 samples: 40 past the last solve (every 64)
+    alone = [copy.deepcopy(layer).solve_() for layer in fields.layers]
+    before = [layer.weight.clone() for layer in fields.layers]
+    assert fields.solve_() is fields
+    for layer, own, old in zip(fields.layers, alone, before, strict=True):
+        torch.testing.assert_close(layer.weight, own.weight, rtol=0, atol=0)
+        assert not torch.equal(layer.weight, old)
+    pcas = ReceptiveFields(CCIPCA, image_size=8, field_size=4, stride=4, n_components=2)
+    with pytest.raises(TypeError, match="CCIPCA has no solve_"):
+        pcas.solve_()
+    cimca = ReceptiveFields(IncSFA, image_size=8, field_size=4, stride=4, out_features=2,
+                            whitening_dim=4, rule="cimca")  # fmt: skip
+    cimca(_images(300, seed=3))
+    kept = [layer.state_dict() for layer in cimca.layers]
+    with pytest.raises(ValueError, match="rule='cimca'"):
+        cimca.solve_()
+    for layer, state in zip(cimca.layers, kept, strict=True):
+        for name, value in layer.state_dict().items():
+            assert torch.equal(value, state[name]), name

@@ -232,6 +232,12 @@ class StatefulLayer(nn.Module):
         self.__dict__.pop("_settled", None)
         self.__dict__.pop("_map_previous", None)
 
+    @property
+    def _solves(self) -> bool:
+        """Whether ``solve_()`` brings the map up to the statistics (the eigen rule);
+        a layer that learns its map step by step has nothing to solve."""
+        return False
+
     def _waits(self, x: object) -> bool:
         """In training mode: map ``x`` without learning from it (the layer has settled,
         or ``x`` comes from layers that may still settle). Tells the layers that made

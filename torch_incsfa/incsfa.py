@@ -511,6 +511,10 @@ class IncSFA(StatefulLayer, DistributedAliases):
         hyper, lrs = self._learning_inputs()
         return ops.incsfa_learn(self.state, hyper, samples, starts, lrs, collect=collect)
 
+    @property
+    def _solves(self) -> bool:
+        return self.hyper.eigen
+
     @torch.no_grad()
     def solve_(self) -> IncSFA:
         """Re-orthonormalise the whitening and solve the slow features now, from the

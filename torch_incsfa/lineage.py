@@ -81,7 +81,7 @@ import weakref
 from typing import Any
 
 import torch
-from torch import Tensor
+from torch import Tensor, nn
 
 from .amnesic import Amnesia
 
@@ -94,6 +94,7 @@ __all__ = [
     "learning_of",
     "makers_of",
     "output_maps",
+    "solve_stack_",
     "subspace_drift",
     "tag",
     "version_of",
@@ -262,3 +263,45 @@ def subspace_drift(weight: Tensor, reference: Tensor, basis: Tensor, covariance:
     # rounding of the pseudo-inverses (about 1e-16; a frozen layer's drift).
     same = (weight == reference).flatten(-2).all(-1).to(moved.device)
     return torch.where((rank > 0) & ~same, moved, torch.zeros_like(moved))
+
+
+@torch.no_grad()
+def solve_stack_(stack: nn.Module) -> nn.Module:
+    """The end of a stream trained all at once: every layer of ``stack`` (a layer, an
+    ``nn.Sequential``, any module tree) that learns, that no learning layer has read and
+    that solves (the eigen rule: :class:`~torch_incsfa.IncSFA`, a
+    :class:`~torch_incsfa.ReceptiveFields` of them) solves for all its statistics
+    (``solve_()``); returns ``stack``.
+
+    Between two periodic solves a layer's features lag its statistics by up to
+    ``orthonormalize_every`` samples (``16 K``), and a stack's top is the layer whose map
+    nothing has learned from yet. The others are left as they are: a settled layer's map
+    is the one its readers learned from (that of its last solve); a layer read while it
+    learned (``settle_tolerance = None``) would move under what its readers hold; frozen
+    layers (eval mode) are fixed maps; a layer that learns step by step
+    (:class:`~torch_incsfa.CCIPCA`, ``rule='cimca'``) has nothing to solve. On the
+    egocentric GridMaze-26 stack (seed 1, 200,000 steps; ``docs/egocentric.md``) the
+    top's third canonical correlation with the PVFs is 0.963 after its last periodic
+    solve and 0.968 after this.
+
+    >>> from torch_incsfa import IncSFA, QuadraticExpansion, ReceptiveFields
+    >>> stack = nn.Sequential(ReceptiveFields(IncSFA, image_size=8, field_size=4, stride=4,
+    ...                                       out_features=2, whitening_dim=4),
+    ...                       QuadraticExpansion(8), IncSFA(44, 3, whitening_dim=10))
+    >>> for chunk in torch.randn(3_000, 8, 8).split(500):
+    ...     _ = stack(chunk)
+    >>> _ = solve_stack_(stack)  # the top now has the features of all 3,000 samples
+    """
+    layers = [stack] if hasattr(stack, "settled") else []
+    pending = [] if layers else list(stack.children())
+    while pending:  # the stateful layers, not what is inside them (the fields of a
+        module = pending.pop()  # ReceptiveFields are its own: it settles as one)
+        if hasattr(module, "settled"):
+            layers.append(module)
+        else:
+            pending.extend(module.children())
+    for layer in layers:
+        read = layer.__dict__.get("_consumed", False)
+        if layer.training and layer._solves and not layer.settled and not read:
+            layer.solve_()
+    return stack

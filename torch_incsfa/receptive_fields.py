@@ -192,6 +192,32 @@ class ReceptiveFields(StatefulLayer):
             layer.reset_running_stats()
         self._unsettle()
 
+    @torch.no_grad()
+    def solve_(self) -> ReceptiveFields:
+        """Solve every field's features now, from all of its statistics
+        (:meth:`IncSFA.solve_ <torch_incsfa.IncSFA.solve_>`), and return ``self``: at the
+        end of a stream, so that the fields' maps are of all of it and not of their last
+        periodic solve. :func:`torch_incsfa.lineage.solve_stack_` does it for the layers
+        of a stack that it should.
+
+        Raises:
+            TypeError: the fields' layer has no ``solve_`` (a
+                :class:`~torch_incsfa.CCIPCA` learns its map step by step).
+            ValueError: under ``rule='cimca'`` (nothing to solve); no field changes.
+        """
+        if not hasattr(self.layers[0], "solve_"):
+            raise TypeError(
+                f"ReceptiveFields.solve_: the fields' layer {self.layer_cls.__name__} has no "
+                "solve_ (it learns its map step by step; there is nothing to solve)"
+            )
+        for layer in self.layers:  # alike: the first raises before any field changes
+            layer.solve_()
+        return self
+
+    @property
+    def _solves(self) -> bool:
+        return all(getattr(layer, "_solves", False) for layer in self.layers)
+
     def reset_stream(self) -> None:
         """The next sample starts a new episode in every field."""
         for layer in self.layers:

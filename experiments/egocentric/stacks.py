@@ -27,7 +27,7 @@ from torch import Tensor, nn
 from experiments.egocentric.measures import N_TARGETS, slow_features
 from experiments.envs.egocentric import EgoWorld
 from experiments.laplacian.methods import table_moments
-from torch_incsfa import IncSFA, QuadraticExpansion, ReceptiveFields, field_index
+from torch_incsfa import IncSFA, QuadraticExpansion, ReceptiveFields, field_index, lineage
 from torch_incsfa.reference import apply_fields, fields_sfa_from_moments
 
 __all__ = [
@@ -185,22 +185,18 @@ stages below (``solve_()``, then ``eval()``; the stages above not run yet): gree
 training without a second pass."""
 
 
-def _solve(layer: nn.Module) -> None:
-    for field in getattr(layer, "layers", [layer]):  # ReceptiveFields: each field's IncSFA
-        field.solve_()
-
-
-def _end_part(stack: nn.Sequential, stages: list[int]) -> None:
-    """The end of a part of the pass: its ``stages`` (indices into ``stack``) that still
-    learn solve for all their statistics and stop learning. Layer by layer that is the
-    part's stage; all at once, every layer that has not settled (the top: a settled
-    layer's map is that of its last solve). Without it the top's features would be those
-    of its last periodic solve, up to ``16 K`` samples before the end (GridMaze-26 seed 1,
-    the top's ``K = 400``: third feature 0.963, with it 0.968; docs/egocentric.md)."""
+def _end_part(below: nn.Sequential, stages: list[int]) -> None:
+    """The end of a part of the pass (``below``: the stack up to the part's stage): the
+    layers that no learning layer has read solve for all their statistics
+    (:func:`torch_incsfa.lineage.solve_stack_`), and the part's ``stages`` (indices into
+    ``below``) stop learning. Layer by layer that is the part's stage; all at once, the
+    top (the lower stages have settled: a settled layer's map is that of its last
+    solve). Without it the top's features would be those of its last periodic solve, up
+    to ``16 K`` samples before the end (GridMaze-26 seed 1, the top's ``K = 400``: third
+    feature 0.963, with it 0.968; docs/egocentric.md)."""
+    lineage.solve_stack_(below)
     for i in stages:
-        if not stack[i].settled:
-            _solve(stack[i])
-        stack[i].eval()
+        below[i].eval()
 
 
 @torch.no_grad()
@@ -259,7 +255,7 @@ def _one_pass(world: EgoWorld, states: Tensor, is_init: Tensor, arch: Architectu
             stop = min(begin + chunk, bounds[j + 1])
             _forward(below, views[states[begin:stop]], is_init[begin:stop])
             if stop == bounds[j + 1]:  # the part's end, recorded as it leaves the stack
-                _end_part(stack, learning if training == "all-at-once" else [end - 1])
+                _end_part(below, learning if training == "all-at-once" else [end - 1])
             if on_record is not None and stop // record_every > begin // record_every:
                 record(stop)
     if on_record is not None and len(states) % record_every:
