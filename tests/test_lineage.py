@@ -206,9 +206,19 @@ def test_amnesia_none_forgets_only_a_learning_layers_outputs():
     assert plain.amnesia == NO_AMNESIA
     plain.amnesia = None
     assert plain.amnesia == lineage.STACKED_AMNESIA  # its last input came from a layer
-    # A frozen layer's outputs are averaged plainly: what was learned stays.
+    # A frozen layer's outputs: it goes on forgetting until it holds twice the 2,000
+    # samples it held when its input stopped learning, then averages plainly.
     stacked(_tagged(x[:10], 0, learning=False))
-    assert stacked.amnesia == NO_AMNESIA
+    assert stacked.amnesia == lineage.STACKED_AMNESIA
+    stacked(_tagged(_mixed_stream(1_990, seed=7), 0, learning=False))
+    assert stacked.amnesia == lineage.STACKED_AMNESIA  # 3,990 held at the call's start
+    stacked(_tagged(x[:10], 0, learning=False))
+    assert int(stacked.whitening.n_samples) == 4_010 and stacked.amnesia == NO_AMNESIA
+    stacked(_tagged(x[:10], 0))  # a learning input again: forgetting again
+    assert stacked.amnesia == lineage.STACKED_AMNESIA
+    stacked.reset_running_stats()
+    stacked(_tagged(x[:10], 0, learning=False))
+    assert stacked.amnesia == NO_AMNESIA  # a restart holds nothing of a moving input
 
 
 def test_a_stack_tells_whether_its_layers_learned():
@@ -217,11 +227,13 @@ def test_a_stack_tells_whether_its_layers_learned():
     assert lineage.learning_of(y) and stack[2].amnesia == NO_AMNESIA
     stack[2](y)
     assert stack[2].amnesia == lineage.STACKED_AMNESIA
-    stack[0].eval()  # the fields frozen: the top goes back to plain averages
+    stack[0].eval()  # the fields frozen: the top forgets until it holds 400 samples
     y = stack[1](stack[0](_images(200, seed=4)))
     assert not lineage.learning_of(y)
     stack[2](y)
-    assert stack[2].amnesia == NO_AMNESIA
+    assert stack[2].amnesia == lineage.STACKED_AMNESIA
+    stack[2](stack[1](stack[0](_images(200, seed=5))))
+    assert stack[2].amnesia == NO_AMNESIA  # then back to plain averages
     assert not lineage.learning_of(_images(5, seed=5))
 
 
@@ -230,7 +242,9 @@ def test_fields_in_a_stack_forget_too():
                              whitening_dim=4)  # fmt: skip
     fields(_tagged(_images(300, seed=1), 0))
     assert {layer.amnesia for layer in fields.layers} == {lineage.STACKED_AMNESIA}
-    fields(_images(300, seed=2))
+    fields(_images(300, seed=2))  # forgetting until each field holds 600 samples
+    assert {layer.amnesia for layer in fields.layers} == {lineage.STACKED_AMNESIA}
+    fields(_images(300, seed=3))
     assert {layer.amnesia for layer in fields.layers} == {NO_AMNESIA}
 
 
@@ -406,17 +420,90 @@ def test_a_settled_layer_learns_again_after_a_reset_or_a_load():
 
 def test_a_layer_learns_settle_after_samples_before_it_may_settle():
     """Calm from a few thousand samples on, the blob's fields settle at their first calm
-    check after ``settle_after`` samples, and the top learns from every sample after."""
+    check after ``settle_after`` samples. The top learns from their first calm map on
+    (it follows their versions, forgetting), and their settling restarts nothing: it
+    keeps every sample since."""
     assert lineage.SETTLE_AFTER == 10_000 == ReceptiveFields.settle_after
     torch.manual_seed(0)
     stack = _stack()
     fields, _, top = stack
     fields.settle_after = lineage.SETTLE_AFTER
-    for chunk in _images(16_000, seed=8).split(200):
-        stack(chunk)
+    started = settled_at = None
+    for i, chunk in enumerate(_images(16_000, seed=8).split(200)):
+        before = int(top.whitening.n_samples)
+        y = fields(chunk)
+        calm = not lineage.moving_of(y)  # the map that made the chunk's outputs
+        top(stack[1](y))
+        learned = int(top.whitening.n_samples) - before
+        assert learned in (0, 200) or int(top.whitening.n_samples) == 200  # or a restart
+        if learned and started is None:
+            started = i
+        assert learned == 0 or calm  # it learns only from a calm map
+        if fields.settled and settled_at is None:
+            settled_at = i
+            held = int(top.whitening.n_samples)
     learned = int(fields.layers[0].whitening.n_samples)
     assert fields.settled and 10_000 <= learned < 11_000
-    assert int(top.whitening.n_samples) == 16_000 - learned
+    assert started is not None and started < settled_at  # it did not wait for settling
+    # No restart at or after settling: every sample since is in the top's statistics.
+    assert int(top.whitening.n_samples) == held + 200 * (80 - 1 - settled_at)
+
+
+def test_a_layer_read_by_a_learning_layer_waits_for_its_input_to_settle():
+    """Three stages: the middle stage, read by the top, learns nothing until the fields
+    have settled (it settles from a fixed input in its turn), even while they are calm;
+    the top learns from the middle stage once its map is calm."""
+    torch.manual_seed(0)
+    fields = ReceptiveFields(IncSFA, image_size=8, field_size=4, stride=4, out_features=2,
+                             whitening_dim=4)  # fmt: skip
+    fields.settle_after = 3_000
+    middle = IncSFA(QuadraticExpansion.out_features_for(8), 4, whitening_dim=10)
+    middle.settle_after = 2_000
+    top = IncSFA(QuadraticExpansion.out_features_for(4), 2, whitening_dim=8)
+    stack = nn.Sequential(fields, QuadraticExpansion(8), middle, QuadraticExpansion(4), top)
+    calm_unsettled = 0
+    for chunk in _images(12_000, seed=8).split(200):
+        fields_settled, middle_n = fields.settled, int(middle.whitening.n_samples)
+        calm = fields.__dict__.get("_calm", False)
+        top_n = int(top.whitening.n_samples)
+        y = stack[:3](chunk)
+        top(stack[3](y))
+        if not fields_settled:
+            assert int(middle.whitening.n_samples) == middle_n == 0
+            calm_unsettled += calm
+        if int(top.whitening.n_samples) > top_n:
+            assert not lineage.moving_of(y)  # the top learns from a calm middle stage
+    assert calm_unsettled > 0  # the fields were calm before they settled: it waited
+    assert fields.settled and middle.settled and int(top.whitening.n_samples) > 0
+
+
+def test_settle_after_grows_with_the_inputs_of_a_map(monkeypatch):
+    """A field of 64 pixels may settle only after 12.5 x 64 = 800 samples, a field of 16
+    after 200, whatever ``settle_after`` below that."""
+    assert lineage.SETTLE_AFTER_PER_INPUT == 12.5
+
+    def settles_after(field: int) -> int:
+        torch.manual_seed(0)
+        fields = ReceptiveFields(IncSFA, image_size=8, field_size=field, stride=field,
+                                 out_features=2, whitening_dim=4)  # fmt: skip
+        fields.settle_after = 0
+        n = QuadraticExpansion.out_features_for(fields.out_features)
+        stack = nn.Sequential(fields, QuadraticExpansion(fields.out_features),
+                              IncSFA(n, 2, whitening_dim=min(n, 6)))  # fmt: skip
+        for chunk in _images(6_000, seed=8).split(50):
+            stack(chunk)
+            if fields.settled:
+                return int(fields.layers[0].whitening.n_samples)
+        raise AssertionError("the fields never settled")
+
+    fields_of_64 = settles_after(8)
+    assert fields_of_64 >= 800
+    assert settles_after(4) >= 200
+    monkeypatch.setattr(lineage, "SETTLE_AFTER_PER_INPUT", 25.0)
+    later = settles_after(8)
+    assert later >= 1_600 and later > fields_of_64  # calm before: the minimum held it
+    monkeypatch.setattr(lineage, "SETTLE_AFTER_PER_INPUT", 100.0)
+    assert settles_after(4) >= 1_600
 
 
 def test_a_stack_output_pickles_and_saves_without_its_makers(tmp_path):

@@ -43,6 +43,8 @@ _VERSION_KEYS = (
     "_stacked",
     "_map_previous",
     "_settled",
+    "_calm",
+    "_forget_until",
 )
 """A layer's lineage (:mod:`torch_incsfa.lineage`): process state, outside the buffers."""
 
@@ -75,14 +77,18 @@ class StatefulLayer(nn.Module):
 
     def _guarded(self, magnitude: float, steps: int, learn_call: Any) -> Any:
         def learn() -> Any:  # a restart for a moved input is part of the call, and undone with it
-            versions = {key: self.__dict__[key] for key in _VERSION_KEYS if key in self.__dict__}
+            # Every stateful layer's: a container's fields keep their own forgetting.
+            layers = [m for m in self.modules() if isinstance(m, StatefulLayer)]
+            versions = [{key: layer.__dict__[key] for key in _VERSION_KEYS
+                         if key in layer.__dict__} for layer in layers]  # fmt: skip
             try:
                 self._follow_input()
                 return learn_call()
             except BaseException:
-                for key in _VERSION_KEYS:
-                    self.__dict__.pop(key, None)
-                self.__dict__.update(versions)
+                for layer, kept in zip(layers, versions, strict=True):
+                    for key in _VERSION_KEYS:
+                        layer.__dict__.pop(key, None)
+                    layer.__dict__.update(kept)
                 self._learn_as_stacked(self.__dict__.get("_stacked", False))
                 raise
 
@@ -231,6 +237,7 @@ class StatefulLayer(nn.Module):
         """Learn again (after a reset or a load): settling starts over."""
         self.__dict__.pop("_settled", None)
         self.__dict__.pop("_map_previous", None)
+        self.__dict__.pop("_calm", None)
 
     @property
     def _solves(self) -> bool:
@@ -239,14 +246,23 @@ class StatefulLayer(nn.Module):
         return False
 
     def _waits(self, x: object) -> bool:
-        """In training mode: map ``x`` without learning from it (the layer has settled,
-        or ``x`` comes from layers that may still settle). Tells the layers that made
-        ``x`` that a layer reads them."""
+        """In training mode: map ``x`` without learning from it. A settled layer only
+        maps; one whose input comes from layers that may still settle waits for them if
+        a learning layer reads it (it settles from a fixed input in its turn), and
+        otherwise (a stack's top) while they are not calm (:mod:`torch_incsfa.lineage`).
+        Tells the layers that made ``x`` that a layer reads them, and notes whether this
+        call's outputs come from a calm map (the map as it is before the call learns)."""
         for ref in lineage.makers_of(x):
             maker = ref()
             if maker is not None:
                 maker.__dict__["_consumed"] = True
-        return self.settled or lineage.waiting_of(x)
+        calm = self.__dict__.get("_calm", False)
+        self.__dict__["_moving_before"] = not (self.settled or calm)
+        if self.settled:
+            return True
+        if not lineage.waiting_of(x):
+            return False
+        return lineage.moving_of(x) or self.__dict__.get("_consumed", False)
 
     def _map_layers(self) -> list[StatefulLayer]:
         """The layers whose output maps make this one's output (averaged drift)."""
@@ -311,39 +327,51 @@ class StatefulLayer(nn.Module):
 
         previous = self.__dict__.get("_map_previous")
         self.__dict__["_map_previous"] = (seen, weight)
-        if (
+        if tolerance is not None:
+            reference = self.__dict__.get("_map_reference")
+            if reference is None or reference.shape != weight.shape:
+                self.__dict__["_map_reference"] = weight
+            elif drift_from(reference) > tolerance:
+                self.__dict__["_map_version"] = self.__dict__.get("_map_version", 0) + 1
+                self.__dict__["_map_reference"] = weight
+        calm = (
             settle is not None
-            and seen >= self.settle_after
-            and self.__dict__.get("_consumed", False)
-            and not self.__dict__.get("_stacked", False)  # its input stays as it is
             and previous is not None
             and seen > previous[0] >= period  # two maps solved from statistics
             and previous[1].shape == weight.shape
             and drift_from(previous[1]) * 1000 / (seen - previous[0]) < settle
+        )
+        self.__dict__["_calm"] = calm
+        if (
+            calm
+            and seen >= self._settle_minimum()
+            and self.__dict__.get("_consumed", False)
+            and not self.__dict__.get("_stacked", False)  # its input stays as it is
         ):
-            self.__dict__["_settled"] = True  # one last version: the map that stays
-            self.__dict__["_map_version"] = self.__dict__.get("_map_version", 0) + 1
-            self.__dict__["_map_reference"] = weight
-            return
-        if tolerance is None:
-            return
-        reference = self.__dict__.get("_map_reference")
-        if reference is None or reference.shape != weight.shape:
-            self.__dict__["_map_reference"] = weight
-            return
-        if drift_from(reference) > tolerance:
-            self.__dict__["_map_version"] = self.__dict__.get("_map_version", 0) + 1
-            self.__dict__["_map_reference"] = weight
+            # No version of its own: a top that learned from the calm map keeps it.
+            self.__dict__["_settled"] = True
+
+    def _settle_minimum(self) -> int:
+        """Samples the layer learns before it may settle: ``settle_after``, and at least
+        :data:`~torch_incsfa.lineage.SETTLE_AFTER_PER_INPUT` per input of one of its maps
+        (a field's pixels for a :class:`~torch_incsfa.ReceptiveFields`)."""
+        return max(self.settle_after, int(lineage.SETTLE_AFTER_PER_INPUT * self._map_inputs()))
+
+    def _map_inputs(self) -> int:
+        """The inputs of one of the maps that make the layer's output."""
+        return int(getattr(self, "in_features", 0))
 
     def _publish(self, y: Tensor, x: object, learned: bool | None = None) -> Tensor:
         """``y`` carrying the version of the map that made it from ``x``; ``learned``:
         whether the layer learned in making it (``None``: in training mode)."""
         learned = self.training if learned is None else learned
         version = (self.__dict__.get("_map_version", 0), lineage.version_of(x))
-        waiting = (learned and self.settle_tolerance is not None) or lineage.waiting_of(x)
+        may_settle = self.training and self.settle_tolerance is not None
+        waiting = (learned and may_settle) or lineage.waiting_of(x)
+        moving = (may_settle and self.__dict__.get("_moving_before", True)) or lineage.moving_of(x)
         makers = (weakref.ref(self), *lineage.makers_of(x))
         return lineage.tag(y, version, learning=learned or lineage.learning_of(x),
-                           waiting=waiting, makers=makers)  # fmt: skip
+                           waiting=waiting, makers=makers, moving=moving)  # fmt: skip
 
     def __prepare_scriptable__(self) -> StatefulLayer:
         # torch.jit.script calls this first: say so plainly instead of a TorchScript

@@ -287,6 +287,7 @@ class IncSFA(StatefulLayer, DistributedAliases):
         """Forget everything learned; the slow features restart from random unit
         vectors drawn from the global RNG (seed it with ``torch.manual_seed``)."""
         self._unsettle()
+        self.__dict__.pop("_forget_until", None)  # it holds nothing of a moving input
         self.whitening.reset_running_stats()
         self.derivative_pca.reset_running_stats()
         start = torch.randn(self.whitening_dim, self.out_features, dtype=torch.float64)
@@ -400,11 +401,23 @@ class IncSFA(StatefulLayer, DistributedAliases):
 
     def _learn_as_stacked(self, stacked: bool) -> None:
         # amnesia=None: plain averages of raw data, forgetting of a learning layer's
-        # outputs (torch_incsfa.lineage.STACKED_AMNESIA says why).
-        if self._automatic_amnesia:
-            wanted = lineage.STACKED_AMNESIA if stacked else NO_AMNESIA
-            if self.whitening.amnesia != wanted:
-                self.whitening.amnesia = self.derivative_pca.amnesia = wanted
+        # outputs, and after its input has stopped learning until the layer holds twice
+        # the samples it held then (torch_incsfa.lineage.STACKED_AMNESIA says why).
+        if not self._automatic_amnesia:
+            return
+        held = int(self.whitening.n_samples)
+        marks = self.__dict__  # "_forget_until": None while the input learns, then a count
+        if stacked:
+            marks["_forget_until"] = None
+        elif "_forget_until" in marks and marks["_forget_until"] is None:
+            marks["_forget_until"] = 2 * held
+        until = marks.get("_forget_until")
+        forgetting = stacked or (until is not None and held < until)
+        if not forgetting:
+            marks.pop("_forget_until", None)
+        wanted = lineage.STACKED_AMNESIA if forgetting else NO_AMNESIA
+        if self.whitening.amnesia != wanted:
+            self.whitening.amnesia = self.derivative_pca.amnesia = wanted
 
     # --- the named state and hyperparameters -------------------------------------------
     @property

@@ -9,24 +9,31 @@ learning from a map that is gone, both carried on the output tensors, both witho
 schedule from the user:
 
 * **Settling** (the default). A layer whose outputs another layer learns from (it is
-  told so through its outputs, :func:`makers_of`) *settles* once its map has stopped
-  moving: at a check of its map where the drift since the previous check, per 1,000
-  samples, is below its ``settle_tolerance`` (:data:`SETTLE_TOLERANCE`), once it has
-  learned ``settle_after`` samples (:data:`SETTLE_AFTER`), while its own input is fixed
-  (raw data, or the outputs of settled or frozen layers). A settled layer publishes one
-  last version and from then on only maps, as in eval mode: its outputs no longer move.
-  A layer whose input comes from layers that can still settle (:func:`waiting_of`)
-  *waits*: it maps with what it has and learns nothing. So the layers learn bottom up,
-  each from an input that stays, as when a stack is trained layer by layer, and none
-  restarts. A layer fed raw data and read by nothing that learns (a flat layer, the top
-  of a stack) never settles and learns as it always did. ``settled`` is process state:
+  told so through its outputs, :func:`makers_of`) is *calm* at a check of its map where
+  the drift since the previous check, per 1,000 samples, is below its
+  ``settle_tolerance`` (:data:`SETTLE_TOLERANCE`), and *settles* at a calm check once it
+  has learned ``settle_after`` samples (:data:`SETTLE_AFTER`, and at least
+  :data:`SETTLE_AFTER_PER_INPUT` per input of its map), while its own input is fixed
+  (raw data, or the outputs of settled or frozen layers). A settled layer from then on
+  only maps, as in eval mode: its outputs no longer move. A layer whose input comes from
+  layers that can still settle (:func:`waiting_of`) *waits* for them if a learning layer
+  reads it in its turn: it maps with what it has and learns nothing until its input is
+  fixed, so that it too learns from an input that stays and settles. A layer that
+  nothing learning reads (a stack's top) waits only while its input is not calm
+  (:func:`moving_of`); from then on it learns with forgetting while its input learns
+  (below), following its versions. So the lower layers learn bottom up, each from an
+  input that stays, as when a stack is trained layer by layer, and the top learns from
+  calm maps of the layers below while they go on improving. A layer fed raw data and
+  read by nothing that learns (a flat layer, the top of a stack) never settles and
+  learns as it always did. Settling publishes no version of its own: a top that learned
+  from the calm map keeps what it learned. ``settled`` is process state:
   ``reset_running_stats()`` or loading a checkpoint makes a layer learn again until it
   settles anew. Measured in ``docs/egocentric.md`` and ``docs/hierarchy.md``.
 * **Versions and restarts**, for the layers that keep learning below a learning layer
   (``settle_tolerance = None`` on the layer below: its consumers do not wait for it).
   A layer *publishes a version* of its output map, and a layer whose input's version
   changed *starts again* (``reset_running_stats``): it learns only from inputs of the
-  map as it now is. A settled layer's last version is one too.
+  map as it now is.
 
 * **Publishing.** A layer bumps its version when its output map has moved by more than
   :data:`DEFAULT_TOLERANCE` (the layer's ``map_tolerance``) since the last bump, by
@@ -64,8 +71,10 @@ schedule from the user:
   the outputs of frozen or settled layers; learning from the outputs of layers that learn
   while making them (:func:`learning_of`) it forgets as :data:`STACKED_AMNESIA` does,
   where a sample's weight falls as :math:`(n_0/n)^{1+l}`, ``l >= 2``. Once the layers
-  below are frozen (``.eval()``) or settled, it is back to plain averages and keeps what
-  it learned: an agent's own visits later in a stream move it only by their share. Pass
+  below are frozen (``.eval()``) or settled it goes on forgetting until it holds twice
+  the samples it held then (the old maps' samples then weigh at most
+  :math:`2^{-(1+l)}`, an eighth), and is then back to plain averages and keeps what it
+  learned: an agent's own visits later in a stream move it only by their share. Pass
   an explicit ``amnesia`` (``NO_AMNESIA`` for plain averages) to choose for yourself.
 
 Versions are process state, not checkpoint state (the ``state_dict`` is unchanged): a
@@ -88,11 +97,13 @@ from .amnesic import Amnesia
 __all__ = [
     "DEFAULT_TOLERANCE",
     "SETTLE_AFTER",
+    "SETTLE_AFTER_PER_INPUT",
     "SETTLE_TOLERANCE",
     "STACKED_AMNESIA",
     "carry",
     "learning_of",
     "makers_of",
+    "moving_of",
     "output_maps",
     "solve_stack_",
     "subspace_drift",
@@ -117,10 +128,11 @@ worst (12 of 20 seeds at 0.95 or more) to 0.986 at worst on the 18 of 20 seeds t
 ran, every reward at 91.6 % of the optimal or more (the other two stopped on a young
 field's magnitude, fixed by :func:`~torch_incsfa.subspace.rescale_unrecorded`: since, 20
 of 20 at 0.989 or more, every reward at 90.6 % or more). ``l`` held at 2 (``r = inf``) kept
-the features (0.961 at worst) but lost seed 9's inner room (0.573). It applies only
-below layers with ``settle_tolerance = None``, as the room's fields are (their
-experiment keeps them learning, ``docs/hierarchy.md``); below settling layers a layer
-learns from settled maps only, with plain averages."""
+the features (0.961 at worst) but lost seed 9's inner room (0.573). It applies to a
+stack's top while the layers below it learn (calm, before they settle, or with
+``settle_tolerance = None``) and until it holds twice the samples it held when they
+stopped; a layer read by a learning layer learns from settled maps only, with plain
+averages."""
 
 SETTLE_TOLERANCE = 0.02
 """A layer read by a learning layer settles (stops learning; see the module docstring)
@@ -139,15 +151,26 @@ SETTLE_AFTER = 10_000
 between two checks may still be young: on the room's stack (``docs/hierarchy.md``, noisy
 images) seed 1's fields settled after about 3,000 samples with no minimum, and the top,
 learning from them, ended at 0.898 for its third canonical correlation with the PVFs
-(0.999 with 10,000). It is a trade: with 10,000 the room's seed 7 still settles too early
-(0.954, and 0.221 of the optimal reward at the bottom centre; 0.9924 with 20,000), while
-20,000 leaves the egocentric GridRoom-4 stack's top, 60,000 steps, fewer samples (0.952
-for its third feature against 0.998 with 10,000). The room's experiment keeps its fields
-learning instead (``docs/hierarchy.md``)."""
+(0.999 with 10,000). 20,000 leaves the egocentric GridRoom-4 stack's top, 60,000 steps,
+fewer samples (0.952 for its third feature against 0.998 with 10,000); the room's fields
+need more, through :data:`SETTLE_AFTER_PER_INPUT`."""
+
+SETTLE_AFTER_PER_INPUT = 12.5
+"""Samples a layer learns before it may settle, per input of its map (a field's pixels
+for a :class:`~torch_incsfa.ReceptiveFields`), when that is more than
+:data:`SETTLE_AFTER`. A map estimated from ``n`` samples of ``I`` noisy inputs errs by
+about ``I / n``, and the drift between two checks does not show it: on the room's noisy
+fields and the egocentric stacks' exact ones alike it falls like ``1 / n``
+(``docs/hierarchy.md``). The room's fields (1,600 pixels each) settled after 10,000
+samples leave seed 7's top at 0.954 for its third canonical correlation with the PVFs
+and 0.221 of the optimal reward; after 20,000 = 12.5 x 1,600, 0.9924. Every egocentric
+layer stays at :data:`SETTLE_AFTER` (64-pixel fields: 800; middle stages of 504 and
+1,584 inputs: 6,300 and 19,800, before their second checks of 16,128 and 50,688)."""
 
 _ATTRIBUTE = "_incsfa_version"
 _LEARNING = "_incsfa_learning"
 _WAITING = "_incsfa_waiting"
+_MOVING = "_incsfa_moving"
 _MAKERS: dict[int, tuple[weakref.ref, tuple]] = {}
 """Who made a tensor, beside it rather than on it: ``id(y) -> (weakref to y, weak
 references to its makers)``, the entry dropped with ``y``. On the tensor, weak references
@@ -171,6 +194,13 @@ def waiting_of(x: object) -> bool:
     return getattr(x, _WAITING, False)
 
 
+def moving_of(x: object) -> bool:
+    """Whether a layer that made ``x`` may still settle and was not calm when it made
+    ``x`` (its last check of its map moved more than its ``settle_tolerance``, or it has
+    not learned yet): a stack's top waits for a calm input (``False`` for raw data)."""
+    return getattr(x, _MOVING, False)
+
+
 def makers_of(x: object) -> tuple:
     """Weak references to the layers that made ``x`` (``()`` for raw data, and for a
     tensor that was pickled and loaded: its makers are of another process or time)."""
@@ -179,14 +209,16 @@ def makers_of(x: object) -> tuple:
 
 
 def tag(y: Tensor, version: Any, learning: bool = False, waiting: bool = False,
-        makers: tuple = ()) -> Tensor:  # fmt: skip
+        makers: tuple = (), moving: bool = False) -> Tensor:  # fmt: skip
     """``y`` carrying ``version`` (``None``: nothing to carry), whether a layer learned
-    in making it, whether its consumers wait (:func:`waiting_of`) and who made it
-    (:func:`makers_of`); returns ``y`` itself."""
+    in making it, whether it may still settle (:func:`waiting_of`), who made it
+    (:func:`makers_of`) and whether its map was not calm (:func:`moving_of`); returns
+    ``y`` itself."""
     if version is not None:
         setattr(y, _ATTRIBUTE, version)
         setattr(y, _LEARNING, learning)
         setattr(y, _WAITING, waiting)
+        setattr(y, _MOVING, moving)
         key = id(y)
         if makers:
             _MAKERS[key] = (weakref.ref(y, lambda _, key=key: _MAKERS.pop(key, None)), makers)
@@ -197,7 +229,7 @@ def tag(y: Tensor, version: Any, learning: bool = False, waiting: bool = False,
 
 def carry(y: Tensor, x: object) -> Tensor:
     """``y`` carrying what ``x`` carries: a fixed map's output stands for its input."""
-    return tag(y, version_of(x), learning_of(x), waiting_of(x), makers_of(x))
+    return tag(y, version_of(x), learning_of(x), waiting_of(x), makers_of(x), moving_of(x))
 
 
 def output_maps(layer: Any) -> tuple[Tensor, Tensor, Tensor] | None:

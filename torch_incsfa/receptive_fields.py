@@ -491,6 +491,9 @@ class ReceptiveFields(StatefulLayer):
         layers = list(self.layers)
         return layers if all(isinstance(layer, StatefulLayer) for layer in layers) else []
 
+    def _map_inputs(self) -> int:
+        return int(getattr(self.layers[0], "in_features", 0))  # a field's pixels
+
     def _map_clock(self) -> tuple[int, int]:
         layer = self.layers[0]
         return layer._map_clock() if isinstance(layer, StatefulLayer) else (0, 1)

@@ -126,12 +126,11 @@ class HierConfig(Config):
 def build_hierarchy(config: HierConfig) -> nn.Sequential:
     """Receptive fields of IncSFA -> quadratic expansion -> top IncSFA.
 
-    The fields never settle (``settle_tolerance = None``, :mod:`torch_incsfa.lineage`):
-    they learn for the whole exploration, and the top follows their versions and forgets
-    what they fed it while they learnt, this experiment's own need (docs/hierarchy.md).
-    On the room's noisy images a field's map after 10,000 samples is not yet the one it
-    ends with: with the library's settling, seeds 0-7 gave a third canonical correlation
-    of 0.954 on seed 7 and 0.221 of the optimal reward at the bottom centre."""
+    Every layer is at the library's defaults but for its sizes (and the command's
+    overrides): trained all at once, the top learns once the fields' maps are calm,
+    forgetting while they learn, and the fields settle after at least 20,000 samples
+    (:data:`~torch_incsfa.lineage.SETTLE_AFTER_PER_INPUT` per pixel of a field;
+    :mod:`torch_incsfa.lineage`, docs/hierarchy.md)."""
     fields = ReceptiveFields(
         IncSFA,
         image_size=config.image_size,
@@ -140,7 +139,6 @@ def build_hierarchy(config: HierConfig) -> nn.Sequential:
         share_weights=config.share_weights,
         **incsfa_arguments(config.field_config()),
     )
-    fields.settle_tolerance = None
     expanded = QuadraticExpansion.out_features_for(fields.out_features)
     top_settings = config.incsfa_config() | {
         "in_features": expanded,
