@@ -29,8 +29,9 @@ schedule from the user:
   from the calm map keeps what it learned. ``settled`` is process state:
   ``reset_running_stats()`` or loading a checkpoint makes a layer learn again until it
   settles anew. Measured in ``docs/egocentric.md`` and ``docs/hierarchy.md``.
-* **Versions and restarts**, for the layers that keep learning below a learning layer
-  (``settle_tolerance = None`` on the layer below: its consumers do not wait for it).
+* **Versions and restarts**, for a top that learns from layers that still learn (calm
+  maps before they settle, or ``settle_tolerance = None`` on the layer below: its
+  consumers do not wait for it).
   A layer *publishes a version* of its output map, and a layer whose input's version
   changed *starts again* (``reset_running_stats``): it learns only from inputs of the
   map as it now is.
@@ -48,8 +49,8 @@ schedule from the user:
   solves), so it costs ``O(I J K)`` per ``16 K`` samples; settling compares the map
   with the previous check's.
 * **Carrying.** The version rides on the output tensor as an attribute
-  (:func:`tag`, :func:`version_of`, with :func:`learning_of`, :func:`waiting_of` and
-  :func:`makers_of`): ``nn.Sequential`` passes the tensor on as it is,
+  (:func:`tag`, :func:`version_of`, with :func:`learning_of`, :func:`waiting_of`,
+  :func:`moving_of` and :func:`makers_of`): ``nn.Sequential`` passes the tensor on as it is,
   :class:`~torch_incsfa.QuadraticExpansion` copies it to its output, and a layer's own
   version is combined with its input's, so a change anywhere below reaches the top.
   Other operations (``y * 2``, ``torch.cat``) make new tensors without it; their
@@ -59,8 +60,9 @@ schedule from the user:
   finiteness guard (a rejected call restarts nothing). The first version seen, and
   inputs with none, restart nothing.
 
-* **Forgetting.** A layer that learns from layers that learn too (those with
-  ``settle_tolerance = None``) also meets their *transients*: a field that meets an
+* **Forgetting.** A layer that learns from layers that learn too (a top reading calm
+  maps before they settle, or layers with ``settle_tolerance = None``) also meets their
+  *transients*: a field that meets an
   input it has not seen (the agent entering it for the first time) answers through
   directions whose variance it has barely estimated, tens of times its usual output, for
   a few hundred samples. A plain average keeps such samples for good (their weight falls
