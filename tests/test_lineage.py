@@ -631,3 +631,23 @@ def test_receptive_fields_solve_is_every_fields_own_solve():
     for layer, state in zip(cimca.layers, kept, strict=True):
         for name, value in layer.state_dict().items():
             assert torch.equal(value, state[name]), name
+
+
+def test_a_call_refused_inside_the_guard_keeps_the_fields_forgetting(monkeypatch):
+    """Each field of a ReceptiveFields keeps its own forgetting: a refused call puts back
+    every field's countdown (here: forgetting until it holds 600 samples), not only the
+    container's lineage."""
+    fields = ReceptiveFields(IncSFA, image_size=8, field_size=4, stride=4, out_features=2,
+                             whitening_dim=4)  # fmt: skip
+    fields(_tagged(_images(300, seed=1), 0))  # from a learning layer: forgetting
+    fields(_images(100, seed=2))  # its input stopped learning: until 2 x 300 samples
+    assert {layer.__dict__["_forget_until"] for layer in fields.layers} == {600}
+
+    def refuse(*args, **kwargs):
+        raise RuntimeError("refused")
+
+    monkeypatch.setattr(fields, "_learn_independent", refuse)
+    with pytest.raises(RuntimeError, match="refused"):
+        fields(_tagged(_images(100, seed=3), 0))
+    assert {layer.__dict__["_forget_until"] for layer in fields.layers} == {600}
+    assert {layer.amnesia for layer in fields.layers} == {lineage.STACKED_AMNESIA}

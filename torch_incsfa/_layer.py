@@ -77,8 +77,7 @@ class StatefulLayer(nn.Module):
 
     def _guarded(self, magnitude: float, steps: int, learn_call: Any) -> Any:
         def learn() -> Any:  # a restart for a moved input is part of the call, and undone with it
-            # Every stateful layer's: a container's fields keep their own forgetting.
-            layers = [m for m in self.modules() if isinstance(m, StatefulLayer)]
+            layers = self._lineage_layers()
             versions = [{key: layer.__dict__[key] for key in _VERSION_KEYS
                          if key in layer.__dict__} for layer in layers]  # fmt: skip
             try:
@@ -263,6 +262,11 @@ class StatefulLayer(nn.Module):
         if not lineage.waiting_of(x):
             return False
         return lineage.moving_of(x) or self.__dict__.get("_consumed", False)
+
+    def _lineage_layers(self) -> list[StatefulLayer]:
+        """The layers whose lineage state a learning call may change (a rejected call
+        puts it back): the layer's own; a container's fields keep their own forgetting."""
+        return [self]
 
     def _map_layers(self) -> list[StatefulLayer]:
         """The layers whose output maps make this one's output (averaged drift)."""

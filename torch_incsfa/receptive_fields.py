@@ -486,6 +486,9 @@ class ReceptiveFields(StatefulLayer):
         for layer in self.layers:  # they learn through this container, never on their own
             layer._learn_as_stacked(stacked)
 
+    def _lineage_layers(self) -> list[StatefulLayer]:
+        return [self, *(layer for layer in self.layers if isinstance(layer, StatefulLayer))]
+
     def _map_layers(self) -> list[StatefulLayer]:
         # One field of F turning moves 1/F of the input above: the drift is averaged.
         layers = list(self.layers)
