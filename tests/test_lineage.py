@@ -3,8 +3,11 @@
 The drift measure against closed forms, a layer that publishes a new version when its
 map moves (and not when it has settled), a layer that restarts when its input's version
 changes (and equals a fresh layer fed the same samples afterwards), the guard (a
-rejected call restarts nothing), checkpoints (loading never restarts), and the versions
-travelling through nn.Sequential, ReceptiveFields and QuadraticExpansion.
+rejected call restarts nothing and keeps every field's forgetting), checkpoints (loading
+never restarts), the versions travelling through nn.Sequential, ReceptiveFields and
+QuadraticExpansion, settling (bottom up; a stack's top learning from calm maps before
+they settle, a read layer waiting for a settled input; the minimum per input) and the
+end of a stream (solve_stack_, ReceptiveFields.solve_).
 """
 
 from __future__ import annotations
