@@ -179,7 +179,8 @@ UPPER_DTYPES: dict[str, torch.dtype | None] = {"float32": None, "float64": torch
 
 TRAININGS = ("all-at-once", "layer-by-layer")
 """How ``--online`` trains the stack in its one pass over the walk: every layer on every
-step (at the end, the layers that have not settled ``solve_()``), or the walk split into
+step (at the end, the layers no learning layer has read ``solve_()``: the top,
+:func:`torch_incsfa.lineage.solve_stack_`), or the walk split into
 one equal part per learning stage, each stage learning in its part from the frozen
 stages below (``solve_()``, then ``eval()``; the stages above not run yet): greedy
 training without a second pass."""
